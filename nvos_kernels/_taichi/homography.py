@@ -68,9 +68,11 @@ def warp_planes(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple[i
     c, hs, ws = src.shape
     d = H_src_from_ref.shape[0]
     h, w = out_hw
-    warped = src.new_zeros((c, d, h, w))
-    valid = torch.zeros((d, h, w), dtype=torch.uint8, device=src.device)
-    if hs * ws > 0 and valid.numel() > 0:
+    launch = hs * ws > 0 and d * h * w > 0
+    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
+    warped = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
+    valid = alloc((d, h, w), dtype=torch.uint8, device=src.device)
+    if launch:
         # A source with no channels still has a validity mask: launch on a stand-in channel.
         src_k = src if c > 0 else src.new_zeros((1, hs, ws))
         out_k = warped if c > 0 else src.new_zeros((1, d, h, w))
@@ -83,8 +85,10 @@ def warp_mean_var(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple
     m, c, hs, ws = src.shape
     d = H_src_from_ref.shape[1]
     h, w = out_hw
-    mean = src.new_zeros((c, d, h, w))
-    var = src.new_zeros((c, d, h, w))
-    if common.launchable(src, mean):
+    launch = src.numel() > 0 and d * h * w > 0
+    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
+    mean = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
+    var = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
+    if launch:
         _kernels(common.ti_dtype(src))[1](src, H_src_from_ref, mean, var)
     return mean, var

@@ -16,6 +16,9 @@ from .common import bilerp3, load_h, taps
 #: load per step reached ~54 % of the H100's copy bandwidth).
 UNROLL = 4
 
+#: Threads per GPU block (None: Taichi's default). ``benchmarks/march_tuning.py`` sweeps both.
+BLOCK_DIM = None
+
 
 @ti.func
 def plane_alpha(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d, v, u):
@@ -49,6 +52,7 @@ def _kernels(dt):
         out: ti.types.ndarray(dtype=dt, ndim=3),
     ):
         planes = out.shape[0]
+        ti.loop_config(block_dim=BLOCK_DIM)
         for v, u in ti.ndrange(out.shape[1], out.shape[2]):
             t = ti.cast(1, dt)
             for i in range((planes + UNROLL - 1) // UNROLL):
@@ -67,6 +71,7 @@ def _kernels(dt):
         out: ti.types.ndarray(dtype=ti.i64, ndim=2),
     ):
         planes = alpha.shape[0]
+        ti.loop_config(block_dim=BLOCK_DIM)
         for v, u in ti.ndrange(out.shape[0], out.shape[1]):
             t = ti.cast(1, dt)
             first = -1
@@ -86,11 +91,13 @@ def _kernels(dt):
 
 def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
-    out = alpha.new_ones((alpha.shape[0], *out_hw))  # also the answer for an empty MPI seen from a camera
+    out = alpha.new_empty((alpha.shape[0], *out_hw))
     use_h = H_mpi_from_cam is not None
-    if common.launchable(alpha, out):
+    if common.launchable(alpha, out):  # the kernel writes every voxel: no fill pass
         H = H_mpi_from_cam if use_h else common.dummy_h(alpha)
         _kernels(common.ti_dtype(alpha))[0](alpha, H, use_h, out)
+    else:
+        out.fill_(1)  # an empty MPI seen from a camera lets all light through
     return out
 
 

@@ -76,9 +76,11 @@ def warp_planes(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple[i
     c, hs, ws = src.shape
     d = H_src_from_ref.shape[0]
     h, w = out_hw
-    warped = src.new_zeros((c, d, h, w))
-    valid = torch.zeros((d, h, w), dtype=torch.uint8, device=src.device)
-    if hs * ws > 0:  # an empty source: nothing valid, nothing to sample
+    launch = hs * ws > 0  # an empty source: nothing valid, nothing to sample
+    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
+    warped = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
+    valid = alloc((d, h, w), dtype=torch.uint8, device=src.device)
+    if launch:
         common.launch(_warp_planes, (d, h, w), [src, H_src_from_ref, c, warped, valid], src.device)
     return warped, valid.view(torch.bool)
 
@@ -88,9 +90,11 @@ def warp_mean_var(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple
     m, c, hs, ws = src.shape
     d = H_src_from_ref.shape[1]
     h, w = out_hw
-    mean = src.new_zeros((c, d, h, w))
-    var = src.new_zeros((c, d, h, w))
-    if src.numel() > 0:
+    launch = src.numel() > 0
+    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
+    mean = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
+    var = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
+    if launch:
         blocks = (c + CB - 1) // CB
         H = H_src_from_ref.reshape(m * d, 3, 3)
         common.launch(_warp_mean_var, (blocks, d, h, w), [src, H, mean, var], src.device)

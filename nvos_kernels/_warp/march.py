@@ -62,10 +62,12 @@ def _homography(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None):
 
 def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
-    out = alpha.new_ones((alpha.shape[0], *out_hw))  # also the answer for an empty MPI seen from a camera
-    if alpha.numel() > 0:
+    out = alpha.new_empty((alpha.shape[0], *out_hw))
+    if alpha.numel() > 0:  # the kernel writes every voxel: no fill pass
         H, use_h = _homography(alpha, H_mpi_from_cam)
         common.launch(_transmittance, tuple(out_hw), [alpha, H, use_h, out], alpha.device)
+    else:
+        out.fill_(1)  # an empty MPI seen from a camera lets all light through
     return out
 
 
