@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _common import environment, print_table, time_fn, write_json  # noqa: E402
-from kernels import SIZES, F32  # noqa: E402
+from kernels import F32, SIZES  # noqa: E402
 
 import nvos_kernels._torch.march as twin  # noqa: E402
 from nvos_kernels._taichi import common, march  # noqa: E402
@@ -78,37 +78,57 @@ def main(argv=None) -> int:
     tcopy_s = time_fn(lambda: copy(alpha, out_t), device, repeats=args.repeats)["median_s"]
     assert torch.equal(out_t, alpha), "the Taichi copy kernel copied wrongly"
     yard = bytes_t / clone_s / 1e9
-    print(f"# torch.clone {1e3 * clone_s:.3f} ms = {yard:.0f} GB/s; Taichi copy kernel "
-          f"{1e3 * tcopy_s:.3f} ms = {bytes_t / tcopy_s / 1e9:.0f} GB/s ({100 * clone_s / tcopy_s:.0f} % of clone)")
+    print(
+        f"# torch.clone {1e3 * clone_s:.3f} ms = {yard:.0f} GB/s; Taichi copy kernel "
+        f"{1e3 * tcopy_s:.3f} ms = {bytes_t / tcopy_s / 1e9:.0f} GB/s ({100 * clone_s / tcopy_s:.0f} % of clone)"
+    )
 
     want_t = twin.transmittance(alpha, None, None)
     want_f = twin.first_surface(alpha, 0.01, None, None)
+    h = common.dummy_h(alpha)
     rows, failed = [], []
     for unroll in (int(x) for x in args.unroll.split(",")):
         for bd in args.block_dim.split(","):
             block_dim = None if bd == "default" else int(bd)
             transmittance, first_surface = build(unroll, block_dim)
-            h = common.dummy_h(alpha)
             transmittance(alpha, h, False, out_t)
             first_surface(alpha, 0.01, h, False, out_f)
-            ok = bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6)) and float(
-                (out_f != want_f).float().mean()
-            ) < 1e-5
+            ok = (
+                bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6))
+                and float((out_f != want_f).float().mean()) < 1e-5
+            )
             if not ok:
                 failed.append(f"unroll {unroll} block {bd}")
-            tt = time_fn(lambda: transmittance(alpha, h, False, out_t), device, repeats=args.repeats)["median_s"]
-            tf = time_fn(lambda: first_surface(alpha, 0.01, h, False, out_f), device, repeats=args.repeats)["median_s"]
-            rows.append({
-                "unroll": unroll, "block_dim": bd, "ok": ok,
-                "transmittance_ms": 1e3 * tt, "transmittance_pct_clone": 100 * bytes_t / tt / 1e9 / yard,
-                "first_surface_ms": 1e3 * tf, "first_surface_pct_clone": 100 * bytes_f / tf / 1e9 / yard,
-            })
+            tt = time_fn(lambda f=transmittance: f(alpha, h, False, out_t), device, repeats=args.repeats)["median_s"]
+            tf = time_fn(lambda f=first_surface: f(alpha, 0.01, h, False, out_f), device, repeats=args.repeats)[
+                "median_s"
+            ]
+            rows.append(
+                {
+                    "unroll": unroll,
+                    "block_dim": bd,
+                    "ok": ok,
+                    "transmittance_ms": 1e3 * tt,
+                    "transmittance_pct_clone": 100 * bytes_t / tt / 1e9 / yard,
+                    "first_surface_ms": 1e3 * tf,
+                    "first_surface_pct_clone": 100 * bytes_f / tf / 1e9 / yard,
+                }
+            )
             print_table(rows[-1:], COLUMNS)
     print()
     print_table(rows, COLUMNS)
     if args.json:
-        write_json(args.json, {"benchmark": "march_tuning", "size": args.size, "clone_GBps": yard,
-                               "taichi_copy_GBps": bytes_t / tcopy_s / 1e9, **env, "results": rows})
+        write_json(
+            args.json,
+            {
+                "benchmark": "march_tuning",
+                "size": args.size,
+                "clone_GBps": yard,
+                "taichi_copy_GBps": bytes_t / tcopy_s / 1e9,
+                **env,
+                "results": rows,
+            },
+        )
     if failed:
         print("MISMATCH against the torch twin:", "; ".join(failed))
         return 1
