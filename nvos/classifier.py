@@ -128,10 +128,12 @@ def _fit(x, y, steps, lr, batch_size, seed, progress, on_eval=None, eval_every=0
     torch.manual_seed(seed)
     net = VoxelMLP(x.shape[1]).to(x.device)
     opt = torch.optim.Adam(net.parameters(), lr=lr, fused=x.is_cuda)  # fused: one launch per step on a GPU
-    gen = torch.Generator().manual_seed(seed + 1)
+    # Batches drawn on the data's device: a host-to-device copy of the indices would make every
+    # step wait for the previous one (pageable copies synchronise the stream).
+    gen = torch.Generator(device=x.device).manual_seed(seed + 1)
     for step in range(1, steps + 1):
         if len(y) > batch_size:
-            idx = torch.randint(len(y), (batch_size,), generator=gen).to(x.device)
+            idx = torch.randint(len(y), (batch_size,), generator=gen, device=x.device)
             bx, by = x[idx], y[idx]
         else:
             bx, by = x, y

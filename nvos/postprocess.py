@@ -210,7 +210,7 @@ def _solve_reduced(cost_fg, cost_bg, edges_fn, probability, config: PostprocessC
     lo, hi = 0, d
     if 0 < config.planes < d:  # the window of planes holding the most foreground probability
         mass = probability.sum(dim=(1, 2))
-        window = torch.nn.functional.conv1d(mass.view(1, 1, -1), torch.ones(1, 1, config.planes)).flatten()
+        window = torch.nn.functional.conv1d(mass.view(1, 1, -1), mass.new_ones(1, 1, config.planes)).flatten()
         lo = int(window.argmax())
         hi = lo + config.planes
 

@@ -73,7 +73,7 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
     reference = mpi.is_reference(camera)
     H = None if reference else mpi.H_mpi_from_cam(camera).double().cpu()
     d_planes, h, w = mpi.shape
-    out, dropped = {}, {}
+    keys, dropped = {}, {}
     for kind, mask in (("foreground", scribbles.positive), ("background", scribbles.negative)):
         v, u = np.nonzero(mask)
         d = first[v, u]
@@ -89,17 +89,19 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
             p = H[d] @ torch.stack([u.double(), v.double(), torch.ones_like(u, dtype=torch.float64)], 1).unsqueeze(-1)
             x, y = (p[:, 0, 0] / p[:, 2, 0]).round().long(), (p[:, 1, 0] / p[:, 2, 0]).round().long()
             x, y = x.clamp(0, w - 1), y.clamp(0, h - 1)
-        index = torch.unique(torch.stack([d.long(), y.long(), x.long()], 1), dim=0)
-        out[kind] = index
-    fg, bg = out["foreground"], out["background"]
+        # Flat voxel indices, sorted and unique: the (d, y, x) order, far cheaper than unique(dim=0).
+        keys[kind] = torch.unique((d.long() * h + y.long()) * w + x.long())
     # A voxel reached by both kinds of strokes is ambiguous: drop it from both.
-    key = lambda t: (t[:, 0] * h + t[:, 1]) * w + t[:, 2]  # noqa: E731
-    both = np.intersect1d(key(fg).numpy(), key(bg).numpy())
-    if len(both):
-        fg = fg[~torch.from_numpy(np.isin(key(fg).numpy(), both))]
-        bg = bg[~torch.from_numpy(np.isin(key(bg).numpy(), both))]
-        if len(fg) == 0:
-            raise ValueError("every foreground scribble voxel is also a background scribble voxel")
+    fg_keys, bg_keys = keys["foreground"], keys["background"]
+    both_fg, both_bg = torch.isin(fg_keys, bg_keys), torch.isin(bg_keys, fg_keys)
+    fg_keys, bg_keys = fg_keys[~both_fg], bg_keys[~both_bg]
+    if len(fg_keys) == 0:
+        raise ValueError("every foreground scribble voxel is also a background scribble voxel")
+
+    def voxels(k: torch.Tensor) -> torch.Tensor:
+        return torch.stack([k // (h * w), k // w % h, k % w], 1)
+
+    fg, bg = voxels(fg_keys), voxels(bg_keys)
     return Lifted(fg.to(mpi.device), bg.to(mpi.device), dropped)
 
 

@@ -16,8 +16,10 @@ from .common import bilerp3, load_h, taps
 #: load per step reached ~54 % of the H100's copy bandwidth).
 UNROLL = 4
 
-#: Threads per GPU block (None: Taichi's default). ``benchmarks/march_tuning.py`` sweeps both.
-BLOCK_DIM = None
+#: Threads per GPU block. ``benchmarks/march_tuning.py`` sweeps both constants: on the H200,
+#: 4 planes × 64 threads gave transmittance 75 % of the copy bandwidth (Taichi's default block,
+#: 64 %) and first_surface 64 % (53 %).
+BLOCK_DIM = 64
 
 
 @ti.func
