@@ -66,8 +66,22 @@ def dispatch(family: str, op: str, backend: str | None) -> Callable[..., Any]:
     """The implementation of ``family.op`` for the requested backend.
 
     Implementations live in ``nvos_kernels._<backend>.<family>`` as functions named ``op``.
+    What is installed does not change within a process, so each answer is looked up once
+    (the lookup costs ~0.1 ms, as much as a small kernel).
     """
     name, explicit = requested_backend(backend)
+    key = (family, op, name, explicit)
+    fn = _resolved.get(key)
+    if fn is None:
+        fn = _resolved[key] = _resolve(family, op, name, explicit)
+    return fn
+
+
+#: dispatch's answers, by (family, op, backend, explicit).
+_resolved: dict[tuple[str, str, str, bool], Callable[..., Any]] = {}
+
+
+def _resolve(family: str, op: str, name: str, explicit: bool) -> Callable[..., Any]:
     if name != "torch":
         if available_backends()[name] != "ok":
             if explicit:

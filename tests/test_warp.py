@@ -24,6 +24,7 @@ def test_missing_warp_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(
         _backend.importlib.util, "find_spec", lambda name, *a: None if name == "warp" else real(name, *a)
     )
+    monkeypatch.setattr(_backend, "_resolved", {})  # forget the answers given while warp was installed
     assert nvos_kernels.available_backends()["warp"] == "not installed (pip install nvos[warp])"
     with pytest.raises(BackendError, match=r"backend 'warp' is not installed \(pip install nvos\[warp\]\)"):
         transmittance(torch.rand(2, 3, 4), backend="warp")

@@ -30,6 +30,10 @@ from .common import T_STOP, bilerp3, bilerp4, load_h, scatter3, scatter4, taps
 #: Channels per thread in the forward pass (accumulators held in registers).
 CB = 4
 
+#: Threads per GPU block of the forward pass (None: Taichi's default); swept by
+#: ``benchmarks/kernel_tuning.py``.
+BLOCK_DIM = None
+
 
 @ti.func
 def alpha_at(alpha: ti.template(), use_h: ti.template(), d, v, u, ix, iy, w):
@@ -76,6 +80,7 @@ def _kernels(dt):
     ):
         planes, hs, ws = alpha.shape[0], alpha.shape[1], alpha.shape[2]
         blocks = ti.max((channels + CB - 1) // CB, 1)
+        ti.loop_config(block_dim=BLOCK_DIM)
         for b, v, u in ti.ndrange(blocks, opacity.shape[0], opacity.shape[1]):
             acc = ti.Vector.zero(dt, CB)
             op = ti.cast(0, dt)

@@ -35,17 +35,18 @@ def plane_alpha(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d,
 
 
 @ti.func
-def load_planes(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d0, planes, v, u, dt: ti.template()):
-    """Alphas of planes d0 .. d0 + UNROLL - 1 (zero past the last): loads issued together."""
+def load_planes(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d0, v, u, dt: ti.template()):
+    """Alphas of planes d0 .. d0 + UNROLL - 1, loads issued together (the caller keeps them in range)."""
     a = ti.Vector.zero(dt, UNROLL)
     for k in ti.static(range(UNROLL)):
-        if d0 + k < planes:
-            a[k] = plane_alpha(alpha, H, use_h, d0 + k, v, u)
+        a[k] = plane_alpha(alpha, H, use_h, d0 + k, v, u)
     return a
 
 
 @common.cached_per_dtype
 def _kernels(dt):
+    # Each ray walks its planes in whole steps of UNROLL (no bounds test between the loads),
+    # then the last planes % UNROLL one by one.
     @ti.kernel
     def transmittance(
         alpha: ti.types.ndarray(dtype=dt, ndim=3),
@@ -54,15 +55,18 @@ def _kernels(dt):
         out: ti.types.ndarray(dtype=dt, ndim=3),
     ):
         planes = out.shape[0]
+        whole = planes // UNROLL * UNROLL
         ti.loop_config(block_dim=BLOCK_DIM)
         for v, u in ti.ndrange(out.shape[1], out.shape[2]):
             t = ti.cast(1, dt)
-            for i in range((planes + UNROLL - 1) // UNROLL):
-                a = load_planes(alpha, H, use_h, i * UNROLL, planes, v, u, dt)
+            for i in range(planes // UNROLL):
+                a = load_planes(alpha, H, use_h, i * UNROLL, v, u, dt)
                 for k in ti.static(range(UNROLL)):
-                    if i * UNROLL + k < planes:
-                        out[i * UNROLL + k, v, u] = t
-                        t *= 1 - a[k]
+                    out[i * UNROLL + k, v, u] = t
+                    t *= 1 - a[k]
+            for d in range(whole, planes):
+                out[d, v, u] = t
+                t *= 1 - plane_alpha(alpha, H, use_h, d, v, u)
 
     @ti.kernel
     def first_surface(
@@ -73,19 +77,25 @@ def _kernels(dt):
         out: ti.types.ndarray(dtype=ti.i64, ndim=2),
     ):
         planes = alpha.shape[0]
+        whole = planes // UNROLL * UNROLL
         ti.loop_config(block_dim=BLOCK_DIM)
         for v, u in ti.ndrange(out.shape[0], out.shape[1]):
             t = ti.cast(1, dt)
             first = -1
-            for i in range((planes + UNROLL - 1) // UNROLL):
-                a = load_planes(alpha, H, use_h, i * UNROLL, planes, v, u, dt)
+            for i in range(planes // UNROLL):
+                a = load_planes(alpha, H, use_h, i * UNROLL, v, u, dt)
                 for k in ti.static(range(UNROLL)):
-                    if i * UNROLL + k < planes and first < 0:
-                        t *= 1 - a[k]
-                        if t < gamma:
-                            first = i * UNROLL + k
+                    t *= 1 - a[k]  # non-increasing: once below gamma it stays below
+                    if t < gamma and first < 0:
+                        first = i * UNROLL + k
                 if first >= 0:
                     break
+            if first < 0:
+                for d in range(whole, planes):
+                    t *= 1 - plane_alpha(alpha, H, use_h, d, v, u)
+                    if t < gamma:
+                        first = d
+                        break
             out[v, u] = first
 
     return transmittance, first_surface
