@@ -1,6 +1,7 @@
 """Benchmark: tune the Taichi march and composite kernels' compile-time constants.
 
-``march``: every (``UNROLL`` planes loaded per step, ``BLOCK_DIM`` threads per block) pair;
+``march``: every (planes loaded per step — ``UNROLL_*``, the same for both kernels here —,
+``BLOCK_DIM`` threads per block) pair;
 ``composite``: every forward ``BLOCK_DIM``. Each build is rebuilt from the production source,
 checked against the torch twin on reference rays, and timed alone (outputs allocated once,
 outside the timed region) beside two yardsticks on the same shape: ``torch.clone`` and a plain
@@ -104,7 +105,9 @@ def main(argv=None) -> int:
         want_f = march_twin.first_surface(alpha, 0.01, None, None)
         for unroll in ints(args.unroll):
             for block_dim in ints(args.block_dim):
-                transmittance, first_surface = rebuild(march, UNROLL=unroll, BLOCK_DIM=block_dim)
+                transmittance, first_surface = rebuild(
+                    march, UNROLL_TRANSMITTANCE=unroll, UNROLL_FIRST_SURFACE=unroll, BLOCK_DIM=block_dim
+                )
                 transmittance(alpha, h, False, out_t)
                 first_surface(alpha, 0.01, h, False, out_f)
                 ok = bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6))

@@ -8,10 +8,12 @@ view. Each update uses new scribbles (another generator seed). The first update 
 
 Two paths are run and compared on the same scribbles:
 
-- plain: ``SelectConfig()`` defaults (float32 inference, exact full-resolution graph cut);
-- fast: the same with ``--fast-precision`` autocast for the MLP inference, a smaller classifier
-  step budget (``--fast-max-steps``) and, with ``--paper-cut``, the paper's down-sampled cut
-  instead of the full one.
+- plain: the straightforward path: ``SelectConfig()`` defaults (float32 inference, exact
+  full-resolution graph cut) with the classifier's steps launched one by one (no CUDA graph);
+- fast: the defaults (on a GPU each training step replays one CUDA graph) with
+  ``--fast-precision`` autocast for the MLP inference, the classifier step budget
+  ``--fast-max-steps`` and, with ``--paper-cut``, the paper's down-sampled cut instead of the
+  full one.
 
 The fast path must give the plain path's answer: the IoU between the two rendered test-view
 masks is reported (goal ≥ 0.99).
@@ -92,7 +94,7 @@ def main() -> None:
           f"{int((scene.gt_mpi.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied; built in {build_s:.1f} s on {device}")
     base = dict(progress=False, backend=args.backend, max_steps=args.max_steps)
     paths = {
-        "plain": (SelectConfig(**base), PostprocessConfig()),
+        "plain": (SelectConfig(**base, cuda_graph=False), PostprocessConfig()),
         "fast": (SelectConfig(**{**base, "max_steps": args.fast_max_steps}, precision=args.fast_precision),
                  PostprocessConfig(downsample=4, planes=20) if args.paper_cut else PostprocessConfig()),
     }

@@ -5,6 +5,10 @@ the number of steps with the lowest held-out loss (evaluated every 10 steps; the
 stops after 100 steps without improvement), then a fresh network retrained on all of them
 for that many steps. Steps draw random mini-batches of 1024 voxels. Foreground and
 background are weighted equally whatever their counts. Inference runs over voxels in chunks.
+
+On a GPU each step is ~40 small kernels, so launching them costs more than running them; with
+``cuda_graph=True`` one step (batch gather, forward, backward, Adam) is captured once as a CUDA
+graph and replayed. The batches are drawn up front either way, so both paths take the same steps.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ class TrainReport:
     held_out_accuracy: float
     positives: int
     negatives: int
+    cuda_graph: bool = False  # whether the steps ran as a replayed CUDA graph
 
 
 def _weighted_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -66,7 +71,7 @@ def _single_threaded(device: torch.device) -> Iterator[None]:
 
 def train_classifier(features: torch.Tensor, labels: torch.Tensor, *, max_steps: int = 400, lr: float = 1e-3,
                      held_out: float = 0.1, eval_every: int = 10, patience: int = 100, batch_size: int = 1024,
-                     seed: int = 0,
+                     seed: int = 0, cuda_graph: bool = False,
                      progress: Callable[[int], None] | None = None) -> tuple[VoxelMLP, TrainReport]:
     """Train the MLP on labelled voxels (Adam on random mini-batches).
 
@@ -80,15 +85,18 @@ def train_classifier(features: torch.Tensor, labels: torch.Tensor, *, max_steps:
         batch_size: voxels per step (all of them when there are fewer).
         seed: initialisation and split.
         progress: called with the number of steps done, for progress bars.
+        cuda_graph: on a CUDA device, replay each step as a captured CUDA graph (falls back to
+            launching the kernels one by one where capture is not possible).
 
     Returns:
         The retrained network (eval mode) and a :class:`TrainReport`.
     """
     with _single_threaded(features.device):
-        return _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress)
+        return _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress,
+                      cuda_graph)
 
 
-def _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress):
+def _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress, cuda_graph):
     labels = labels.float()
     n = len(labels)
     positives, negatives = int(labels.sum()), int(n - labels.sum())
@@ -117,34 +125,102 @@ def _train(features, labels, max_steps, lr, held_out, eval_every, patience, batc
         return step - best["steps"] >= patience  # stop: the held-out loss has not improved for a while
 
     if len(val_y) > 0 and 0 < float(val_y.sum()) < len(val_y):
-        _fit(train_x, train_y, max_steps, lr, batch_size, seed, progress, on_eval, eval_every)
-    net = _fit(features, labels, best["steps"], lr, batch_size, seed, progress)
+        _fit(train_x, train_y, max_steps, lr, batch_size, seed, progress, cuda_graph, on_eval, eval_every)
+    net, graphed = _fit(features, labels, best["steps"], lr, batch_size, seed, progress, cuda_graph)
     net.eval()
-    return net, TrainReport(best["steps"], best["loss"], best["acc"], positives, negatives)
+    return net, TrainReport(best["steps"], best["loss"], best["acc"], positives, negatives, graphed)
 
 
-def _fit(x, y, steps, lr, batch_size, seed, progress, on_eval=None, eval_every=0) -> VoxelMLP:
-    """A fresh MLP trained for ``steps`` Adam steps on random mini-batches (the whole set if smaller)."""
+def _fit(x, y, steps, lr, batch_size, seed, progress, cuda_graph, on_eval=None, eval_every=0):
+    """A fresh MLP trained for ``steps`` Adam steps on random mini-batches (the whole set if smaller).
+
+    Returns the network and whether its steps ran as a CUDA graph.
+    """
     torch.manual_seed(seed)
     net = VoxelMLP(x.shape[1]).to(x.device)
-    opt = torch.optim.Adam(net.parameters(), lr=lr, fused=x.is_cuda)  # fused: one launch per step on a GPU
-    # Batches drawn on the data's device: a host-to-device copy of the indices would make every
-    # step wait for the previous one (pageable copies synchronise the stream).
-    gen = torch.Generator(device=x.device).manual_seed(seed + 1)
-    for step in range(1, steps + 1):
-        if len(y) > batch_size:
-            idx = torch.randint(len(y), (batch_size,), generator=gen, device=x.device)
-            bx, by = x[idx], y[idx]
-        else:
-            bx, by = x, y
-        opt.zero_grad(set_to_none=True)
-        _weighted_bce(net(bx), by).backward()
-        opt.step()
-        if on_eval is not None and step % eval_every == 0 and on_eval(step, net):
+    batches = None
+    if len(y) > batch_size and steps > 0:  # every step's batch, drawn on the data's device up front
+        gen = torch.Generator(device=x.device).manual_seed(seed + 1)
+        batches = torch.randint(len(y), (steps, batch_size), generator=gen, device=x.device)
+    step, graphed = None, False
+    if cuda_graph and x.is_cuda and steps > 0:
+        try:
+            step, graphed = _graphed_step(net, x, y, batches, lr), True
+        except RuntimeError:  # capture not possible here (driver, allocator settings): launch one by one
+            torch.manual_seed(seed)  # a fresh network: the failed capture may have stepped this one
+            net = VoxelMLP(x.shape[1]).to(x.device)
+    if step is None:
+        step = _eager_step(net, x, y, batches, lr)
+    for k in range(steps):
+        step(k)
+        if on_eval is not None and (k + 1) % eval_every == 0 and on_eval(k + 1, net):
             break
         if progress:
             progress(1)
-    return net
+    return net, graphed
+
+
+def _step_loss(net: VoxelMLP, x: torch.Tensor, y: torch.Tensor, index: torch.Tensor | None) -> torch.Tensor:
+    bx, by = (x, y) if index is None else (x[index], y[index])
+    return _weighted_bce(net(bx), by)
+
+
+def _eager_step(net, x, y, batches, lr) -> Callable[[int], None]:
+    opt = torch.optim.Adam(net.parameters(), lr=lr, fused=x.is_cuda)  # fused: one launch per step on a GPU
+
+    def step(k: int) -> None:
+        opt.zero_grad(set_to_none=True)
+        _step_loss(net, x, y, None if batches is None else batches[k]).backward()
+        opt.step()
+
+    return step
+
+
+def _graphed_step(net, x, y, batches, lr) -> Callable[[int], None]:
+    """One training step captured as a CUDA graph; calling it replays step ``k`` (in order).
+
+    The step counter lives on the device (the graph reads batch ``k`` and counts itself), Adam is
+    capturable (its step count on the device too). Capture needs one warm-up step on a side
+    stream, which is undone (weights and Adam state restored) so the graph starts from the same
+    state as the one-by-one path.
+    """
+    opt = torch.optim.Adam(net.parameters(), lr=lr, fused=True, capturable=True)
+    counter = torch.zeros(1, dtype=torch.long, device=x.device)
+
+    def step() -> None:
+        index = None if batches is None else batches.index_select(0, counter)[0]
+        _step_loss(net, x, y, index).backward()
+        opt.step()
+        counter.add_(1)
+
+    start = [p.detach().clone() for p in net.parameters()]
+    side = torch.cuda.Stream(x.device)
+    side.wait_stream(torch.cuda.current_stream(x.device))
+    with torch.cuda.stream(side):
+        opt.zero_grad(set_to_none=True)
+        step()
+    torch.cuda.current_stream(x.device).wait_stream(side)
+    with torch.no_grad():  # undo the warm-up step
+        for p, p0 in zip(net.parameters(), start, strict=True):
+            p.copy_(p0)
+        for state in opt.state.values():
+            for value in state.values():
+                value.zero_()
+        counter.zero_()
+    opt.zero_grad(set_to_none=True)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        step()
+    replays = 0
+
+    def replay(k: int) -> None:
+        nonlocal replays
+        if k != replays:
+            raise ValueError(f"graphed steps run in order: step {replays} is next, got {k}")
+        graph.replay()
+        replays += 1
+
+    return replay
 
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16, "float16": torch.float16}

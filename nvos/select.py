@@ -48,6 +48,7 @@ class SelectConfig:
     lr: float = option(1e-3, "classifier: Adam learning rate")
     seed: int = option(0, "classifier initialisation and held-out split")
     precision: str = option("float32", "classifier inference: float32, or bfloat16 / float16 autocast (fast path)")
+    cuda_graph: bool = option(True, "classifier training on a GPU: replay each step as one captured CUDA graph")
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
     progress: bool = option(True, "show progress bars")
@@ -230,7 +231,8 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
     x = feats.at(index)
     t = stage("features", t)
 
-    net, report = train_classifier(x, labels, max_steps=config.max_steps, lr=config.lr, seed=config.seed)
+    net, report = train_classifier(x, labels, max_steps=config.max_steps, lr=config.lr, seed=config.seed,
+                                   cuda_graph=config.cuda_graph)
     t = stage("train", t)
 
     occupied = torch.nonzero(mpi.alpha.reshape(-1) >= config.min_alpha).flatten()

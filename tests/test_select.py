@@ -87,6 +87,31 @@ def test_classifier_learns_a_separable_problem():
         train_classifier(x, torch.ones(400))
 
 
+def separable(n: int, device: str = "cpu"):
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(n, 5, generator=g)
+    return x.to(device), (x[:, 0] - 0.3 * x[:, 2] > 0).float().to(device)
+
+
+def test_cuda_graph_flag_is_the_same_training_off_the_gpu():
+    x, y = separable(3000)  # more voxels than a batch: the batches are drawn
+    a, ra = train_classifier(x, y, max_steps=60)
+    b, rb = train_classifier(x, y, max_steps=60, cuda_graph=True)
+    assert not ra.cuda_graph and not rb.cuda_graph and ra.steps == rb.steps
+    assert torch.equal(a(x), b(x))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("n", [300, 3000])  # the whole set as one batch; drawn batches
+def test_cuda_graph_training_takes_the_same_steps(n):
+    x, y = separable(n, "cuda")
+    a, ra = train_classifier(x, y, max_steps=120)
+    b, rb = train_classifier(x, y, max_steps=120, cuda_graph=True)
+    assert rb.cuda_graph and not ra.cuda_graph and ra.steps == rb.steps
+    # The same steps from the same start; only the order of float sums may differ.
+    assert torch.allclose(a(x), b(x), atol=1e-3, rtol=1e-3)
+
+
 def test_selection_on_tiny_scene_renders_the_target(scene, scribbles, tmp_path):
     sel = select(scene.gt_mpi, scribbles, scene.cameras[scene.reference], FAST)
     assert sel.info["features"] == ["ibr", "xyz"]

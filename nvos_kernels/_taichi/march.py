@@ -2,7 +2,7 @@
 
 Same signatures and results as :mod:`nvos_kernels._torch.march`. One thread per ray (output
 pixel) loops over the planes front to back; with ``H_mpi_from_cam`` each plane's alpha is a
-bilinear sample (:mod:`.common`), loaded ``UNROLL`` planes at a time. ``first_surface``
+bilinear sample (:mod:`.common`), loaded several planes at a time. ``first_surface``
 stops at the first hit.
 """
 
@@ -12,14 +12,13 @@ import torch
 from . import common
 from .common import bilerp3, load_h, taps
 
-#: Planes loaded per step: independent loads in flight hide memory latency (one dependent
-#: load per step reached ~54 % of the H100's copy bandwidth).
-UNROLL = 4
-
-#: Threads per GPU block. ``benchmarks/march_tuning.py`` sweeps both constants: on the H200,
-#: 4 planes × 64 threads gave transmittance 75 % of the copy bandwidth (Taichi's default block,
-#: 64 %) and first_surface 64 % (53 %).
-BLOCK_DIM = 64
+#: Planes loaded per step (independent loads in flight hide memory latency) and threads per GPU
+#: block, per kernel. Swept by ``benchmarks/kernel_tuning.py`` on the H200 at the paper's size:
+#: transmittance 4 × 256 reached 76 % of the copy bandwidth (one plane per step and Taichi's
+#: default block: 70 %), first_surface 8 × 256 71 % (43 %).
+UNROLL_TRANSMITTANCE = 4
+UNROLL_FIRST_SURFACE = 8
+BLOCK_DIM = 256
 
 
 @ti.func
@@ -35,18 +34,19 @@ def plane_alpha(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d,
 
 
 @ti.func
-def load_planes(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d0, v, u, dt: ti.template()):
-    """Alphas of planes d0 .. d0 + UNROLL - 1, loads issued together (the caller keeps them in range)."""
-    a = ti.Vector.zero(dt, UNROLL)
-    for k in ti.static(range(UNROLL)):
+def load_planes(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d0, v, u, n: ti.template(),
+                dt: ti.template()):
+    """Alphas of planes d0 .. d0 + n - 1, loads issued together (the caller keeps them in range)."""
+    a = ti.Vector.zero(dt, n)
+    for k in ti.static(range(n)):
         a[k] = plane_alpha(alpha, H, use_h, d0 + k, v, u)
     return a
 
 
 @common.cached_per_dtype
 def _kernels(dt):
-    # Each ray walks its planes in whole steps of UNROLL (no bounds test between the loads),
-    # then the last planes % UNROLL one by one.
+    # Each ray walks its planes in whole steps of n = UNROLL_* planes (no bounds test between
+    # the loads), then the last planes % n one by one.
     @ti.kernel
     def transmittance(
         alpha: ti.types.ndarray(dtype=dt, ndim=3),
@@ -54,15 +54,16 @@ def _kernels(dt):
         use_h: ti.template(),
         out: ti.types.ndarray(dtype=dt, ndim=3),
     ):
+        n = ti.static(UNROLL_TRANSMITTANCE)
         planes = out.shape[0]
-        whole = planes // UNROLL * UNROLL
+        whole = planes // n * n
         ti.loop_config(block_dim=BLOCK_DIM)
         for v, u in ti.ndrange(out.shape[1], out.shape[2]):
             t = ti.cast(1, dt)
-            for i in range(planes // UNROLL):
-                a = load_planes(alpha, H, use_h, i * UNROLL, v, u, dt)
-                for k in ti.static(range(UNROLL)):
-                    out[i * UNROLL + k, v, u] = t
+            for i in range(planes // n):
+                a = load_planes(alpha, H, use_h, i * n, v, u, n, dt)
+                for k in ti.static(range(n)):
+                    out[i * n + k, v, u] = t
                     t *= 1 - a[k]
             for d in range(whole, planes):
                 out[d, v, u] = t
@@ -76,18 +77,19 @@ def _kernels(dt):
         use_h: ti.template(),
         out: ti.types.ndarray(dtype=ti.i64, ndim=2),
     ):
+        n = ti.static(UNROLL_FIRST_SURFACE)
         planes = alpha.shape[0]
-        whole = planes // UNROLL * UNROLL
+        whole = planes // n * n
         ti.loop_config(block_dim=BLOCK_DIM)
         for v, u in ti.ndrange(out.shape[0], out.shape[1]):
             t = ti.cast(1, dt)
             first = -1
-            for i in range(planes // UNROLL):
-                a = load_planes(alpha, H, use_h, i * UNROLL, v, u, dt)
-                for k in ti.static(range(UNROLL)):
+            for i in range(planes // n):
+                a = load_planes(alpha, H, use_h, i * n, v, u, n, dt)
+                for k in ti.static(range(n)):
                     t *= 1 - a[k]  # non-increasing: once below gamma it stays below
                     if t < gamma and first < 0:
-                        first = i * UNROLL + k
+                        first = i * n + k
                 if first >= 0:
                     break
             if first < 0:
