@@ -59,6 +59,7 @@ def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, 
     times = dict(selection.info["timings"])
     times["render"] = t2 - t1
     times["update"] = t2 - t0
+    times["cuda_graph"] = selection.info["train"]["cuda_graph"]
     return times, mask, mask_metrics(mask, scene.object_mask(test))["iou"]
 
 
@@ -112,6 +113,7 @@ def main() -> None:
         peak = (torch.cuda.max_memory_allocated() if device.startswith("cuda")
                 else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
         results[name] = {"stages": summarise(runs), "test_iou_mean": float(np.mean(ious)), "peak_bytes": peak,
+                         "cuda_graph": all(r["cuda_graph"] for r in runs),
                          "peak_kind": "torch CUDA allocator" if device.startswith("cuda") else "process max RSS"}
     agreement = [mask_metrics(f, p >= 0.5)["iou"] for f, p in zip(masks["fast"], masks["plain"], strict=True)]
     rows = []
@@ -128,7 +130,7 @@ def main() -> None:
     for name in paths:
         r = results[name]
         print(f"{name}: mean test IoU {r['test_iou_mean']:.3f}, peak {r['peak_bytes'] / 2**30:.2f} GiB "
-              f"({r['peak_kind']})")
+              f"({r['peak_kind']}), classifier steps as a CUDA graph: {r['cuda_graph']}")
     print(f"fast vs plain test-view mask IoU: min {min(agreement):.4f}, mean {np.mean(agreement):.4f}")
     if args.json:
         write_json(args.json, {"env": environment(device), "args": vars(args), "voxels": d * h * w,
