@@ -177,21 +177,19 @@ def _eager_step(net, x, y, batches, lr) -> Callable[[int], None]:
 
 
 def _graphed_step(net, x, y, batches, lr) -> Callable[[int], None]:
-    """One training step captured as a CUDA graph; calling it replays step ``k`` (in order).
+    """One training step captured as a CUDA graph; calling it with ``k`` replays step ``k``.
 
-    The step counter lives on the device (the graph reads batch ``k`` and counts itself), Adam is
-    capturable (its step count on the device too). Capture needs one warm-up step on a side
-    stream, which is undone (weights and Adam state restored) so the graph starts from the same
-    state as the one-by-one path.
+    The graph reads its batch from a static index buffer that each call fills with batch ``k``
+    (one device-to-device copy) before the replay. Adam is capturable (its step count lives on
+    the device). Capture needs one warm-up step on a side stream, which is undone (weights and
+    Adam state restored) so the graph starts from the same state as the one-by-one path.
     """
     opt = torch.optim.Adam(net.parameters(), lr=lr, fused=True, capturable=True)
-    counter = torch.zeros(1, dtype=torch.long, device=x.device)
+    index = None if batches is None else batches[0].clone()
 
     def step() -> None:
-        index = None if batches is None else batches.index_select(0, counter)[0]
         _step_loss(net, x, y, index).backward()
         opt.step()
-        counter.add_(1)
 
     start = [p.detach().clone() for p in net.parameters()]
     side = torch.cuda.Stream(x.device)
@@ -206,19 +204,15 @@ def _graphed_step(net, x, y, batches, lr) -> Callable[[int], None]:
         for state in opt.state.values():
             for value in state.values():
                 value.zero_()
-        counter.zero_()
     opt.zero_grad(set_to_none=True)
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph):
         step()
-    replays = 0
 
     def replay(k: int) -> None:
-        nonlocal replays
-        if k != replays:
-            raise ValueError(f"graphed steps run in order: step {replays} is next, got {k}")
+        if index is not None:
+            index.copy_(batches[k])
         graph.replay()
-        replays += 1
 
     return replay
 
