@@ -67,6 +67,8 @@ def test_golden_values(backend):
 # (C, D, H_mpi, W_mpi, camera (H, W) or None, alpha kind)
 CASES = {
     "rgb": (3, 6, 5, 9, None, "random"),
+    "wide": (5, 6, 3, 37, None, "random"),  # two groups of CPU lanes and 5 columns left over
+    "wide-opaque": (2, 5, 2, 35, None, "ones"),  # lanes that stop at once
     "rgb-camera": (3, 5, 7, 6, (4, 10), "random"),
     "mask": (1, 8, 4, 3, None, "random"),
     "features": (9, 4, 3, 5, None, "random"),  # more channels than one thread block (4)

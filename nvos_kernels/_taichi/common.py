@@ -19,12 +19,21 @@ import functools
 import taichi as ti
 import torch
 
-from .._backend import taichi_init
+from .._backend import taichi_arch, taichi_init
 
 #: Composite stops marching a ray once its transmittance falls below this.
 T_STOP = 1e-6
 
 TI_DTYPE = {torch.float32: ti.f32, torch.float64: ti.f64}
+
+#: Adjacent rays one CPU thread marches together where rays run along the plane axis: their
+#: loads and products are contiguous, so LLVM vectorises them (a GPU thread takes one ray).
+CPU_LANES = 16
+
+
+def lanes(use_h: bool) -> int:
+    """Rays per thread, read at compile time: ``CPU_LANES`` for reference rays on the CPU, else 1."""
+    return CPU_LANES if taichi_arch() == "cpu" and not use_h else 1
 
 
 def init(device: torch.device):

@@ -5,7 +5,8 @@ Same signature and results as :mod:`nvos_kernels._torch.composite`, within
 :data:`.common.T_STOP` (1e-6), so the planes behind contribute nothing.
 
 Forward: one thread per output pixel and block of ``CB`` channels marches the planes, the
-channel sums held in registers. Backward (a Taichi kernel behind the module-level
+channel sums held in registers (on the CPU, ``common.lanes`` adjacent reference rays per thread,
+until all of them stop). Backward (a Taichi kernel behind the module-level
 :class:`CompositeFunction`): one thread per pixel recomputes the transmittance front to back
 (keeping ``T_d`` in a (D, H, W) scratch), then walks back to front with the suffix
 
@@ -68,6 +69,35 @@ def _kernels(dt):
             ix, iy, w, _ = taps(load_h(H, d), u, v, hs, ws)
         return ix, iy, w
 
+    @ti.func
+    def forward_rays(alpha: ti.template(), values: ti.template(), H: ti.template(), use_h: ti.template(), channels,
+                     image: ti.template(), opacity: ti.template(), b, v, u0, lanes: ti.template()):
+        """Channel block ``b`` of the rays (v, u0) .. (v, u0 + lanes - 1), marched together."""
+        planes, hs, ws = alpha.shape[0], alpha.shape[1], alpha.shape[2]
+        acc = ti.Matrix.zero(dt, CB, lanes)
+        op = ti.Vector.zero(dt, lanes)
+        t = ti.Vector.one(dt, lanes)
+        for d in range(planes):
+            for j in ti.static(range(lanes)):
+                ix, iy, w = plane_taps(H, use_h, d, v, u0 + j, hs, ws)
+                a = alpha_at(alpha, use_h, d, v, u0 + j, ix, iy, w)
+                weight = t[j] * a
+                for k in ti.static(range(CB)):
+                    c = b * CB + k
+                    if c < channels:
+                        acc[k, j] += weight * value_at(values, use_h, c, d, v, u0 + j, ix, iy, w)
+                op[j] += weight
+                t[j] *= 1 - a
+            if t.max() < T_STOP:  # every lane is done
+                break
+        for j in ti.static(range(lanes)):
+            for k in ti.static(range(CB)):
+                c = b * CB + k
+                if c < channels:
+                    image[c, v, u0 + j] = acc[k, j]
+            if b == 0:
+                opacity[v, u0 + j] = op[j]
+
     @ti.kernel
     def forward(
         alpha: ti.types.ndarray(dtype=dt, ndim=3),
@@ -78,31 +108,15 @@ def _kernels(dt):
         image: ti.types.ndarray(dtype=dt, ndim=3),
         opacity: ti.types.ndarray(dtype=dt, ndim=2),
     ):
-        planes, hs, ws = alpha.shape[0], alpha.shape[1], alpha.shape[2]
+        lanes = ti.static(common.lanes(use_h))
         blocks = ti.max((channels + CB - 1) // CB, 1)
+        rows, cols = opacity.shape[0], opacity.shape[1]
         ti.loop_config(block_dim=BLOCK_DIM)
-        for b, v, u in ti.ndrange(blocks, opacity.shape[0], opacity.shape[1]):
-            acc = ti.Vector.zero(dt, CB)
-            op = ti.cast(0, dt)
-            t = ti.cast(1, dt)
-            for d in range(planes):
-                ix, iy, w = plane_taps(H, use_h, d, v, u, hs, ws)
-                a = alpha_at(alpha, use_h, d, v, u, ix, iy, w)
-                weight = t * a
-                for k in ti.static(range(CB)):
-                    c = b * CB + k
-                    if c < channels:
-                        acc[k] += weight * value_at(values, use_h, c, d, v, u, ix, iy, w)
-                op += weight
-                t *= 1 - a
-                if t < T_STOP:
-                    break
-            for k in ti.static(range(CB)):
-                c = b * CB + k
-                if c < channels:
-                    image[c, v, u] = acc[k]
-            if b == 0:
-                opacity[v, u] = op
+        for b, v, g in ti.ndrange(blocks, rows, cols // lanes):
+            forward_rays(alpha, values, H, use_h, channels, image, opacity, b, v, g * lanes, lanes)
+        if ti.static(lanes > 1):  # the columns left over, one by one
+            for b, v, r in ti.ndrange(blocks, rows, cols % lanes):
+                forward_rays(alpha, values, H, use_h, channels, image, opacity, b, v, cols // lanes * lanes + r, 1)
 
     @ti.kernel
     def backward(
@@ -163,9 +177,11 @@ def _kernels(dt):
 
 def _forward(alpha, values, H, out_hw):
     c = values.shape[0]
-    image = alpha.new_zeros((c, *out_hw))
-    opacity = alpha.new_zeros(tuple(out_hw))
-    if common.launchable(alpha, opacity):
+    launch = common.launchable(alpha) and out_hw[0] * out_hw[1] > 0
+    alloc = alpha.new_empty if launch else alpha.new_zeros  # the kernel writes every pixel: no fill pass
+    image = alloc((c, *out_hw))
+    opacity = alloc(tuple(out_hw))
+    if launch:
         use_h = H is not None
         values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
         image_k = image if c > 0 else alpha.new_zeros((1, *out_hw))

@@ -43,10 +43,34 @@ def load_planes(alpha: ti.template(), H: ti.template(), use_h: ti.template(), d0
     return a
 
 
+@ti.func
+def transmittance_rays(alpha: ti.template(), H: ti.template(), use_h: ti.template(), out: ti.template(), v, u0,
+                       lanes: ti.template(), dt: ti.template()):
+    """T along the rays (v, u0) .. (v, u0 + lanes - 1), ``UNROLL_TRANSMITTANCE`` planes per step."""
+    n = ti.static(UNROLL_TRANSMITTANCE)
+    planes = out.shape[0]
+    t = ti.Vector.one(dt, lanes)
+    for i in range(planes // n):
+        a = ti.Matrix.zero(dt, n, lanes)
+        for j in ti.static(range(lanes)):
+            p = load_planes(alpha, H, use_h, i * n, v, u0 + j, n, dt)
+            for k in ti.static(range(n)):
+                a[k, j] = p[k]
+        for k in ti.static(range(n)):
+            for j in ti.static(range(lanes)):
+                out[i * n + k, v, u0 + j] = t[j]
+                t[j] *= 1 - a[k, j]
+    for d in range(planes // n * n, planes):
+        for j in ti.static(range(lanes)):
+            out[d, v, u0 + j] = t[j]
+            t[j] *= 1 - plane_alpha(alpha, H, use_h, d, v, u0 + j)
+
+
 @common.cached_per_dtype
 def _kernels(dt):
     # Each ray walks its planes in whole steps of n = UNROLL_* planes (no bounds test between
-    # the loads), then the last planes % n one by one.
+    # the loads), then the last planes % n one by one. Transmittance on the CPU marches
+    # ``common.lanes`` adjacent rays per thread, the columns left over one by one.
     @ti.kernel
     def transmittance(
         alpha: ti.types.ndarray(dtype=dt, ndim=3),
@@ -54,20 +78,14 @@ def _kernels(dt):
         use_h: ti.template(),
         out: ti.types.ndarray(dtype=dt, ndim=3),
     ):
-        n = ti.static(UNROLL_TRANSMITTANCE)
-        planes = out.shape[0]
-        whole = planes // n * n
+        lanes = ti.static(common.lanes(use_h))
+        rows, cols = out.shape[1], out.shape[2]
         ti.loop_config(block_dim=BLOCK_DIM)
-        for v, u in ti.ndrange(out.shape[1], out.shape[2]):
-            t = ti.cast(1, dt)
-            for i in range(planes // n):
-                a = load_planes(alpha, H, use_h, i * n, v, u, n, dt)
-                for k in ti.static(range(n)):
-                    out[i * n + k, v, u] = t
-                    t *= 1 - a[k]
-            for d in range(whole, planes):
-                out[d, v, u] = t
-                t *= 1 - plane_alpha(alpha, H, use_h, d, v, u)
+        for v, b in ti.ndrange(rows, cols // lanes):
+            transmittance_rays(alpha, H, use_h, out, v, b * lanes, lanes, dt)
+        if ti.static(lanes > 1):
+            for v, r in ti.ndrange(rows, cols % lanes):
+                transmittance_rays(alpha, H, use_h, out, v, cols // lanes * lanes + r, 1, dt)
 
     @ti.kernel
     def first_surface(
