@@ -118,6 +118,70 @@ def _kernels(dt):
             for b, v, r in ti.ndrange(blocks, rows, cols % lanes):
                 forward_rays(alpha, values, H, use_h, channels, image, opacity, b, v, cols // lanes * lanes + r, 1)
 
+    @ti.func
+    def backward_rays(alpha: ti.template(), values: ti.template(), H: ti.template(), use_h: ti.template(), channels,
+                      g_image: ti.template(), g_opacity: ti.template(), t_scratch: ti.template(),
+                      g_alpha: ti.template(), g_values: ti.template(), v, u0, lanes: ti.template()):
+        """Gradients along the rays (v, u0) .. (v, u0 + lanes - 1), marched together."""
+        planes, hs, ws = alpha.shape[0], alpha.shape[1], alpha.shape[2]
+        # Front to back: T_d, and per ray the last plane whose gradient is not negligible.
+        t = ti.Vector.one(dt, lanes)
+        behind = ti.Vector.one(dt, lanes)  # transmittance counted from the forward's stopping plane
+        stopped = ti.Vector.zero(ti.i32, lanes)
+        found = ti.Vector.zero(ti.i32, lanes)
+        last = ti.Vector.one(ti.i32, lanes) * (planes - 1)
+        for d in range(planes):
+            for j in ti.static(range(lanes)):
+                ix, iy, w = plane_taps(H, use_h, d, v, u0 + j, hs, ws)
+                a = alpha_at(alpha, use_h, d, v, u0 + j, ix, iy, w)
+                t_scratch[d, v, u0 + j] = t[j]  # (past a ray's last plane: scratch, never read)
+                t[j] *= 1 - a
+                if found[j] == 0:
+                    if stopped[j] == 1:
+                        behind[j] *= 1 - a
+                        if behind[j] < T_STOP:
+                            last[j] = d
+                            found[j] = 1
+                    elif t[j] < T_STOP:
+                        stopped[j] = 1
+            if found.min() == 1:
+                break
+        # Back to front with the suffix sum S_d (no division by 1 - alpha).
+        top = last.max()
+        s = ti.Vector.zero(dt, lanes)
+        for i in range(top + 1):
+            d = top - i
+            if ti.static(use_h):  # one ray; its samples' gradients scatter to the bilinear taps
+                u = u0
+                ix, iy, w = plane_taps(H, use_h, d, v, u, hs, ws)
+                a = alpha_at(alpha, use_h, d, v, u, ix, iy, w)
+                tt = t_scratch[d, v, u]
+                gv = g_opacity[v, u]
+                for c in range(channels):
+                    gv += g_image[c, v, u] * value_at(values, use_h, c, d, v, u, ix, iy, w)
+                scatter3(g_alpha, d, ix, iy, w, tt * (gv - s[0]))
+                for c in range(channels):
+                    scatter4(g_values, c, d, ix, iy, w, tt * a * g_image[c, v, u])
+                s[0] = a * gv + (1 - a) * s[0]
+            else:  # reference rays, lanes side by side; a ray joins at its own last plane
+                gv = ti.Vector.zero(dt, lanes)
+                for j in ti.static(range(lanes)):
+                    gv[j] = g_opacity[v, u0 + j]
+                for c in range(channels):
+                    for j in ti.static(range(lanes)):
+                        gv[j] += g_image[c, v, u0 + j] * values[c, d, v, u0 + j]
+                weight = ti.Vector.zero(dt, lanes)
+                for j in ti.static(range(lanes)):
+                    active = d <= last[j]
+                    a = alpha[d, v, u0 + j]
+                    tt = t_scratch[d, v, u0 + j]
+                    g_alpha[d, v, u0 + j] = ti.select(active, tt * (gv[j] - s[j]), 0)
+                    weight[j] = ti.select(active, tt * a, 0)
+                    s[j] = ti.select(active, a * gv[j] + (1 - a) * s[j], s[j])
+                for c in range(channels):
+                    for j in ti.static(range(lanes)):
+                        g_values[c, d, v, u0 + j] = weight[j] * g_image[c, v, u0 + j]
+
     @ti.kernel
     def backward(
         alpha: ti.types.ndarray(dtype=dt, ndim=3),
@@ -131,46 +195,15 @@ def _kernels(dt):
         g_alpha: ti.types.ndarray(dtype=dt, ndim=3),
         g_values: ti.types.ndarray(dtype=dt, ndim=4),
     ):
-        planes, hs, ws = alpha.shape[0], alpha.shape[1], alpha.shape[2]
-        for v, u in ti.ndrange(g_opacity.shape[0], g_opacity.shape[1]):
-            # Front to back: T_d, and the last plane whose gradient is not negligible.
-            t = ti.cast(1, dt)
-            behind = ti.cast(1, dt)  # transmittance counted from the forward's stopping plane
-            stopped = False
-            last = planes - 1
-            for d in range(planes):
-                ix, iy, w = plane_taps(H, use_h, d, v, u, hs, ws)
-                a = alpha_at(alpha, use_h, d, v, u, ix, iy, w)
-                t_scratch[d, v, u] = t
-                t *= 1 - a
-                if stopped:
-                    behind *= 1 - a
-                    if behind < T_STOP:
-                        last = d
-                        break
-                elif t < T_STOP:
-                    stopped = True
-            # Back to front with the suffix sum S_d (no division by 1 - alpha).
-            s = ti.cast(0, dt)
-            for i in range(last + 1):
-                d = last - i
-                ix, iy, w = plane_taps(H, use_h, d, v, u, hs, ws)
-                a = alpha_at(alpha, use_h, d, v, u, ix, iy, w)
-                t = t_scratch[d, v, u]
-                gv = g_opacity[v, u]
-                for c in range(channels):
-                    gv += g_image[c, v, u] * value_at(values, use_h, c, d, v, u, ix, iy, w)
-                ga = t * (gv - s)
-                weight = t * a
-                if ti.static(use_h):
-                    scatter3(g_alpha, d, ix, iy, w, ga)
-                    for c in range(channels):
-                        scatter4(g_values, c, d, ix, iy, w, weight * g_image[c, v, u])
-                else:
-                    g_alpha[d, v, u] = ga
-                    for c in range(channels):
-                        g_values[c, d, v, u] = weight * g_image[c, v, u]
-                s = a * gv + (1 - a) * s
+        lanes = ti.static(common.lanes(use_h))
+        rows, cols = g_opacity.shape[0], g_opacity.shape[1]
+        for v, g in ti.ndrange(rows, cols // lanes):
+            backward_rays(alpha, values, H, use_h, channels, g_image, g_opacity, t_scratch, g_alpha, g_values,
+                          v, g * lanes, lanes)
+        if ti.static(lanes > 1):  # the columns left over, one by one
+            for v, r in ti.ndrange(rows, cols % lanes):
+                backward_rays(alpha, values, H, use_h, channels, g_image, g_opacity, t_scratch, g_alpha, g_values,
+                              v, cols // lanes * lanes + r, 1)
 
     return forward, backward
 
