@@ -18,7 +18,9 @@ until all of them stop). Backward (a Taichi kernel behind the module-level
 ``1 − α_d``, so fully opaque planes are exact. The backward also covers the planes just
 behind the stopping point (until their own transmittance, counted from there, falls below
 ``T_STOP``): an opaque plane's alpha gradient depends on what it hides. With homographies the
-sample gradients are scattered to the four bilinear taps with atomic adds.
+sample gradients are scattered to the four bilinear taps with atomic adds. On the CPU both
+passes march ``common.lanes`` adjacent reference rays per thread (each ray joins the backward
+walk at its own last plane).
 """
 
 import taichi as ti
