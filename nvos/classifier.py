@@ -206,7 +206,9 @@ def _graphed_step(net, x, y, batches, lr) -> Callable[[int], None]:
                 value.zero_()
     opt.zero_grad(set_to_none=True)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
+    # thread_local: other threads' CUDA work (the web server's renders) neither breaks the
+    # capture nor is refused while it runs.
+    with torch.cuda.graph(graph, capture_error_mode="thread_local"):
         step()
 
     def replay(k: int) -> None:
