@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Every paper-size GPU benchmark behind benchmarks/RESULTS.md's GPU rows, in one go.
+#
+#   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
+#
+# NAMEs (default: all, in this order): kernels kernel_tuning maxflow mvs_features selection fit_fern.
+# Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
+#   BACKENDS  kernel backends timed beside the torch twin (default taichi,warp; Warp is optional)
+#   DATA      the shared data folder (default ../shared/data): fern and the MVSNeRF weights
+#   LIMIT     seconds per benchmark before it is stopped (default 600)
+# A benchmark that fails or times out is reported and the suite goes on; the exit status is the
+# number of benchmarks that did not finish cleanly.
+set -uo pipefail
+out=${1:?usage: benchmarks/gpu_suite.sh OUT_DIR [NAME ...]}
+shift
+mkdir -p "$out"
+cd "$(dirname "$0")/.."
+backends=${BACKENDS:-taichi,warp}
+data=${DATA:-../shared/data}
+names=("$@")
+[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning maxflow mvs_features selection fit_fern)
+
+command_of() {
+  case $1 in
+    kernels) echo benchmarks/kernels.py --size paper --device cuda --backend "$backends" ;;
+    kernel_tuning) echo benchmarks/kernel_tuning.py --size paper --device cuda ;;
+    maxflow) echo benchmarks/maxflow.py --size 8m,full --energy smooth --device cuda --backend "$backends" ;;
+    mvs_features) echo benchmarks/mvs_features.py --device cuda --mvs-weights "$data/weights/mvsnerf-v0.tar" ;;
+    selection) echo benchmarks/selection.py --size paper --device cuda --updates 5 --fast-max-steps 400 ;;
+    fit_fern) echo benchmarks/fit.py --scene "$data/llff/fern" --factor 4 --device cuda --holdout image001 \
+                   --time-limit 240 --views-per-step 8 ;;
+    *) return 1 ;;
+  esac
+}
+
+failed=0
+for name in "${names[@]}"; do
+  if ! cmd=$(command_of "$name"); then
+    echo "unknown benchmark '$name' (known: kernels kernel_tuning maxflow mvs_features selection fit_fern)" >&2
+    failed=$((failed + 1))
+    continue
+  fi
+  echo "== $name: python $cmd"
+  # shellcheck disable=SC2086  # the command is a list of words
+  PYTHONUNBUFFERED=1 timeout "${LIMIT:-600}" python $cmd --json "$out/$name.json" > "$out/$name.log" 2>&1
+  status=$?
+  grep -v '^\[Taichi\]' "$out/$name.log" | tail -20
+  if [ $status -ne 0 ]; then
+    echo "!! $name exited with status $status (124: stopped after ${LIMIT:-600} s)"
+    failed=$((failed + 1))
+  fi
+done
+exit $failed
