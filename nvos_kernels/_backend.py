@@ -126,6 +126,14 @@ def taichi_init(device: torch.device) -> Any:
         if _taichi_arch is None:
             arch = ti.cuda if want == "cuda" else ti.cpu
             ti.init(arch=arch, default_fp=ti.f32, offline_cache=True, log_level=ti.WARN)
+            if want == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
+                # ti.init falls back to the CPU when it cannot start on CUDA; CUDA tensors on CPU
+                # kernels would crash, so say so instead.
+                ti.reset()
+                raise BackendError(
+                    "Taichi could not start on CUDA here (it fell back to the CPU: driver or build without "
+                    "CUDA?); use backend='warp' or 'torch' for CUDA tensors, or keep the data on the CPU"
+                )
             _taichi_arch = want
         elif _taichi_arch != want:
             raise BackendError(

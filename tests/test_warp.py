@@ -33,6 +33,15 @@ def test_missing_warp_is_a_clear_error(monkeypatch):
         transmittance(torch.rand(2, 3, 4))
 
 
+def test_warp_without_its_cpu_compiler_is_a_clear_error(monkeypatch):
+    requires("warp", "march")
+    import warp as wp
+
+    monkeypatch.setattr(wp, "is_cpu_available", lambda: False)
+    with pytest.raises(BackendError, match="Warp's CPU backend is not available here"):
+        transmittance(torch.rand(2, 3, 4), backend="warp")
+
+
 def test_env_selects_warp(monkeypatch):
     requires("warp", "march")
     monkeypatch.setenv("NVOS_BACKEND", "warp")
@@ -107,7 +116,7 @@ def test_cuda_maxflow_matches_cpu():
     g = seeded(2)
     s, t = torch.rand(6, 10, 12, generator=g), torch.rand(6, 10, 12, generator=g)
     e = torch.rand(3, 6, 10, 12, generator=g)
-    a = maxflow_grid(s, t, e, backend="warp")
+    a = maxflow_grid(s, t, e, backend="torch")  # the CPU reference (Warp's own CPU backend may be absent)
     b = maxflow_grid(s.cuda(), t.cuda(), e.cuda(), backend="warp")
     assert abs(a.flow - b.flow) <= 1e-5 * abs(a.flow)
     assert torch.equal(a.sink_side, b.sink_side.cpu())

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 import warp as wp
 
-from .._backend import warp_init
+from .._backend import BackendError, warp_init
 
 #: Composite stops marching a ray once its transmittance falls below this (as the Taichi backend).
 T_STOP = 1e-6
@@ -45,6 +45,13 @@ def init(device: torch.device) -> None:
             wp.config.log_level = wp.LOG_WARNING
         init._logged = True
     warp_init()
+    if device.type == "cpu" and not wp.is_cpu_available():
+        raise BackendError(
+            "Warp's CPU backend is not available here (its CPU compiler library, warp-clang, did not load); "
+            "use backend='taichi' or 'torch' for CPU tensors"
+        )
+    if device.type == "cuda" and not wp.is_cuda_available():
+        raise BackendError("Warp sees no CUDA device here; use backend='taichi' or 'torch' for CUDA tensors")
 
 
 def array(t: torch.Tensor) -> wp.array:
