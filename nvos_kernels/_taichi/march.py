@@ -1,9 +1,10 @@
 """Taichi march family: transmittance along rays and the first voxel below γ.
 
 Same signatures and results as :mod:`nvos_kernels._torch.march`. One thread per ray (output
-pixel) loops over the planes front to back; with ``H_mpi_from_cam`` each plane's alpha is a
-bilinear sample (:mod:`.common`), loaded several planes at a time. ``first_surface``
-stops at the first hit.
+pixel) loops over the planes front to back, loading several planes at a time; with
+``H_mpi_from_cam`` each plane's alpha is a bilinear sample (:mod:`.common`). ``first_surface``
+stops at the first hit. On the CPU, transmittance along reference rays gives each thread
+``common.lanes`` adjacent rays, so that LLVM vectorises across them.
 """
 
 import taichi as ti
