@@ -11,6 +11,7 @@ is a clear error.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import os
@@ -158,3 +159,20 @@ def warp_init() -> Any:
             wp.init()
             _warp_ready = True
     return wp
+
+
+def dummy_h(like: torch.Tensor) -> torch.Tensor:
+    """A (1, 3, 3) identity stand-in for kernels launched without homographies (read, never written).
+
+    Shared by the Taichi and Warp backends; one per dtype and device, made once (not per call).
+    """
+    return _identity_h(like.dtype, like.device)
+
+
+@functools.cache
+def _identity_h(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    h = torch.eye(3, dtype=dtype, device=device).view(1, 3, 3)
+    if device.type == "cuda":  # later launches may run on other streams: let it exist first
+        torch.cuda.synchronize(device)
+    return h
+

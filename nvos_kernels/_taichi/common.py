@@ -19,7 +19,7 @@ import functools
 import taichi as ti
 import torch
 
-from .._backend import taichi_arch, taichi_init
+from .._backend import dummy_h, taichi_arch, taichi_init  # noqa: F401 - dummy_h: for the kernel modules
 
 #: Composite stops marching a ray once its transmittance falls below this.
 T_STOP = 1e-6
@@ -54,11 +54,6 @@ def cached_per_dtype(factory):
 def launchable(*tensors: torch.Tensor) -> bool:
     """Taichi crashes on zero-size ndarrays: launch only when every argument holds data."""
     return all(t.numel() > 0 for t in tensors)
-
-
-def dummy_h(like: torch.Tensor) -> torch.Tensor:
-    """A stand-in homography array for kernels compiled without one (``use_h=False``)."""
-    return torch.eye(3, dtype=like.dtype, device=like.device).view(1, 3, 3)
 
 
 @ti.func

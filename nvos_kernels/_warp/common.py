@@ -25,7 +25,7 @@ from typing import Any
 import torch
 import warp as wp
 
-from .._backend import BackendError, warp_init
+from .._backend import BackendError, dummy_h, warp_init  # noqa: F401 - dummy_h: for the kernel modules
 
 #: Composite stops marching a ray once its transmittance falls below this (as the Taichi backend).
 T_STOP = 1e-6
@@ -96,11 +96,6 @@ def overloads(kernel, **arrays) -> None:
     """
     for dt in (wp.float32, wp.float64):
         wp.overload(kernel, {name: wp.array(dtype=dt, ndim=ndim) for name, ndim in arrays.items()})
-
-
-def dummy_h(like: torch.Tensor) -> torch.Tensor:
-    """A stand-in homography array for launches without one (``use_h = 0``)."""
-    return torch.eye(3, dtype=like.dtype, device=like.device).view(1, 3, 3)
 
 
 @wp.func
