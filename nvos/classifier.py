@@ -136,8 +136,11 @@ def _fit(x, y, steps, lr, batch_size, seed, progress, cuda_graph, on_eval=None, 
 
     Returns the network and whether its steps ran as a CUDA graph.
     """
-    torch.manual_seed(seed)
-    net = VoxelMLP(x.shape[1]).to(x.device)
+    def fresh() -> VoxelMLP:
+        torch.manual_seed(seed)
+        return VoxelMLP(x.shape[1]).to(x.device)
+
+    net = fresh()
     batches = None
     if len(y) > batch_size and steps > 0:  # every step's batch, drawn on the data's device up front
         gen = torch.Generator(device=x.device).manual_seed(seed + 1)
@@ -147,8 +150,7 @@ def _fit(x, y, steps, lr, batch_size, seed, progress, cuda_graph, on_eval=None, 
         try:
             step, graphed = _graphed_step(net, x, y, batches, lr), True
         except RuntimeError:  # capture not possible here (driver, allocator settings): launch one by one
-            torch.manual_seed(seed)  # a fresh network: the failed capture may have stepped this one
-            net = VoxelMLP(x.shape[1]).to(x.device)
+            net = fresh()  # the failed capture may have stepped the first one
     if step is None:
         step = _eager_step(net, x, y, batches, lr)
     for k in range(steps):
