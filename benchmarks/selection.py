@@ -47,7 +47,8 @@ STAGES = ("lift", "features", "train", "inference", "postprocess", "render")
 
 
 def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, device: str):
-    """Run one update; return per-stage seconds, the test-view mask and the IoU against the truth."""
+    """Run one update; return per-stage seconds, the test-view mask, the IoU against the truth and
+    whether the classifier's steps ran as a CUDA graph."""
     ref, test = scene.reference, scene.test
     scribbles = generate_scribbles(scene.object_mask(ref), seed, view=ref)
     sync(device)
@@ -59,8 +60,8 @@ def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, 
     times = dict(selection.info["timings"])
     times["render"] = t2 - t1
     times["update"] = t2 - t0
-    times["cuda_graph"] = selection.info["train"]["cuda_graph"]
-    return times, mask, mask_metrics(mask, scene.object_mask(test))["iou"]
+    iou = mask_metrics(mask, scene.object_mask(test))["iou"]
+    return times, mask, iou, selection.info["train"]["cuda_graph"]
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -104,16 +105,17 @@ def main() -> None:
         one_update(scene, 1000, config, post, device)  # warm-up: compile kernels, allocator
         if device.startswith("cuda"):
             torch.cuda.reset_peak_memory_stats()
-        runs, ious = [], []
+        runs, ious, graphed = [], [], []
         for k in range(args.updates):
-            times, mask, iou = one_update(scene, k, config, post, device)
+            times, mask, iou, graph = one_update(scene, k, config, post, device)
             runs.append(times)
             ious.append(iou)
+            graphed.append(graph)
             masks.setdefault(name, []).append(mask)
         peak = (torch.cuda.max_memory_allocated() if device.startswith("cuda")
                 else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
         results[name] = {"stages": summarise(runs), "test_iou_mean": float(np.mean(ious)), "peak_bytes": peak,
-                         "cuda_graph": all(r["cuda_graph"] for r in runs),
+                         "cuda_graph": all(graphed),
                          "peak_kind": "torch CUDA allocator" if device.startswith("cuda") else "process max RSS"}
     agreement = [mask_metrics(f, p >= 0.5)["iou"] for f, p in zip(masks["fast"], masks["plain"], strict=True)]
     rows = []
