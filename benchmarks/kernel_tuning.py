@@ -97,7 +97,7 @@ def main(argv=None) -> int:
         t = time_fn(fn, device, repeats=args.repeats)["median_s"]
         return 1e3 * t, 100 * nbytes / t / 1e9 / yard
 
-    rows, failed = [], []
+    rows = []
     families = args.family.split(",")
     if "march" in families:
         out_f = torch.empty((mh, mw), dtype=torch.long, device=device)
