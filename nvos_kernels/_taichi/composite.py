@@ -5,8 +5,8 @@ Same signature and results as :mod:`nvos_kernels._torch.composite`, within
 :data:`.common.T_STOP` (1e-6), so the planes behind contribute nothing.
 
 Forward: one thread per output pixel and block of ``CB`` channels marches the planes, the
-channel sums held in registers (on the CPU, ``common.lanes`` adjacent reference rays per thread,
-until all of them stop). Backward (a Taichi kernel behind the module-level
+channel sums held in registers, ``UNROLL`` planes per step (on the CPU, ``common.lanes``
+adjacent reference rays per thread instead, until all of them stop). Backward (a Taichi kernel behind the module-level
 :class:`CompositeFunction`): one thread per pixel recomputes the transmittance front to back
 (keeping ``T_d`` in a (D, H, W) scratch), then walks back to front with the suffix
 
@@ -33,8 +33,10 @@ from .common import T_STOP, bilerp3, bilerp4, load_h, scatter3, scatter4, taps
 #: Channels per thread in the forward pass (accumulators held in registers).
 CB = 4
 
-#: Threads per GPU block of the forward pass (None: Taichi's default); swept by
+#: Planes per step of the forward pass where a thread marches one ray (loads in flight hide
+#: memory latency), and threads per GPU block (None: Taichi's default); swept by
 #: ``benchmarks/kernel_tuning.py``.
+UNROLL = 4
 BLOCK_DIM = None
 
 
@@ -72,26 +74,47 @@ def _kernels(dt):
         return ix, iy, w
 
     @ti.func
+    def forward_planes(alpha: ti.template(), values: ti.template(), H: ti.template(), use_h: ti.template(),
+                       channels, b, v, u0, lanes: ti.template(), d0, n: ti.template(), acc, op, t):
+        """Planes d0 .. d0 + n - 1 of the rays added to (acc, op, t): every load issued before the products."""
+        hs, ws = alpha.shape[1], alpha.shape[2]
+        a = ti.Matrix.zero(dt, n, lanes)
+        x = ti.Matrix.zero(dt, n * CB, lanes)
+        for k in ti.static(range(n)):
+            for j in ti.static(range(lanes)):
+                ix, iy, w = plane_taps(H, use_h, d0 + k, v, u0 + j, hs, ws)
+                a[k, j] = alpha_at(alpha, use_h, d0 + k, v, u0 + j, ix, iy, w)
+                for q in ti.static(range(CB)):
+                    if b * CB + q < channels:
+                        x[k * CB + q, j] = value_at(values, use_h, b * CB + q, d0 + k, v, u0 + j, ix, iy, w)
+        for k in ti.static(range(n)):
+            for j in ti.static(range(lanes)):
+                weight = t[j] * a[k, j]
+                for q in ti.static(range(CB)):
+                    acc[q, j] += weight * x[k * CB + q, j]
+                op[j] += weight
+                t[j] *= 1 - a[k, j]
+        return acc, op, t
+
+    @ti.func
     def forward_rays(alpha: ti.template(), values: ti.template(), H: ti.template(), use_h: ti.template(), channels,
                      image: ti.template(), opacity: ti.template(), b, v, u0, lanes: ti.template()):
-        """Channel block ``b`` of the rays (v, u0) .. (v, u0 + lanes - 1), marched together."""
-        planes, hs, ws = alpha.shape[0], alpha.shape[1], alpha.shape[2]
+        """Channel block ``b`` of the rays (v, u0) .. (v, u0 + lanes - 1), marched together: whole steps of
+        ``UNROLL`` planes (one ray per thread; CPU lanes load side by side instead), then the rest one by one."""
+        n = ti.static(UNROLL if lanes == 1 else 1)
+        planes = alpha.shape[0]
         acc = ti.Matrix.zero(dt, CB, lanes)
         op = ti.Vector.zero(dt, lanes)
         t = ti.Vector.one(dt, lanes)
-        for d in range(planes):
-            for j in ti.static(range(lanes)):
-                ix, iy, w = plane_taps(H, use_h, d, v, u0 + j, hs, ws)
-                a = alpha_at(alpha, use_h, d, v, u0 + j, ix, iy, w)
-                weight = t[j] * a
-                for k in ti.static(range(CB)):
-                    c = b * CB + k
-                    if c < channels:
-                        acc[k, j] += weight * value_at(values, use_h, c, d, v, u0 + j, ix, iy, w)
-                op[j] += weight
-                t[j] *= 1 - a
+        stopped = False
+        for i in range(planes // n):
+            acc, op, t = forward_planes(alpha, values, H, use_h, channels, b, v, u0, lanes, i * n, n, acc, op, t)
             if t.max() < T_STOP:  # every lane is done
+                stopped = True
                 break
+        if not stopped:
+            for d in range(planes // n * n, planes):
+                acc, op, t = forward_planes(alpha, values, H, use_h, channels, b, v, u0, lanes, d, 1, acc, op, t)
         for j in ti.static(range(lanes)):
             for k in ti.static(range(CB)):
                 c = b * CB + k
@@ -133,19 +156,16 @@ def _kernels(dt):
         found = ti.Vector.zero(ti.i32, lanes)
         last = ti.Vector.one(ti.i32, lanes) * (planes - 1)
         for d in range(planes):
-            for j in ti.static(range(lanes)):
+            for j in ti.static(range(lanes)):  # branch-free, so that the CPU lanes vectorise
                 ix, iy, w = plane_taps(H, use_h, d, v, u0 + j, hs, ws)
                 a = alpha_at(alpha, use_h, d, v, u0 + j, ix, iy, w)
                 t_scratch[d, v, u0 + j] = t[j]  # (past a ray's last plane: scratch, never read)
                 t[j] *= 1 - a
-                if found[j] == 0:
-                    if stopped[j] == 1:
-                        behind[j] *= 1 - a
-                        if behind[j] < T_STOP:
-                            last[j] = d
-                            found[j] = 1
-                    elif t[j] < T_STOP:
-                        stopped[j] = 1
+                behind[j] = ti.select(stopped[j], behind[j] * (1 - a), behind[j])
+                reached = stopped[j] & (1 - found[j]) & ti.cast(behind[j] < T_STOP, ti.i32)
+                last[j] = ti.select(reached, d, last[j])
+                found[j] |= reached
+                stopped[j] |= ti.cast(t[j] < T_STOP, ti.i32)
             if found.min() == 1:
                 break
         # Back to front with the suffix sum S_d (no division by 1 - alpha).
@@ -183,6 +203,13 @@ def _kernels(dt):
                 for c in range(channels):
                     for j in ti.static(range(lanes)):
                         g_values[c, d, v, u0 + j] = weight[j] * g_image[c, v, u0 + j]
+        if ti.static(not use_h):  # the planes behind every ray's last one: their gradients are zero
+            for d in range(top + 1, planes):
+                for j in ti.static(range(lanes)):
+                    g_alpha[d, v, u0 + j] = 0
+                for c in range(channels):
+                    for j in ti.static(range(lanes)):
+                        g_values[c, d, v, u0 + j] = 0
 
     @ti.kernel
     def backward(
@@ -227,10 +254,13 @@ def _forward(alpha, values, H, out_hw):
 
 def _backward(alpha, values, H, out_hw, g_image, g_opacity):
     c = values.shape[0]
-    g_alpha = torch.zeros_like(alpha)
-    g_values = torch.zeros_like(values)
-    if common.launchable(alpha, g_opacity):
-        use_h = H is not None
+    use_h = H is not None
+    launch = common.launchable(alpha, g_opacity)
+    # Reference rays write every voxel's gradient; camera rays scatter-add theirs into zeros.
+    alloc = torch.empty_like if launch and not use_h else torch.zeros_like
+    g_alpha = alloc(alpha)
+    g_values = alloc(values)
+    if launch:
         values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
         g_values_k = g_values if c > 0 else alpha.new_zeros((1, *alpha.shape))
         g_image_k = g_image if c > 0 else alpha.new_zeros((1, *out_hw))
