@@ -3,6 +3,10 @@
 The public API: scenes and cameras, MPIs, scribbles, selection, metrics.
 """
 
+# isort: off
+import nvos_kernels  # noqa: F401 - first: it sets torch's OpenMP idle policy before torch loads
+# isort: on
+
 from .camera import Camera, plane_homography
 from .export import export_selection
 from .fit import FitConfig, fit_mpi

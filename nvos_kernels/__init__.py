@@ -3,8 +3,13 @@
 Functions take and return torch tensors (CPU or CUDA) and plain numbers; they know nothing
 about scenes, files or networks. Each dispatches to a backend (Taichi by default, Warp, or
 the torch twin) chosen by ``backend=``, else ``NVOS_BACKEND``. Importing this package
-initialises no framework.
+initialises no framework. It does set torch's OpenMP idle policy when it is imported before
+torch (:mod:`._openmp`).
 """
+
+# isort: off
+from . import _openmp  # noqa: F401 - first: it sets torch's OpenMP idle policy before torch loads
+# isort: on
 
 from ._backend import BackendError, available_backends
 from .composite import composite

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -24,3 +25,29 @@ def test_taichi_that_falls_back_to_the_cpu_is_a_clear_error():
     # to CPU kernels would crash the process, so nvos refuses. A fresh process: Taichi starts once.
     out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=120, check=True)
     assert "BackendError: Taichi could not start on CUDA here" in out.stdout
+
+
+OPENMP_SCRIPT = """
+import os, sys
+{first}
+import torch
+print("GOMP_SPINCOUNT=" + str(os.environ.get("GOMP_SPINCOUNT")))
+"""
+
+
+@pytest.mark.parametrize(
+    ("first", "user", "want"),
+    [
+        ("import nvos_kernels", {}, "10000"),  # before torch: idle workers spin briefly
+        ("import nvos", {}, "10000"),
+        ("import torch; import nvos_kernels", {}, "None"),  # too late to matter: left alone
+        ("import nvos_kernels", {"GOMP_SPINCOUNT": "5"}, "5"),  # the user's choice stands
+        ("import nvos_kernels", {"OMP_WAIT_POLICY": "ACTIVE"}, "None"),
+    ],
+)
+def test_openmp_idle_policy_is_set_only_before_torch_and_never_over_the_user(first, user, want):
+    env = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")} | user
+    script = OPENMP_SCRIPT.format(first=first)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True,
+                         env=env)
+    assert f"GOMP_SPINCOUNT={want}" in out.stdout
