@@ -4,7 +4,7 @@
 
 - :func:`time_fn` warms up, synchronises the device inside the timed region (torch and, once it
   is initialised, Taichi), and returns median, spread (min, max, interquartile range) of
-  ``repeats`` runs.
+  ``repeats`` runs; :func:`time_interleaved` does so for several functions run in turns.
 - :func:`copy_bandwidth` measures the device's copy bandwidth (a big ``torch.clone``; bytes read
   + written), the yardstick for "achieved GB/s".
 - :func:`peak_memory` is the torch-allocator peak during one call on CUDA (None on the CPU).
@@ -45,23 +45,41 @@ def sync(device: str | torch.device) -> None:
 
 def time_fn(fn: Callable[[], Any], device: str, *, warmup: int = 2, repeats: int = 10) -> dict:
     """Median and spread of ``repeats`` synchronised runs of ``fn`` after ``warmup`` runs."""
-    for _ in range(warmup):
-        fn()
+    return time_interleaved({"fn": fn}, device, warmup=warmup, repeats=repeats)["fn"]
+
+
+def time_interleaved(fns: dict[str, Callable[[], Any]], device: str, *, warmup: int = 2,
+                     repeats: int = 10) -> dict[str, dict]:
+    """:func:`time_fn` for several functions, one run of each per round, each round in a rotated order.
+
+    On a shared machine, load comes and goes within seconds; functions timed side by side
+    meet the same load, so their ratio holds where blocks of runs timed one after the other
+    can differ by 2× (the 2-core workstation: ``benchmarks/RESULTS.md ## kernels``).
+    """
+    names = list(fns)
+    for name in names:
+        for _ in range(warmup):
+            fns[name]()
     sync(device)
-    times = []
-    for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
+    times = {name: [] for name in names}
+    for i in range(repeats):
+        for name in names[i % len(names):] + names[: i % len(names)]:
+            sync(device)
+            t0 = time.perf_counter()
+            fns[name]()
+            sync(device)
+            times[name].append(time.perf_counter() - t0)
+    return {name: _spread(t) for name, t in times.items()}
+
+
+def _spread(times: list[float]) -> dict:
     q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
     return {
         "median_s": statistics.median(times),
         "min_s": min(times),
         "max_s": max(times),
         "iqr_s": q[2] - q[0],
-        "repeats": repeats,
+        "repeats": len(times),
     }
 
 
@@ -127,6 +145,7 @@ def environment(device: str) -> dict:
         "cuda": torch.version.cuda,
         "host": platform.node(),
         "versions": versions,
+        "openmp": {name: os.environ.get(name) for name in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY", "OMP_NUM_THREADS")},
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
 

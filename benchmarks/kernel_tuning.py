@@ -2,10 +2,12 @@
 
 ``march``: every (planes loaded per step — ``UNROLL_*``, the same for both kernels here —,
 ``BLOCK_DIM`` threads per block) pair;
-``composite``: every forward ``BLOCK_DIM``. Each build is rebuilt from the production source,
+``composite``: every forward (``UNROLL``, ``BLOCK_DIM``) pair. Each build is rebuilt from the production source,
 checked against the torch twin on reference rays, and timed alone (outputs allocated once,
-outside the timed region) beside two yardsticks on the same shape: ``torch.clone`` and a plain
-Taichi copy kernel (what a Taichi ndarray loop reaches here). GB/s counts the minimum traffic,
+outside the timed region) beside yardsticks on the same shape: ``torch.clone`` (the reference
+for "% of copy"), a plain Taichi copy kernel (what a Taichi ndarray loop reaches here) and, for
+the composite, which mostly reads, ``torch.sum`` over alpha and the values (what reading alone
+reaches). GB/s counts the minimum traffic,
 as ``benchmarks/kernels.py`` does: transmittance reads alpha and writes T; first_surface reads
 alpha and writes one int64 per ray; composite reads alpha and C values and writes C + 1 channels.
 Alpha is drawn in [0, 0.02], so every ray crosses every plane.
@@ -19,11 +21,13 @@ import argparse
 import os
 import sys
 
-import torch
-
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+# isort: off
+import nvos_kernels  # noqa: E402, F401 - before torch, as in nvos: its OpenMP idle policy (nvos_kernels._openmp)
+# isort: on
+import torch  # noqa: E402
 from _common import environment, print_table, time_fn, write_json  # noqa: E402
 from kernels import F32, SIZES  # noqa: E402
 
@@ -64,6 +68,7 @@ def main(argv=None) -> int:
     p.add_argument("--size", choices=list(SIZES), default="small")
     p.add_argument("--family", default="march,composite", help="comma list of march, composite")
     p.add_argument("--unroll", default="1,2,4,8,16", help="march: comma list of planes per step")
+    p.add_argument("--composite-unroll", default="1,2,4,8", help="composite: comma list of planes per step")
     p.add_argument("--block-dim", default="default,64,128,256,512", help="comma list ('default': Taichi's)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--json", metavar="PATH")
@@ -138,16 +143,20 @@ def main(argv=None) -> int:
         opacity = torch.empty((mh, mw), device=device)
         want = composite_twin.composite(alpha, values, None, None)
         nbytes = (1 + CHANNELS) * d * rays * F32 + (CHANNELS + 1) * rays * F32
-        for block_dim in ints(args.block_dim):
-            forward = rebuild(composite, BLOCK_DIM=block_dim)[0]
-            forward(alpha, values, h, False, CHANNELS, image, opacity)
-            ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
-            ms, pct = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
-            rows.append(
-                {"kernel": f"composite C={CHANNELS}", "block_dim": block_dim, "ok": ok, "ms": ms, "pct_clone": pct}
-            )
-            print_table(rows[-1:], COLUMNS)
-    failed = [f"{r['kernel']} unroll {r.get('unroll')} block {r['block_dim']}" for r in rows if not r["ok"]]
+        read_ms, read_pct = timed(lambda: (alpha.sum(), values.sum()), (1 + CHANNELS) * d * rays * F32)
+        rows.append({"kernel": "yardstick: torch.sum of alpha, values", "ok": True, "ms": read_ms,
+                     "pct_clone": read_pct})
+        print_table(rows[-1:], COLUMNS)
+        for unroll in ints(args.composite_unroll):
+            for block_dim in ints(args.block_dim):
+                forward = rebuild(composite, UNROLL=unroll, BLOCK_DIM=block_dim)[0]
+                forward(alpha, values, h, False, CHANNELS, image, opacity)
+                ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
+                ms, pct = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
+                rows.append({"kernel": f"composite C={CHANNELS}", "unroll": unroll, "block_dim": block_dim, "ok": ok,
+                             "ms": ms, "pct_clone": pct})
+                print_table(rows[-1:], COLUMNS)
+    failed = [f"{r['kernel']} unroll {r.get('unroll')} block {r.get('block_dim')}" for r in rows if not r["ok"]]
     print()
     print_table(rows, COLUMNS)
     if args.json:

@@ -2,8 +2,8 @@
 
 Standalone script over the public API (``nvos_kernels``). For each kernel and size it builds
 seeded inputs on the device, checks each ``--backend`` (Taichi, Warp) against the torch twin,
-then times them and the twin
-(warm-up, device synchronised inside the timed region, median and spread) and reports achieved
+then times them and the twin in turns, one call of each per round (warm-up, device
+synchronised inside the timed region, median and spread), and reports achieved
 GB/s against the device's measured copy bandwidth (a big ``torch.clone``), plus the torch
 allocator's peak memory on CUDA.
 
@@ -33,14 +33,14 @@ import math
 import os
 import sys
 
-import torch
-
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _common import copy_bandwidth, environment, peak_memory, print_table, time_fn, write_json  # noqa: E402
-
-import nvos_kernels as K  # noqa: E402
+# isort: off
+import nvos_kernels as K  # noqa: E402 - before torch, as in nvos: its OpenMP idle policy (nvos_kernels._openmp)
+# isort: on
+import torch  # noqa: E402
+from _common import copy_bandwidth, environment, peak_memory, print_table, time_interleaved, write_json  # noqa: E402
 
 SIZES = {
     # image (H, W), planes, margin, cost-volume (H, W), cost-volume planes
@@ -211,8 +211,10 @@ def run_case(name, what, make, device, bandwidth, args) -> dict:
         row["out_MiB"] = sum(t.numel() * t.element_size() for t in outs) / 2**20
         del got
     del want
-    for b in (*fast, "torch"):
-        t = time_fn(lambda b=b: call(b), device, warmup=args.warmup, repeats=args.repeats)
+    timings = time_interleaved(
+        {b: (lambda b=b: call(b)) for b in (*fast, "torch")}, device, warmup=args.warmup, repeats=args.repeats
+    )
+    for b, t in timings.items():
         row[f"{b}_ms"] = 1e3 * t["median_s"]
         row[f"{b}_spread_ms"] = [1e3 * t["min_s"], 1e3 * t["max_s"]]
         if nbytes:
