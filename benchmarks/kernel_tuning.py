@@ -1,16 +1,16 @@
 """Benchmark: tune the Taichi march and composite kernels' compile-time constants.
 
 ``march``: every (planes loaded per step — ``UNROLL_*``, the same for both kernels here —,
-``BLOCK_DIM`` threads per block) pair;
-``composite``: every forward (``UNROLL``, ``BLOCK_DIM``) pair. Each build is rebuilt from the production source,
-checked against the torch twin on reference rays, and timed alone (outputs allocated once,
-outside the timed region) beside yardsticks on the same shape: ``torch.clone`` (the reference
-for "% of copy"), a plain Taichi copy kernel (what a Taichi ndarray loop reaches here) and, for
-the composite, which mostly reads, ``torch.sum`` over alpha and the values (what reading alone
-reaches). GB/s counts the minimum traffic,
-as ``benchmarks/kernels.py`` does: transmittance reads alpha and writes T; first_surface reads
-alpha and writes one int64 per ray; composite reads alpha and C values and writes C + 1 channels.
-Alpha is drawn in [0, 0.02], so every ray crosses every plane.
+``BLOCK_DIM`` threads per block) pair; ``composite``: every forward (``UNROLL``, ``BLOCK_DIM``)
+pair; both families also for every ``--lanes`` (reference rays per thread,
+``common.CPU_LANES`` / ``GPU_LANES``). Each build is rebuilt from the production source, checked
+against the torch twin on reference rays, and timed alone (outputs allocated once, outside the
+timed region) beside yardsticks on the same shape: ``torch.clone`` (the reference for "% of
+copy"), a plain Taichi copy kernel (what a Taichi ndarray loop reaches here) and, for the
+composite, which mostly reads, ``torch.sum`` over alpha and the values (what reading alone
+reaches). GB/s counts the minimum traffic, as ``benchmarks/kernels.py`` does: transmittance
+reads alpha and writes T; first_surface reads alpha and writes one int64 per ray; composite
+reads alpha and C values and writes C + 1 channels. Alpha is drawn in [0, 0.02], so every ray crosses every plane.
 
 Usage:
     python benchmarks/kernel_tuning.py --device cuda --size paper --json out/tuning.json
@@ -18,6 +18,7 @@ Usage:
 """
 
 import argparse
+import itertools
 import os
 import sys
 
@@ -58,6 +59,14 @@ def rebuild(module, **constants):
     return module._kernels(common.ti_dtype(torch.empty(0)))
 
 
+DEFAULT_LANES = (common.CPU_LANES, common.GPU_LANES)
+
+
+def use_lanes(lanes: int | None) -> None:
+    """Reference rays per thread for the next builds (None: the production defaults)."""
+    common.CPU_LANES, common.GPU_LANES = DEFAULT_LANES if lanes is None else (lanes, lanes)
+
+
 def ints(spec: str) -> list[int | None]:
     return [None if x == "default" else int(x) for x in spec.split(",")]
 
@@ -69,6 +78,8 @@ def main(argv=None) -> int:
     p.add_argument("--family", default="march,composite", help="comma list of march, composite")
     p.add_argument("--unroll", default="1,2,4,8,16", help="march: comma list of planes per step")
     p.add_argument("--composite-unroll", default="1,2,4,8", help="composite: comma list of planes per step")
+    p.add_argument("--lanes", default="default", help="comma list of reference rays per thread ('default': "
+                   "common.CPU_LANES / GPU_LANES); transmittance and composite")
     p.add_argument("--block-dim", default="default,64,128,256,512", help="comma list ('default': Taichi's)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--json", metavar="PATH")
@@ -108,36 +119,23 @@ def main(argv=None) -> int:
         out_f = torch.empty((mh, mw), dtype=torch.long, device=device)
         want_t = march_twin.transmittance(alpha, None, None)
         want_f = march_twin.first_surface(alpha, 0.01, None, None)
-        for unroll in ints(args.unroll):
-            for block_dim in ints(args.block_dim):
-                transmittance, first_surface = rebuild(
-                    march, UNROLL_TRANSMITTANCE=unroll, UNROLL_FIRST_SURFACE=unroll, BLOCK_DIM=block_dim
-                )
-                transmittance(alpha, h, False, out_t)
-                first_surface(alpha, 0.01, h, False, out_f)
-                ok = bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6))
-                ok &= float((out_f != want_f).float().mean()) < 1e-5
-                t_ms, t_pct = timed(lambda f=transmittance: f(alpha, h, False, out_t), 2 * d * rays * F32)
-                f_ms, f_pct = timed(lambda f=first_surface: f(alpha, 0.01, h, False, out_f), d * rays * F32 + rays * 8)
-                rows += [
-                    {
-                        "kernel": "transmittance",
-                        "unroll": unroll,
-                        "block_dim": block_dim,
-                        "ok": ok,
-                        "ms": t_ms,
-                        "pct_clone": t_pct,
-                    },
-                    {
-                        "kernel": "first_surface",
-                        "unroll": unroll,
-                        "block_dim": block_dim,
-                        "ok": ok,
-                        "ms": f_ms,
-                        "pct_clone": f_pct,
-                    },
-                ]
-                print_table(rows[-2:], COLUMNS)
+        for unroll, block_dim, lanes in itertools.product(ints(args.unroll), ints(args.block_dim), ints(args.lanes)):
+            use_lanes(lanes)
+            transmittance, first_surface = rebuild(
+                march, UNROLL_TRANSMITTANCE=unroll, UNROLL_FIRST_SURFACE=unroll, BLOCK_DIM=block_dim
+            )
+            transmittance(alpha, h, False, out_t)
+            first_surface(alpha, 0.01, h, False, out_f)
+            ok = bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6))
+            ok &= float((out_f != want_f).float().mean()) < 1e-5
+            t_ms, t_pct = timed(lambda f=transmittance: f(alpha, h, False, out_t), 2 * d * rays * F32)
+            f_ms, f_pct = timed(lambda f=first_surface: f(alpha, 0.01, h, False, out_f), d * rays * F32 + rays * 8)
+            common_keys = {"unroll": unroll, "block_dim": block_dim, "lanes": lanes, "ok": ok}
+            rows += [
+                {"kernel": "transmittance", **common_keys, "ms": t_ms, "pct_clone": t_pct},
+                {"kernel": "first_surface", **common_keys, "ms": f_ms, "pct_clone": f_pct},
+            ]
+            print_table(rows[-2:], COLUMNS)
     if "composite" in families:
         image = torch.empty((CHANNELS, mh, mw), device=device)
         opacity = torch.empty((mh, mw), device=device)
@@ -147,16 +145,21 @@ def main(argv=None) -> int:
         rows.append({"kernel": "yardstick: torch.sum of alpha, values", "ok": True, "ms": read_ms,
                      "pct_clone": read_pct})
         print_table(rows[-1:], COLUMNS)
-        for unroll in ints(args.composite_unroll):
-            for block_dim in ints(args.block_dim):
-                forward = rebuild(composite, UNROLL=unroll, BLOCK_DIM=block_dim)[0]
-                forward(alpha, values, h, False, CHANNELS, image, opacity)
-                ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
-                ms, pct = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
-                rows.append({"kernel": f"composite C={CHANNELS}", "unroll": unroll, "block_dim": block_dim, "ok": ok,
-                             "ms": ms, "pct_clone": pct})
-                print_table(rows[-1:], COLUMNS)
-    failed = [f"{r['kernel']} unroll {r.get('unroll')} block {r.get('block_dim')}" for r in rows if not r["ok"]]
+        grid = itertools.product(ints(args.composite_unroll), ints(args.block_dim), ints(args.lanes))
+        for unroll, block_dim, lanes in grid:
+            use_lanes(lanes)
+            forward = rebuild(composite, UNROLL=unroll, BLOCK_DIM=block_dim)[0]
+            forward(alpha, values, h, False, CHANNELS, image, opacity)
+            ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
+            ms, pct = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
+            rows.append({"kernel": f"composite C={CHANNELS}", "unroll": unroll, "block_dim": block_dim,
+                         "lanes": lanes, "ok": ok, "ms": ms, "pct_clone": pct})
+            print_table(rows[-1:], COLUMNS)
+    failed = [
+        f"{r['kernel']} unroll {r.get('unroll')} block {r.get('block_dim')} lanes {r.get('lanes')}"
+        for r in rows
+        if not r["ok"]
+    ]
     print()
     print_table(rows, COLUMNS)
     if args.json:
@@ -181,6 +184,7 @@ COLUMNS = [
     ("kernel", "kernel"),
     ("unroll", "unroll"),
     ("block_dim", "block"),
+    ("lanes", "lanes"),
     ("ok", "ok"),
     ("ms", "ms"),
     ("pct_clone", "% of clone"),

@@ -91,7 +91,7 @@ def sweep_h(m: int, d: int, hw, device) -> torch.Tensor:
 
 
 def cases(size: str, device: str):
-    """(name, family, make) with make() -> (call(backend), bytes, measure_memory)."""
+    """(name, family, make) with make() -> (call(backend), bytes, measure_memory[, rtol])."""
     cfg = SIZES[size]
     (ih, iw), d, mg = cfg["image"], cfg["planes"], cfg["margin"]
     mh, mw = ih + 2 * mg, iw + 2 * mg
@@ -124,6 +124,7 @@ def cases(size: str, device: str):
             if not grad:
                 return (lambda b: K.composite(a, v, H, hw, backend=b)), nbytes, False
             ar, vr = a.requires_grad_(), v.requires_grad_()
+            rtol = scattered_rtol(max(mh, mw)) if use_h else RTOL
 
             def fwd_bwd(b):
                 ar.grad = vr.grad = None
@@ -132,7 +133,7 @@ def cases(size: str, device: str):
                 return ar.grad, vr.grad
 
             # no peak memory here: the previous call's .grad buffers, freed inside, would skew it
-            return fwd_bwd, None, False
+            return fwd_bwd, None, False, rtol
 
         return make
 
@@ -172,10 +173,29 @@ def cases(size: str, device: str):
     ]
 
 
-def compare(got, want) -> tuple[bool, float]:
-    """(ok, worst) over all outputs, normwise: max|a − b| <= 1e-5 + 1e-4 · max|b| (float32; the
-    gradients with homographies are atomic sums in any order); bool/int outputs: the fraction that
-    differ (rounding at a threshold may move a handful of first hits)."""
+#: Normwise relative tolerance against the twin (float32).
+RTOL = 1e-4
+
+
+def scattered_rtol(extent: int) -> float:
+    """Tolerance of gradients gathered through bilinear taps at sample coordinates up to ``extent`` px.
+
+    A float32 coordinate near ``extent`` carries one ulp of 2^(⌊log2 extent⌋ − 23) px (1.2e-4 px
+    at 1408). Implementations that round the homography product differently (a matmul in the
+    twin, multiply-adds in the kernels, fused ones where the compiler contracts them) disagree by
+    an ulp on a share of the samples (15 % on the paper's camera), and each such tap weight moves
+    by as much: two twins that differ only there give alpha gradients 8.5e-4 apart at max|g| 3.8
+    (2.2 ulp relative), the Taichi kernel and the twin 1.1e-3 (2.4 ulp) on the CPU and 5.5e-4 on
+    the H100 (``benchmarks/gradient_conditioning.py``). Four ulps, relative to max|g|.
+    """
+    return max(RTOL, 4 * 2.0 ** (math.floor(math.log2(extent)) - 23))
+
+
+def compare(got, want, rtol: float = RTOL) -> tuple[bool, float]:
+    """(ok, worst) over all outputs, normwise: max|a − b| <= 1e-5 + rtol · max|b| (float32; the
+    gradients with homographies are atomic sums in any order, see :func:`scattered_rtol`);
+    bool/int outputs: the fraction that differ (rounding at a threshold may move a handful of
+    first hits)."""
     got = got if isinstance(got, tuple) else (got,)
     want = want if isinstance(want, tuple) else (want,)
     ok, worst = True, 0.0
@@ -187,7 +207,7 @@ def compare(got, want) -> tuple[bool, float]:
         if a.dtype.is_floating_point:
             diff = float((a - b).abs().max())
             worst = max(worst, diff)
-            ok &= diff <= 1e-5 + 1e-4 * float(b.abs().max())
+            ok &= diff <= 1e-5 + rtol * float(b.abs().max())
         else:
             frac = float((a != b).float().mean())
             worst = max(worst, frac)
@@ -197,13 +217,13 @@ def compare(got, want) -> tuple[bool, float]:
 
 def run_case(name, what, make, device, bandwidth, args) -> dict:
     """Check each backend against the twin, then time them and the twin (and their peak memory)."""
-    call, nbytes, measure_mem = make()
+    call, nbytes, measure_mem, *tolerance = make()
     fast = [b for b in args.backend.split(",") if b != "torch"]
     want = call("torch")
     row = {"kernel": name, "case": what, "matches_twin": True, "max_diff": 0.0, "bytes": nbytes}
     for b in fast:
         got = call(b)
-        ok, diff = compare(got, want)
+        ok, diff = compare(got, want, *tolerance)
         row["matches_twin"] &= ok
         row["max_diff"] = max(row["max_diff"], diff)
         row[f"{b}_matches_twin"], row[f"{b}_max_diff"] = ok, diff

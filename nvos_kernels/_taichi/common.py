@@ -27,13 +27,17 @@ T_STOP = 1e-6
 TI_DTYPE = {torch.float32: ti.f32, torch.float64: ti.f64}
 
 #: Adjacent rays one CPU thread marches together where rays run along the plane axis: their
-#: loads and products are contiguous, so LLVM vectorises them (a GPU thread takes one ray).
+#: loads and products are contiguous, so LLVM vectorises them. A GPU thread takes ``GPU_LANES``
+#: (swept by ``benchmarks/kernel_tuning.py``).
 CPU_LANES = 16
+GPU_LANES = 1
 
 
 def lanes(use_h: bool) -> int:
-    """Rays per thread, read at compile time: ``CPU_LANES`` for reference rays on the CPU, else 1."""
-    return CPU_LANES if taichi_arch() == "cpu" and not use_h else 1
+    """Rays per thread, read at compile time: ``CPU_LANES`` or ``GPU_LANES`` for reference rays, else 1."""
+    if use_h:
+        return 1
+    return CPU_LANES if taichi_arch() == "cpu" else GPU_LANES
 
 
 def init(device: torch.device):

@@ -33,9 +33,10 @@ from .common import T_STOP, bilerp3, bilerp4, load_h, scatter3, scatter4, taps
 #: Channels per thread in the forward pass (accumulators held in registers).
 CB = 4
 
-#: Planes per step of the forward pass where a thread marches one ray (loads in flight hide
-#: memory latency), and threads per GPU block (None: Taichi's default); swept by
-#: ``benchmarks/kernel_tuning.py``.
+#: Planes per step of the forward pass where a thread marches one reference ray (loads in flight
+#: hide memory latency), and threads per GPU block (None: Taichi's default); swept by
+#: ``benchmarks/kernel_tuning.py`` (H100: 89–92 % of copy for every unroll in 1..8; unrolled
+#: camera rays, 16 bilinear loads per plane, ran 1.6× slower).
 UNROLL = 4
 BLOCK_DIM = None
 
@@ -100,8 +101,9 @@ def _kernels(dt):
     def forward_rays(alpha: ti.template(), values: ti.template(), H: ti.template(), use_h: ti.template(), channels,
                      image: ti.template(), opacity: ti.template(), b, v, u0, lanes: ti.template()):
         """Channel block ``b`` of the rays (v, u0) .. (v, u0 + lanes - 1), marched together: whole steps of
-        ``UNROLL`` planes (one ray per thread; CPU lanes load side by side instead), then the rest one by one."""
-        n = ti.static(UNROLL if lanes == 1 else 1)
+        ``UNROLL`` planes (a reference ray per thread; CPU lanes load side by side instead, and a camera
+        ray's bilinear taps are loads enough), then the rest one by one."""
+        n = ti.static(UNROLL if lanes == 1 and not use_h else 1)
         planes = alpha.shape[0]
         acc = ti.Matrix.zero(dt, CB, lanes)
         op = ti.Vector.zero(dt, lanes)
