@@ -6,9 +6,10 @@ Same signature and results as :mod:`nvos_kernels._torch.composite`, within
 
 Forward: one thread per output pixel and block of ``CB`` channels marches the planes, the
 channel sums held in registers, ``UNROLL`` planes per step (on the CPU, ``common.lanes``
-adjacent reference rays per thread instead, until all of them stop). Backward (a Taichi kernel behind the module-level
-:class:`CompositeFunction`): one thread per pixel recomputes the transmittance front to back
-(keeping ``T_d`` in a (D, H, W) scratch), then walks back to front with the suffix
+adjacent reference rays per thread instead, until all of them stop). Backward (a Taichi kernel
+behind the module-level :class:`CompositeFunction`): one thread per pixel recomputes the
+transmittance front to back (keeping ``T_d`` in a (D, H, W) scratch), then walks back to front
+with the suffix
 
     S_d = Σ_{k>d} Π_{d<j<k} (1 − α_j) α_k (g·v_k),   S_{d−1} = α_d (g·v_d) + (1 − α_d) S_d,
 
@@ -20,7 +21,9 @@ behind the stopping point (until their own transmittance, counted from there, fa
 ``T_STOP``): an opaque plane's alpha gradient depends on what it hides. With homographies the
 sample gradients are scattered to the four bilinear taps with atomic adds. On the CPU both
 passes march ``common.lanes`` adjacent reference rays per thread (each ray joins the backward
-walk at its own last plane).
+walk at its own last plane; the bookkeeping of where that is stays branch-free, so the lanes
+vectorise). Reference rays write every voxel's gradient (zeros behind the last plane); camera
+rays scatter-add into zeroed buffers.
 """
 
 import taichi as ti
@@ -35,8 +38,8 @@ CB = 4
 
 #: Planes per step of the forward pass where a thread marches one reference ray (loads in flight
 #: hide memory latency), and threads per GPU block (None: Taichi's default); swept by
-#: ``benchmarks/kernel_tuning.py`` (H100: 89–92 % of copy for every unroll in 1..8; unrolled
-#: camera rays, 16 bilinear loads per plane, ran 1.6× slower).
+#: ``benchmarks/kernel_tuning.py`` (H100: 86–92 % of copy for every unroll in 1..8, within the
+#: spread of two leases; unrolled camera rays, 16 bilinear loads per plane, ran 1.6× slower).
 UNROLL = 4
 BLOCK_DIM = None
 
