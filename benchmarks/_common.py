@@ -4,7 +4,8 @@
 
 - :func:`time_fn` warms up, synchronises the device inside the timed region (torch and, once it
   is initialised, Taichi), and returns median, spread (min, max, interquartile range) of
-  ``repeats`` runs; :func:`time_interleaved` does so for several functions run in turns.
+  ``repeats`` runs; :func:`time_interleaved` does so for several functions run in turns;
+  :func:`time_queued` times back-to-back calls synchronised once (a pipeline's view).
 - :func:`copy_bandwidth` measures the device's copy bandwidth (a big ``torch.clone``; bytes read
   + written), the yardstick for "achieved GB/s".
 - :func:`peak_memory` is the torch-allocator peak during one call on CUDA (None on the CPU).
@@ -72,6 +73,23 @@ def time_interleaved(fns: dict[str, Callable[[], Any]], device: str, *, warmup: 
     return {name: _spread(t) for name, t in times.items()}
 
 
+def time_queued(fn: Callable[[], Any], device: str, *, warmup: int = 2, calls: int = 10) -> float:
+    """Seconds per call of ``calls`` back-to-back calls, the device synchronised before and after only.
+
+    What a pipeline sees: the host's work for the next launch (argument checks, allocation, a
+    framework's argument marshalling — ~0.15 ms for a Taichi launch) overlaps the device's work,
+    which a call synchronised on its own (:func:`time_fn`) adds to the kernel's time.
+    """
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    sync(device)
+    return (time.perf_counter() - t0) / calls
+
+
 def _spread(times: list[float]) -> dict:
     q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
     return {
@@ -83,12 +101,19 @@ def _spread(times: list[float]) -> dict:
     }
 
 
-def copy_bandwidth(device: str, nbytes: int | None = None, repeats: int = 10) -> float:
-    """Device copy bandwidth in GB/s: ``2 * nbytes / t`` for ``x.clone()`` (read + write)."""
+def copy_bandwidth(device: str, nbytes: int | None = None, repeats: int = 10, *, queued: bool = False) -> float:
+    """Device copy bandwidth in GB/s: ``2 * nbytes / t`` for ``x.clone()`` (read + write).
+
+    ``t``: the median synchronised call (:func:`time_fn`), or with ``queued`` the per-call time
+    of back-to-back calls (:func:`time_queued`).
+    """
     if nbytes is None:
         nbytes = (2 << 30) if torch.device(device).type == "cuda" else (256 << 20)
     x = torch.empty(nbytes // 4, dtype=torch.float32, device=device).fill_(1.0)
-    t = time_fn(x.clone, device, warmup=2, repeats=repeats)["median_s"]
+    if queued:
+        t = time_queued(x.clone, device, calls=repeats)
+    else:
+        t = time_fn(x.clone, device, warmup=2, repeats=repeats)["median_s"]
     return 2 * nbytes / t / 1e9
 
 

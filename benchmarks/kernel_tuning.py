@@ -8,9 +8,11 @@ against the torch twin on reference rays, and timed alone (outputs allocated onc
 timed region) beside yardsticks on the same shape: ``torch.clone`` (the reference for "% of
 copy"), a plain Taichi copy kernel (what a Taichi ndarray loop reaches here) and, for the
 composite, which mostly reads, ``torch.sum`` over alpha and the values (what reading alone
-reaches). GB/s counts the minimum traffic, as ``benchmarks/kernels.py`` does: transmittance
-reads alpha and writes T; first_surface reads alpha and writes one int64 per ray; composite
-reads alpha and C values and writes C + 1 channels. Alpha is drawn in [0, 0.02], so every ray crosses every plane.
+reaches). On CUDA each is also timed queued (back-to-back calls synchronised once, against a
+clone timed so), which leaves out the host's ~0.15 ms per Taichi launch. GB/s counts the
+minimum traffic, as ``benchmarks/kernels.py`` does: transmittance reads alpha and writes T;
+first_surface reads alpha and writes one int64 per ray; composite reads alpha and C values and
+writes C + 1 channels. Alpha is drawn in [0, 0.02], so every ray crosses every plane.
 
 Usage:
     python benchmarks/kernel_tuning.py --device cuda --size paper --json out/tuning.json
@@ -29,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import nvos_kernels  # noqa: E402, F401 - before torch, as in nvos: its OpenMP idle policy (nvos_kernels._openmp)
 # isort: on
 import torch  # noqa: E402
-from _common import environment, print_table, time_fn, write_json  # noqa: E402
+from _common import environment, print_table, time_fn, time_queued, write_json  # noqa: E402
 from kernels import F32, SIZES  # noqa: E402
 
 import nvos_kernels._torch.composite as composite_twin  # noqa: E402
@@ -109,9 +111,17 @@ def main(argv=None) -> int:
         f"({100 * clone_s / copy_s:.0f} % of clone)"
     )
 
-    def timed(fn, nbytes):
+    cuda = torch.device(device).type == "cuda"
+    queued_clone_s = time_queued(alpha.clone, device, calls=args.repeats) if cuda else None
+
+    def timed(fn, nbytes) -> dict:
+        """ms and % of the clone's GB/s, synchronised per call; on CUDA also queued (``_common.time_queued``)."""
         t = time_fn(fn, device, repeats=args.repeats)["median_s"]
-        return 1e3 * t, 100 * nbytes / t / 1e9 / yard
+        out = {"ms": 1e3 * t, "pct_clone": 100 * nbytes / t / 1e9 / yard}
+        if cuda:
+            q = time_queued(fn, device, calls=args.repeats)
+            out |= {"queued_ms": 1e3 * q, "queued_pct_clone": 100 * nbytes / q / (2 * d * rays * F32 / queued_clone_s)}
+        return out
 
     rows = []
     families = args.family.split(",")
@@ -128,12 +138,12 @@ def main(argv=None) -> int:
             first_surface(alpha, 0.01, h, False, out_f)
             ok = bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6))
             ok &= float((out_f != want_f).float().mean()) < 1e-5
-            t_ms, t_pct = timed(lambda f=transmittance: f(alpha, h, False, out_t), 2 * d * rays * F32)
-            f_ms, f_pct = timed(lambda f=first_surface: f(alpha, 0.01, h, False, out_f), d * rays * F32 + rays * 8)
+            t_times = timed(lambda f=transmittance: f(alpha, h, False, out_t), 2 * d * rays * F32)
+            f_times = timed(lambda f=first_surface: f(alpha, 0.01, h, False, out_f), d * rays * F32 + rays * 8)
             common_keys = {"unroll": unroll, "block_dim": block_dim, "lanes": lanes, "ok": ok}
             rows += [
-                {"kernel": "transmittance", **common_keys, "ms": t_ms, "pct_clone": t_pct},
-                {"kernel": "first_surface", **common_keys, "ms": f_ms, "pct_clone": f_pct},
+                {"kernel": "transmittance", **common_keys, **t_times},
+                {"kernel": "first_surface", **common_keys, **f_times},
             ]
             print_table(rows[-2:], COLUMNS)
     if "composite" in families:
@@ -141,9 +151,8 @@ def main(argv=None) -> int:
         opacity = torch.empty((mh, mw), device=device)
         want = composite_twin.composite(alpha, values, None, None)
         nbytes = (1 + CHANNELS) * d * rays * F32 + (CHANNELS + 1) * rays * F32
-        read_ms, read_pct = timed(lambda: (alpha.sum(), values.sum()), (1 + CHANNELS) * d * rays * F32)
-        rows.append({"kernel": "yardstick: torch.sum of alpha, values", "ok": True, "ms": read_ms,
-                     "pct_clone": read_pct})
+        read = timed(lambda: (alpha.sum(), values.sum()), (1 + CHANNELS) * d * rays * F32)
+        rows.append({"kernel": "yardstick: torch.sum of alpha, values", "ok": True, **read})
         print_table(rows[-1:], COLUMNS)
         grid = itertools.product(ints(args.composite_unroll), ints(args.block_dim), ints(args.lanes))
         for unroll, block_dim, lanes in grid:
@@ -151,9 +160,9 @@ def main(argv=None) -> int:
             forward = rebuild(composite, UNROLL=unroll, BLOCK_DIM=block_dim)[0]
             forward(alpha, values, h, False, CHANNELS, image, opacity)
             ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
-            ms, pct = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
+            times = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
             rows.append({"kernel": f"composite C={CHANNELS}", "unroll": unroll, "block_dim": block_dim,
-                         "lanes": lanes, "ok": ok, "ms": ms, "pct_clone": pct})
+                         "lanes": lanes, "ok": ok, **times})
             print_table(rows[-1:], COLUMNS)
     failed = [
         f"{r['kernel']} unroll {r.get('unroll')} block {r.get('block_dim')} lanes {r.get('lanes')}"
@@ -188,6 +197,8 @@ COLUMNS = [
     ("ok", "ok"),
     ("ms", "ms"),
     ("pct_clone", "% of clone"),
+    ("queued_ms", "queued ms"),
+    ("queued_pct_clone", "queued % of clone"),
 ]
 
 if __name__ == "__main__":

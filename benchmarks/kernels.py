@@ -5,7 +5,9 @@ seeded inputs on the device, checks each ``--backend`` (Taichi, Warp) against th
 then times them and the twin in turns, one call of each per round (warm-up, device
 synchronised inside the timed region, median and spread), and reports achieved
 GB/s against the device's measured copy bandwidth (a big ``torch.clone``), plus the torch
-allocator's peak memory on CUDA.
+allocator's peak memory on CUDA. On CUDA the ``q-`` columns time ``--repeats`` back-to-back
+calls synchronised once, against a clone timed the same way: what a pipeline sees, where the
+host's launch work (~0.15 ms per Taichi launch) overlaps the GPU's instead of adding to it.
 
 Bytes counted (the minimum traffic; float32): transmittance reads alpha and writes T;
 first_surface reads alpha and writes an int64 index; composite reads alpha and C values and
@@ -40,7 +42,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import nvos_kernels as K  # noqa: E402 - before torch, as in nvos: its OpenMP idle policy (nvos_kernels._openmp)
 # isort: on
 import torch  # noqa: E402
-from _common import copy_bandwidth, environment, peak_memory, print_table, time_interleaved, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    copy_bandwidth,
+    environment,
+    peak_memory,
+    print_table,
+    time_interleaved,
+    time_queued,
+    write_json,
+)
 
 SIZES = {
     # image (H, W), planes, margin, cost-volume (H, W), cost-volume planes
@@ -215,7 +225,7 @@ def compare(got, want, rtol: float = RTOL) -> tuple[bool, float]:
     return ok, worst
 
 
-def run_case(name, what, make, device, bandwidth, args) -> dict:
+def run_case(name, what, make, device, bandwidth, args, queued_bandwidth=None) -> dict:
     """Check each backend against the twin, then time them and the twin (and their peak memory)."""
     call, nbytes, measure_mem, *tolerance = make()
     fast = [b for b in args.backend.split(",") if b != "torch"]
@@ -246,6 +256,13 @@ def run_case(name, what, make, device, bandwidth, args) -> dict:
     for b in fast:
         row[f"{b}_speedup"] = row["torch_ms"] / row[f"{b}_ms"]
     row["speedup"] = row[f"{fast[0]}_speedup"]  # the first --backend's
+    if queued_bandwidth:  # the device runs asynchronously: back-to-back calls hide the host's launch work
+        for b in (*fast, "torch"):
+            row[f"{b}_queued_ms"] = 1e3 * time_queued(lambda b=b: call(b), device, warmup=1, calls=args.repeats)
+            if nbytes:
+                row[f"{b}_queued_pct_copy"] = 100 * nbytes / (row[f"{b}_queued_ms"] / 1e3) / 1e9 / queued_bandwidth
+        for b in fast:
+            row[f"{b}_queued_speedup"] = row["torch_queued_ms"] / row[f"{b}_queued_ms"]
     return row
 
 
@@ -264,14 +281,17 @@ def main(argv=None) -> int:
     device = args.device
     env = environment(device)
     bandwidth = copy_bandwidth(device)
+    queued_bandwidth = copy_bandwidth(device, queued=True) if torch.device(device).type == "cuda" else None
     print(f"# kernels, size {args.size}, device {env['device']}, commit {env['commit']}")
     print(f"# measured copy bandwidth: {bandwidth:.1f} GB/s (torch clone, read + write)")
+    if queued_bandwidth:
+        print(f"# queued (back-to-back calls): {queued_bandwidth:.1f} GB/s; the q- columns are timed so")
     rows, failed = [], []
     for name, what, make in cases(args.size, device):
         if args.only and not any(s in name for s in args.only.split(",")):
             continue
         try:
-            row = run_case(name, what, make, device, bandwidth, args)
+            row = run_case(name, what, make, device, bandwidth, args, queued_bandwidth)
         except Exception as e:  # noqa: BLE001 - e.g. the twin running out of memory: report, go on
             row = {"kernel": name, "case": what, "matches_twin": None, "error": f"{type(e).__name__}: {e}"}
             print(f"{name} ({what}): {row['error']}")
@@ -282,7 +302,8 @@ def main(argv=None) -> int:
         if torch.device(device).type == "cuda":
             torch.cuda.empty_cache()
         if args.json:  # after every case, so that a run cut short keeps what it measured
-            payload = {"benchmark": "kernels", "size": args.size, "copy_GBps": bandwidth, **env}
+            payload = {"benchmark": "kernels", "size": args.size, "copy_GBps": bandwidth,
+                       "queued_copy_GBps": queued_bandwidth, **env}
             write_json(args.json, {**payload, "results": rows})
     print()
     print_table(rows, COLUMNS)
@@ -306,6 +327,10 @@ COLUMNS = [
     ("warp_GBps", "warp GB/s"),
     ("warp_pct_copy", "warp % copy"),
     ("torch_GBps", "torch GB/s"),
+    ("taichi_queued_ms", "q-taichi ms"),
+    ("torch_queued_ms", "q-torch ms"),
+    ("taichi_queued_speedup", "q-×"),
+    ("taichi_queued_pct_copy", "q-% copy"),
     ("out_MiB", "out MiB"),
     ("taichi_peak_MiB", "taichi MiB"),
     ("warp_peak_MiB", "warp MiB"),
