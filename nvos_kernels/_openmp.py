@@ -4,9 +4,10 @@ torch's CPU operators run on libgomp's thread team. After every parallel operato
 workers busy-wait ``GOMP_SPINCOUNT`` times (300,000 by default: milliseconds on Xeons, whose
 ``pause`` instruction takes ~140 cycles) before they sleep. A Taichi CPU kernel launched in
 that window, as in any training step that mixes the two, shares its cores with spinning
-threads: on a 2-core machine it loses half its speed (composite forward + backward on the
-small benchmark size: 13.3 ms median at the default, 8.9–10.4 ms at 10,000–30,000 spins,
-where the torch twin's own time stays within noise; ``benchmarks/RESULTS.md ## kernels``).
+threads: on a 2-core machine the composite's forward + backward on the small benchmark size
+took 11.8–13.4 ms (medians of three runs) at the default and 7.7–10.1 ms at 10,000 spins,
+while the torch twin's own time stayed within noise (8.2–9.5 and 7.9–9.8 ms;
+``benchmarks/RESULTS.md ## kernels``).
 
 libgomp reads its settings once, when it is loaded (``import torch``), so the policy can only
 be set before that: importing this module runs :func:`limit_idle_spinning`, and it is the first
