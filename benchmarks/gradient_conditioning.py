@@ -24,6 +24,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 # isort: off
 import nvos_kernels as K  # noqa: E402 - before torch, as in nvos
+
 # isort: on
 import torch  # noqa: E402
 from _common import environment, write_json  # noqa: E402
@@ -74,8 +75,10 @@ def main(argv=None) -> int:
     taichi = gradients("taichi")
     env = environment(args.device)
     print(f"# MPI {d}×{mh}×{mw} into camera {ih}×{iw}, device {env['device']}")
-    print(f"coordinates that differ between matmul and multiply-add: {100 * moved:.3f} % "
-          f"(max |Δx| {float((x - x2).abs().max()):.3g} px)")
+    print(
+        f"coordinates that differ between matmul and multiply-add: {100 * moved:.3f} % "
+        f"(max |Δx| {float((x - x2).abs().max()):.3g} px)"
+    )
     rows = []
     for name, i in (("alpha", 0), ("values", 1)):
         row = {
@@ -86,12 +89,16 @@ def main(argv=None) -> int:
             "taichi_vs_twin_madd": float((taichi[i] - twin_madd[i]).abs().max()),
         }
         rows.append(row)
-        print(f"d/d{name}: max|g| {row['max_abs']:.3g}; max|Δ| twin vs twin (multiply-add) "
-              f"{row['twin_vs_twin_madd']:.3g}, Taichi vs twin {row['taichi_vs_twin']:.3g}, "
-              f"Taichi vs twin (multiply-add) {row['taichi_vs_twin_madd']:.3g}")
+        print(
+            f"d/d{name}: max|g| {row['max_abs']:.3g}; max|Δ| twin vs twin (multiply-add) "
+            f"{row['twin_vs_twin_madd']:.3g}, Taichi vs twin {row['taichi_vs_twin']:.3g}, "
+            f"Taichi vs twin (multiply-add) {row['taichi_vs_twin_madd']:.3g}"
+        )
     if args.json:
-        write_json(args.json, {"benchmark": "gradient_conditioning", "planes": d, "coords_moved": moved, **env,
-                               "results": rows})
+        write_json(
+            args.json,
+            {"benchmark": "gradient_conditioning", "planes": d, "coords_moved": moved, **env, "results": rows},
+        )
     return 0
 
 

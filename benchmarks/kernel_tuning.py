@@ -29,6 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 # isort: off
 import nvos_kernels  # noqa: E402, F401 - before torch, as in nvos: its OpenMP idle policy (nvos_kernels._openmp)
+
 # isort: on
 import torch  # noqa: E402
 from _common import environment, print_table, time_fn, time_queued, write_json  # noqa: E402
@@ -80,8 +81,12 @@ def main(argv=None) -> int:
     p.add_argument("--family", default="march,composite", help="comma list of march, composite")
     p.add_argument("--unroll", default="1,2,4,8,16", help="march: comma list of planes per step")
     p.add_argument("--composite-unroll", default="1,2,4,8", help="composite: comma list of planes per step")
-    p.add_argument("--lanes", default="default", help="comma list of reference rays per thread ('default': "
-                   "common.CPU_LANES / GPU_LANES); transmittance and composite")
+    p.add_argument(
+        "--lanes",
+        default="default",
+        help="comma list of reference rays per thread ('default': "
+        "common.CPU_LANES / GPU_LANES); transmittance and composite",
+    )
     p.add_argument("--block-dim", default="default,64,128,256,512", help="comma list ('default': Taichi's)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--json", metavar="PATH")
@@ -161,8 +166,16 @@ def main(argv=None) -> int:
             forward(alpha, values, h, False, CHANNELS, image, opacity)
             ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
             times = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
-            rows.append({"kernel": f"composite C={CHANNELS}", "unroll": unroll, "block_dim": block_dim,
-                         "lanes": lanes, "ok": ok, **times})
+            rows.append(
+                {
+                    "kernel": f"composite C={CHANNELS}",
+                    "unroll": unroll,
+                    "block_dim": block_dim,
+                    "lanes": lanes,
+                    "ok": ok,
+                    **times,
+                }
+            )
             print_table(rows[-1:], COLUMNS)
     failed = [
         f"{r['kernel']} unroll {r.get('unroll')} block {r.get('block_dim')} lanes {r.get('lanes')}"

@@ -40,6 +40,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 # isort: off
 import nvos_kernels as K  # noqa: E402 - before torch, as in nvos: its OpenMP idle policy (nvos_kernels._openmp)
+
 # isort: on
 import torch  # noqa: E402
 from _common import (  # noqa: E402
@@ -302,8 +303,13 @@ def main(argv=None) -> int:
         if torch.device(device).type == "cuda":
             torch.cuda.empty_cache()
         if args.json:  # after every case, so that a run cut short keeps what it measured
-            payload = {"benchmark": "kernels", "size": args.size, "copy_GBps": bandwidth,
-                       "queued_copy_GBps": queued_bandwidth, **env}
+            payload = {
+                "benchmark": "kernels",
+                "size": args.size,
+                "copy_GBps": bandwidth,
+                "queued_copy_GBps": queued_bandwidth,
+                **env,
+            }
             write_json(args.json, {**payload, "results": rows})
     print()
     print_table(rows, COLUMNS)

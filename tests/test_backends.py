@@ -48,6 +48,7 @@ print("GOMP_SPINCOUNT=" + str(os.environ.get("GOMP_SPINCOUNT")))
 def test_openmp_idle_policy_is_set_only_before_torch_and_never_over_the_user(first, user, want):
     env = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")} | user
     script = OPENMP_SCRIPT.format(first=first)
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True,
-                         env=env)
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True, env=env
+    )
     assert f"GOMP_SPINCOUNT={want}" in out.stdout
