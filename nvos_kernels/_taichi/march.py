@@ -136,9 +136,11 @@ def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_
 
 def first_surface(alpha: torch.Tensor, gamma: float, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
-    out = torch.full(tuple(out_hw), -1, dtype=torch.long, device=alpha.device)
+    out = torch.empty(tuple(out_hw), dtype=torch.long, device=alpha.device)
     use_h = H_mpi_from_cam is not None
-    if common.launchable(alpha, out):
+    if common.launchable(alpha, out):  # the kernel writes every ray: no fill pass
         H = H_mpi_from_cam if use_h else common.dummy_h(alpha)
         _kernels(common.ti_dtype(alpha))[1](alpha, gamma, H, use_h, out)
+    else:
+        out.fill_(-1)  # no planes: no ray meets a surface
     return out
