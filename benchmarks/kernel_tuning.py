@@ -136,14 +136,15 @@ def main(argv=None) -> int:
         want_f = march_twin.first_surface(alpha, 0.01, None, None)
         for unroll, block_dim, lanes in itertools.product(ints(args.unroll), ints(args.block_dim), ints(args.lanes)):
             use_lanes(lanes)
+            ragged = common.ragged(mw, False)
             transmittance, first_surface = rebuild(
                 march, UNROLL_TRANSMITTANCE=unroll, UNROLL_FIRST_SURFACE=unroll, BLOCK_DIM=block_dim
             )
-            transmittance(alpha, h, False, out_t)
+            transmittance(alpha, h, False, out_t, ragged)
             first_surface(alpha, 0.01, h, False, out_f)
             ok = bool(torch.allclose(out_t, want_t, rtol=1e-5, atol=1e-6))
             ok &= float((out_f != want_f).float().mean()) < 1e-5
-            t_times = timed(lambda f=transmittance: f(alpha, h, False, out_t), 2 * d * rays * F32)
+            t_times = timed(lambda f=transmittance, r=ragged: f(alpha, h, False, out_t, r), 2 * d * rays * F32)
             f_times = timed(lambda f=first_surface: f(alpha, 0.01, h, False, out_f), d * rays * F32 + rays * 8)
             common_keys = {"unroll": unroll, "block_dim": block_dim, "lanes": lanes, "ok": ok}
             rows += [
@@ -162,10 +163,11 @@ def main(argv=None) -> int:
         grid = itertools.product(ints(args.composite_unroll), ints(args.block_dim), ints(args.lanes))
         for unroll, block_dim, lanes in grid:
             use_lanes(lanes)
+            ragged = common.ragged(mw, False)
             forward = rebuild(composite, UNROLL=unroll, BLOCK_DIM=block_dim)[0]
-            forward(alpha, values, h, False, CHANNELS, image, opacity)
+            forward(alpha, values, h, False, CHANNELS, image, opacity, ragged)
             ok = bool(torch.allclose(image, want[0], atol=1e-5) and torch.allclose(opacity, want[1], atol=1e-5))
-            times = timed(lambda f=forward: f(alpha, values, h, False, CHANNELS, image, opacity), nbytes)
+            times = timed(lambda f=forward, r=ragged: f(alpha, values, h, False, CHANNELS, image, opacity, r), nbytes)
             rows.append(
                 {
                     "kernel": f"composite C={CHANNELS}",

@@ -40,6 +40,16 @@ def lanes(use_h: bool) -> int:
     return CPU_LANES if taichi_arch() == "cpu" else GPU_LANES
 
 
+def ragged(width: int, use_h: bool) -> bool:
+    """Whether ``width`` rays leave columns over after whole groups of :func:`lanes`.
+
+    Kernels compile their one-by-one loop for those columns only then, as a template argument:
+    on the CPU every top-level loop is a dispatch to Taichi's thread pool (~0.1 ms on the 2-core
+    VM, waking its sleeping workers), even when its range is empty.
+    """
+    return width % lanes(use_h) != 0
+
+
 def init(device: torch.device):
     """Initialise Taichi for ``device`` (once per process) and return the ``taichi`` module."""
     return taichi_init(device)

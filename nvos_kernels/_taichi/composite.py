@@ -137,6 +137,7 @@ def _kernels(dt):
         channels: ti.i32,
         image: ti.types.ndarray(dtype=dt, ndim=3),
         opacity: ti.types.ndarray(dtype=dt, ndim=2),
+        ragged: ti.template(),
     ):
         lanes = ti.static(common.lanes(use_h))
         blocks = ti.max((channels + CB - 1) // CB, 1)
@@ -144,7 +145,7 @@ def _kernels(dt):
         ti.loop_config(block_dim=BLOCK_DIM)
         for b, v, g in ti.ndrange(blocks, rows, cols // lanes):
             forward_rays(alpha, values, H, use_h, channels, image, opacity, b, v, g * lanes, lanes)
-        if ti.static(lanes > 1):  # the columns left over, one by one
+        if ti.static(ragged):  # the columns left over, one by one
             for b, v, r in ti.ndrange(blocks, rows, cols % lanes):
                 forward_rays(alpha, values, H, use_h, channels, image, opacity, b, v, cols // lanes * lanes + r, 1)
 
@@ -228,13 +229,14 @@ def _kernels(dt):
         t_scratch: ti.types.ndarray(dtype=dt, ndim=3),
         g_alpha: ti.types.ndarray(dtype=dt, ndim=3),
         g_values: ti.types.ndarray(dtype=dt, ndim=4),
+        ragged: ti.template(),
     ):
         lanes = ti.static(common.lanes(use_h))
         rows, cols = g_opacity.shape[0], g_opacity.shape[1]
         for v, g in ti.ndrange(rows, cols // lanes):
             backward_rays(alpha, values, H, use_h, channels, g_image, g_opacity, t_scratch, g_alpha, g_values,
                           v, g * lanes, lanes)
-        if ti.static(lanes > 1):  # the columns left over, one by one
+        if ti.static(ragged):  # the columns left over, one by one
             for v, r in ti.ndrange(rows, cols % lanes):
                 backward_rays(alpha, values, H, use_h, channels, g_image, g_opacity, t_scratch, g_alpha, g_values,
                               v, cols // lanes * lanes + r, 1)
@@ -253,7 +255,8 @@ def _forward(alpha, values, H, out_hw):
         values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
         image_k = image if c > 0 else alpha.new_zeros((1, *out_hw))
         H_k = H if use_h else common.dummy_h(alpha)
-        _kernels(common.ti_dtype(alpha))[0](alpha, values_k, H_k, use_h, c, image_k, opacity)
+        ragged = common.ragged(out_hw[1], use_h)
+        _kernels(common.ti_dtype(alpha))[0](alpha, values_k, H_k, use_h, c, image_k, opacity, ragged)
     return image, opacity
 
 
@@ -271,8 +274,9 @@ def _backward(alpha, values, H, out_hw, g_image, g_opacity):
         g_image_k = g_image if c > 0 else alpha.new_zeros((1, *out_hw))
         H_k = H if use_h else common.dummy_h(alpha)
         t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
+        ragged = common.ragged(out_hw[1], use_h)
         _kernels(common.ti_dtype(alpha))[1](
-            alpha, values_k, H_k, use_h, c, g_image_k, g_opacity, t_scratch, g_alpha, g_values_k
+            alpha, values_k, H_k, use_h, c, g_image_k, g_opacity, t_scratch, g_alpha, g_values_k, ragged
         )
     return g_alpha, g_values
 

@@ -71,20 +71,21 @@ def transmittance_rays(alpha: ti.template(), H: ti.template(), use_h: ti.templat
 def _kernels(dt):
     # Each ray walks its planes in whole steps of n = UNROLL_* planes (no bounds test between
     # the loads), then the last planes % n one by one. Transmittance on the CPU marches
-    # ``common.lanes`` adjacent rays per thread, the columns left over one by one.
+    # ``common.lanes`` adjacent rays per thread, the columns left over (``ragged``) one by one.
     @ti.kernel
     def transmittance(
         alpha: ti.types.ndarray(dtype=dt, ndim=3),
         H: ti.types.ndarray(dtype=dt, ndim=3),
         use_h: ti.template(),
         out: ti.types.ndarray(dtype=dt, ndim=3),
+        ragged: ti.template(),
     ):
         lanes = ti.static(common.lanes(use_h))
         rows, cols = out.shape[1], out.shape[2]
         ti.loop_config(block_dim=BLOCK_DIM)
         for v, b in ti.ndrange(rows, cols // lanes):
             transmittance_rays(alpha, H, use_h, out, v, b * lanes, lanes, dt)
-        if ti.static(lanes > 1):
+        if ti.static(ragged):
             for v, r in ti.ndrange(rows, cols % lanes):
                 transmittance_rays(alpha, H, use_h, out, v, cols // lanes * lanes + r, 1, dt)
 
@@ -128,7 +129,7 @@ def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_
     use_h = H_mpi_from_cam is not None
     if common.launchable(alpha, out):  # the kernel writes every voxel: no fill pass
         H = H_mpi_from_cam if use_h else common.dummy_h(alpha)
-        _kernels(common.ti_dtype(alpha))[0](alpha, H, use_h, out)
+        _kernels(common.ti_dtype(alpha))[0](alpha, H, use_h, out, common.ragged(out.shape[2], use_h))
     else:
         out.fill_(1)  # an empty MPI seen from a camera lets all light through
     return out
