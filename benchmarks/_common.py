@@ -24,6 +24,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+# isort: off
+import nvos_kernels  # noqa: F401 - before torch where a script imports this first, as nvos does (its _openmp)
+# isort: on
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
