@@ -63,19 +63,24 @@ def requested_backend(backend: str | None) -> tuple[str, bool]:
     return name, explicit
 
 
-def dispatch(family: str, op: str, backend: str | None) -> Callable[..., Any]:
+def dispatch(family: str, op: str, backend: str | None, *, empty: bool = False) -> Callable[..., Any]:
     """The implementation of ``family.op`` for the requested backend.
 
     Implementations live in ``nvos_kernels._<backend>.<family>`` as functions named ``op``.
     What is installed does not change within a process, so each answer is looked up once
     (the lookup costs ~0.1 ms, as much as a small kernel).
+
+    ``empty``: the call has nothing to compute (an input or the output holds no element). The
+    torch twin answers it, so that the fast backends only ever see launches with data (Taichi
+    crashes on zero-size ndarrays) and each family decides once, in its public function, what
+    an empty call returns; the requested backend is still checked.
     """
     name, explicit = requested_backend(backend)
     key = (family, op, name, explicit)
     fn = _resolved.get(key)
     if fn is None:
         fn = _resolved[key] = _resolve(family, op, name, explicit)
-    return fn
+    return dispatch(family, op, "torch") if empty and name != "torch" else fn
 
 
 #: dispatch's answers, by (family, op, backend, explicit).
@@ -175,4 +180,3 @@ def _identity_h(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     if device.type == "cuda":  # later launches may run on other streams: let it exist first
         torch.cuda.synchronize(device)
     return h
-

@@ -13,7 +13,7 @@ import torch
 
 from . import _validate as check
 from ._backend import dispatch
-from .march import _rays
+from .march import _no_rays, _rays
 
 
 def composite(
@@ -52,4 +52,4 @@ def composite(
         raise ValueError(f"values must be (C, {want}) to match alpha, got {tuple(values.shape)}")
     check.same_device(alpha=alpha, values=values)
     check.same_dtype(alpha=alpha, values=values)
-    return dispatch("composite", "composite", backend)(alpha, values, H, out_hw)
+    return dispatch("composite", "composite", backend, empty=_no_rays(alpha, out_hw))(alpha, values, H, out_hw)

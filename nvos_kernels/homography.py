@@ -49,7 +49,8 @@ def warp_planes(
     check.same_device(src=src, H_src_from_ref=H)
     check.same_dtype(src=src, H_src_from_ref=H)
     out_hw = check.size("out_hw", out_hw)
-    return dispatch("homography", "warp_planes", backend)(src, H, out_hw)
+    empty = src.shape[1] * src.shape[2] == 0 or H.shape[0] * out_hw[0] * out_hw[1] == 0  # (C = 0 still has a mask)
+    return dispatch("homography", "warp_planes", backend, empty=empty)(src, H, out_hw)
 
 
 def warp_mean_var(
@@ -80,4 +81,5 @@ def warp_mean_var(
     if src.shape[0] == 0:
         raise ValueError("src must hold at least one view (M >= 1), got M = 0")
     out_hw = check.size("out_hw", out_hw)
-    return dispatch("homography", "warp_mean_var", backend)(src, H, out_hw)
+    empty = src.numel() == 0 or H.shape[1] * out_hw[0] * out_hw[1] == 0
+    return dispatch("homography", "warp_mean_var", backend, empty=empty)(src, H, out_hw)

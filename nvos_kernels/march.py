@@ -31,6 +31,11 @@ def _rays(alpha, H_mpi_from_cam, out_hw):
     return alpha, H, check.size("out_hw", out_hw)
 
 
+def _no_rays(alpha: torch.Tensor, out_hw: tuple[int, int]) -> bool:
+    """Nothing to march: no voxels, or a camera without pixels."""
+    return alpha.numel() == 0 or out_hw[0] * out_hw[1] == 0
+
+
 def transmittance(
     alpha: torch.Tensor,
     H_mpi_from_cam: torch.Tensor | None = None,
@@ -57,7 +62,7 @@ def transmittance(
         [1.0, 0.5, 0.25]
     """
     alpha, H, out_hw = _rays(alpha, H_mpi_from_cam, out_hw)
-    return dispatch("march", "transmittance", backend)(alpha, H, out_hw)
+    return dispatch("march", "transmittance", backend, empty=_no_rays(alpha, out_hw))(alpha, H, out_hw)
 
 
 def first_surface(
@@ -83,4 +88,4 @@ def first_surface(
     if not 0 < float(gamma) <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
     alpha, H, out_hw = _rays(alpha, H_mpi_from_cam, out_hw)
-    return dispatch("march", "first_surface", backend)(alpha, float(gamma), H, out_hw)
+    return dispatch("march", "first_surface", backend, empty=_no_rays(alpha, out_hw))(alpha, float(gamma), H, out_hw)

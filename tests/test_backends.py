@@ -52,3 +52,12 @@ def test_openmp_idle_policy_is_set_only_before_torch_and_never_over_the_user(fir
         [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True, env=env
     )
     assert f"GOMP_SPINCOUNT={want}" in out.stdout
+
+
+def test_calls_with_nothing_to_compute_still_check_the_backend_asked_for():
+    import nvos_kernels as K
+
+    empty = torch.zeros((0, 4, 5))
+    assert K.transmittance(empty, backend="taichi").shape == (0, 4, 5)  # answered by the twin
+    with pytest.raises(ValueError, match="backend must be one of"):
+        K.transmittance(empty, backend="tachi")

@@ -65,11 +65,6 @@ def cached_per_dtype(factory):
     return functools.cache(factory)
 
 
-def launchable(*tensors: torch.Tensor) -> bool:
-    """Taichi crashes on zero-size ndarrays: launch only when every argument holds data."""
-    return all(t.numel() > 0 for t in tensors)
-
-
 @ti.func
 def load_h(H: ti.template(), d):
     """Homography ``d`` of a (D, 3, 3) array as a 3×3 matrix."""

@@ -246,38 +246,34 @@ def _kernels(dt):
 
 def _forward(alpha, values, H, out_hw):
     c = values.shape[0]
-    launch = common.launchable(alpha) and out_hw[0] * out_hw[1] > 0
-    alloc = alpha.new_empty if launch else alpha.new_zeros  # the kernel writes every pixel: no fill pass
-    image = alloc((c, *out_hw))
-    opacity = alloc(tuple(out_hw))
-    if launch:
-        use_h = H is not None
-        values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
-        image_k = image if c > 0 else alpha.new_zeros((1, *out_hw))
-        H_k = H if use_h else common.dummy_h(alpha)
-        ragged = common.ragged(out_hw[1], use_h)
-        _kernels(common.ti_dtype(alpha))[0](alpha, values_k, H_k, use_h, c, image_k, opacity, ragged)
+    use_h = H is not None
+    image = alpha.new_empty((c, *out_hw))  # the kernel writes every pixel: no fill pass
+    opacity = alpha.new_empty(tuple(out_hw))
+    # No channels (opacity alone): the kernel still needs arrays that hold data.
+    values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
+    image_k = image if c > 0 else alpha.new_zeros((1, *out_hw))
+    H_k = H if use_h else common.dummy_h(alpha)
+    ragged = common.ragged(out_hw[1], use_h)
+    _kernels(common.ti_dtype(alpha))[0](alpha, values_k, H_k, use_h, c, image_k, opacity, ragged)
     return image, opacity
 
 
 def _backward(alpha, values, H, out_hw, g_image, g_opacity):
     c = values.shape[0]
     use_h = H is not None
-    launch = common.launchable(alpha, g_opacity)
     # Reference rays write every voxel's gradient; camera rays scatter-add theirs into zeros.
-    alloc = torch.empty_like if launch and not use_h else torch.zeros_like
+    alloc = torch.zeros_like if use_h else torch.empty_like
     g_alpha = alloc(alpha)
     g_values = alloc(values)
-    if launch:
-        values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
-        g_values_k = g_values if c > 0 else alpha.new_zeros((1, *alpha.shape))
-        g_image_k = g_image if c > 0 else alpha.new_zeros((1, *out_hw))
-        H_k = H if use_h else common.dummy_h(alpha)
-        t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
-        ragged = common.ragged(out_hw[1], use_h)
-        _kernels(common.ti_dtype(alpha))[1](
-            alpha, values_k, H_k, use_h, c, g_image_k, g_opacity, t_scratch, g_alpha, g_values_k, ragged
-        )
+    values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
+    g_values_k = g_values if c > 0 else alpha.new_zeros((1, *alpha.shape))
+    g_image_k = g_image if c > 0 else alpha.new_zeros((1, *out_hw))
+    H_k = H if use_h else common.dummy_h(alpha)
+    t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
+    ragged = common.ragged(out_hw[1], use_h)
+    _kernels(common.ti_dtype(alpha))[1](
+        alpha, values_k, H_k, use_h, c, g_image_k, g_opacity, t_scratch, g_alpha, g_values_k, ragged
+    )
     return g_alpha, g_values
 
 

@@ -68,27 +68,21 @@ def warp_planes(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple[i
     c, hs, ws = src.shape
     d = H_src_from_ref.shape[0]
     h, w = out_hw
-    launch = hs * ws > 0 and d * h * w > 0
-    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
-    warped = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
-    valid = alloc((d, h, w), dtype=torch.uint8, device=src.device)
-    if launch:
-        # A source with no channels still has a validity mask: launch on a stand-in channel.
-        src_k = src if c > 0 else src.new_zeros((1, hs, ws))
-        out_k = warped if c > 0 else src.new_zeros((1, d, h, w))
-        _kernels(common.ti_dtype(src))[0](src_k, H_src_from_ref, c, out_k, valid)
+    warped = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)  # the kernel writes every output
+    valid = torch.empty((d, h, w), dtype=torch.uint8, device=src.device)
+    # A source with no channels still has a validity mask: launch on a stand-in channel.
+    src_k = src if c > 0 else src.new_zeros((1, hs, ws))
+    out_k = warped if c > 0 else src.new_zeros((1, d, h, w))
+    _kernels(common.ti_dtype(src))[0](src_k, H_src_from_ref, c, out_k, valid)
     return warped, valid.view(torch.bool)
 
 
 def warp_mean_var(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple[int, int]):
     common.init(src.device)
-    m, c, hs, ws = src.shape
+    c = src.shape[1]
     d = H_src_from_ref.shape[1]
     h, w = out_hw
-    launch = src.numel() > 0 and d * h * w > 0
-    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
-    mean = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
-    var = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
-    if launch:
-        _kernels(common.ti_dtype(src))[1](src, H_src_from_ref, mean, var)
+    mean = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)  # the kernel writes every output
+    var = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)
+    _kernels(common.ti_dtype(src))[1](src, H_src_from_ref, mean, var)
     return mean, var

@@ -171,33 +171,27 @@ common.overloads(_forward, alpha=3, values=4, H=3, image=3, opacity=2)
 common.overloads(_backward, alpha=3, values=4, H=3, g_image=3, g_opacity=2, t_scratch=3, g_alpha=3, g_values=4)
 
 
-def _homography(alpha: torch.Tensor, H: torch.Tensor | None):
-    return (H, 1) if H is not None else (common.dummy_h(alpha), 0)
-
-
 def _composite(alpha, values, H, out_hw):
     c = values.shape[0]
-    image = alpha.new_zeros((c, *out_hw))
-    opacity = alpha.new_zeros(tuple(out_hw))
-    if alpha.numel() > 0:
-        H_k, use_h = _homography(alpha, H)
-        blocks = max((c + CB - 1) // CB, 1)
-        common.launch(_forward, (blocks, *out_hw), [alpha, values, H_k, use_h, image, opacity], alpha.device)
+    image = alpha.new_empty((c, *out_hw))  # the kernel writes every pixel: no fill pass
+    opacity = alpha.new_empty(tuple(out_hw))
+    H_k, use_h = common.homography_or_identity(alpha, H)
+    blocks = max((c + CB - 1) // CB, 1)
+    common.launch(_forward, (blocks, *out_hw), [alpha, values, H_k, use_h, image, opacity], alpha.device)
     return image, opacity
 
 
 def _composite_backward(alpha, values, H, out_hw, g_image, g_opacity):
-    g_alpha = torch.zeros_like(alpha)
+    g_alpha = torch.zeros_like(alpha)  # the walk stops at each ray's last plane; camera rays scatter-add
     g_values = torch.zeros_like(values)
-    if alpha.numel() > 0:
-        H_k, use_h = _homography(alpha, H)
-        t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
-        common.launch(
-            _backward,
-            out_hw,
-            [alpha, values, H_k, use_h, g_image, g_opacity, t_scratch, g_alpha, g_values],
-            alpha.device,
-        )
+    H_k, use_h = common.homography_or_identity(alpha, H)
+    t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
+    common.launch(
+        _backward,
+        out_hw,
+        [alpha, values, H_k, use_h, g_image, g_opacity, t_scratch, g_alpha, g_values],
+        alpha.device,
+    )
     return g_alpha, g_values
 
 

@@ -76,12 +76,9 @@ def warp_planes(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple[i
     c, hs, ws = src.shape
     d = H_src_from_ref.shape[0]
     h, w = out_hw
-    launch = hs * ws > 0  # an empty source: nothing valid, nothing to sample
-    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
-    warped = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
-    valid = alloc((d, h, w), dtype=torch.uint8, device=src.device)
-    if launch:
-        common.launch(_warp_planes, (d, h, w), [src, H_src_from_ref, c, warped, valid], src.device)
+    warped = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)  # the kernel writes every output
+    valid = torch.empty((d, h, w), dtype=torch.uint8, device=src.device)
+    common.launch(_warp_planes, (d, h, w), [src, H_src_from_ref, c, warped, valid], src.device)
     return warped, valid.view(torch.bool)
 
 
@@ -90,12 +87,9 @@ def warp_mean_var(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple
     m, c, hs, ws = src.shape
     d = H_src_from_ref.shape[1]
     h, w = out_hw
-    launch = src.numel() > 0
-    alloc = torch.empty if launch else torch.zeros  # the kernel writes every output: no fill pass
-    mean = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
-    var = alloc((c, d, h, w), dtype=src.dtype, device=src.device)
-    if launch:
-        blocks = (c + CB - 1) // CB
-        H = H_src_from_ref.reshape(m * d, 3, 3)
-        common.launch(_warp_mean_var, (blocks, d, h, w), [src, H, mean, var], src.device)
+    mean = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)  # the kernel writes every output
+    var = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)
+    blocks = (c + CB - 1) // CB
+    H = H_src_from_ref.reshape(m * d, 3, 3)
+    common.launch(_warp_mean_var, (blocks, d, h, w), [src, H, mean, var], src.device)
     return mean, var

@@ -56,26 +56,18 @@ for _dt in (wp.float32, wp.float64):
     wp.overload(_first_surface, {"alpha": wp.array3d(dtype=_dt), "gamma": _dt, "H": wp.array3d(dtype=_dt)})
 
 
-def _homography(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None):
-    return (H_mpi_from_cam, 1) if H_mpi_from_cam is not None else (common.dummy_h(alpha), 0)
-
-
 def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
-    out = alpha.new_empty((alpha.shape[0], *out_hw))
-    if alpha.numel() > 0:  # the kernel writes every voxel: no fill pass
-        H, use_h = _homography(alpha, H_mpi_from_cam)
-        common.launch(_transmittance, tuple(out_hw), [alpha, H, use_h, out], alpha.device)
-    else:
-        out.fill_(1)  # an empty MPI seen from a camera lets all light through
+    out = alpha.new_empty((alpha.shape[0], *out_hw))  # the kernel writes every voxel: no fill pass
+    H, use_h = common.homography_or_identity(alpha, H_mpi_from_cam)
+    common.launch(_transmittance, tuple(out_hw), [alpha, H, use_h, out], alpha.device)
     return out
 
 
 def first_surface(alpha: torch.Tensor, gamma: float, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
-    out = torch.full(tuple(out_hw), -1, dtype=torch.long, device=alpha.device)
-    if alpha.numel() > 0:
-        H, use_h = _homography(alpha, H_mpi_from_cam)
-        g = common.WP_FLOAT[alpha.dtype](gamma)
-        common.launch(_first_surface, tuple(out_hw), [alpha, g, H, use_h, out], alpha.device)
+    out = torch.empty(tuple(out_hw), dtype=torch.long, device=alpha.device)  # the kernel writes every ray
+    H, use_h = common.homography_or_identity(alpha, H_mpi_from_cam)
+    g = common.WP_FLOAT[alpha.dtype](gamma)
+    common.launch(_first_surface, tuple(out_hw), [alpha, g, H, use_h, out], alpha.device)
     return out
