@@ -69,6 +69,7 @@ CASES = {
     "rgb": (3, 6, 5, 9, None, "random"),
     "wide": (5, 6, 3, 37, None, "random"),  # two groups of CPU lanes and 5 columns left over
     "wide-opaque": (2, 5, 2, 35, None, "ones"),  # lanes that stop at once
+    "lanes-exact": (3, 4, 3, 32, None, "random"),  # whole groups of CPU lanes, no column left over
     "rgb-camera": (3, 5, 7, 6, (4, 10), "random"),
     "mask": (1, 8, 4, 3, None, "random"),
     "features": (9, 4, 3, 5, None, "random"),  # more channels than one thread block (4)

@@ -69,6 +69,7 @@ def test_golden_values(backend):
 CASES = {
     "asymmetric": (7, 5, 9, None, "random"),
     "wide": (6, 3, 37, None, "random"),  # two groups of CPU lanes and 5 columns left over
+    "lanes-exact": (5, 3, 32, None, "random"),  # whole groups of CPU lanes, no column left over
     "asymmetric-camera": (6, 8, 5, (4, 11), "random"),
     "all-transparent": (4, 3, 5, None, "zeros"),
     "all-opaque": (4, 3, 5, None, "ones"),
