@@ -3,7 +3,8 @@
 #
 #   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
 #
-# NAMEs (default: all, in this order): kernels kernel_tuning maxflow mvs_features selection fit_fern.
+# NAMEs (default: all, in this order): kernels kernel_tuning gradient_conditioning maxflow mvs_features selection
+# fit_fern.
 # Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
 #   BACKENDS  kernel backends timed beside the torch twin (default taichi,warp; Warp is optional)
 #   DATA      the shared data folder (default ../shared/data): fern and the MVSNeRF weights
@@ -18,12 +19,13 @@ cd "$(dirname "$0")/.."
 backends=${BACKENDS:-taichi,warp}
 data=${DATA:-../shared/data}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning maxflow mvs_features selection fit_fern)
+[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern)
 
 command_of() {
   case $1 in
     kernels) echo benchmarks/kernels.py --size paper --device cuda --backend "$backends" ;;
     kernel_tuning) echo benchmarks/kernel_tuning.py --size paper --device cuda ;;
+    gradient_conditioning) echo benchmarks/gradient_conditioning.py --device cuda --planes 192 ;;
     maxflow) echo benchmarks/maxflow.py --size 8m,full --energy smooth --device cuda --backend "$backends" ;;
     mvs_features) echo benchmarks/mvs_features.py --device cuda --mvs-weights "$data/weights/mvsnerf-v0.tar" ;;
     selection) echo benchmarks/selection.py --size paper --device cuda --updates 5 --fast-max-steps 400 ;;
@@ -36,7 +38,7 @@ command_of() {
 failed=0
 for name in "${names[@]}"; do
   if ! cmd=$(command_of "$name"); then
-    echo "unknown benchmark '$name' (known: kernels kernel_tuning maxflow mvs_features selection fit_fern)" >&2
+    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern)" >&2
     failed=$((failed + 1))
     continue
   fi
