@@ -249,9 +249,9 @@ def _forward(alpha, values, H, out_hw):
     use_h = H is not None
     image = alpha.new_empty((c, *out_hw))  # the kernel writes every pixel: no fill pass
     opacity = alpha.new_empty(tuple(out_hw))
-    # No channels (opacity alone): the kernel still needs arrays that hold data.
-    values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
-    image_k = image if c > 0 else alpha.new_zeros((1, *out_hw))
+    # No channels (opacity alone): the kernel never reads or writes them, but Taichi needs arrays that hold data.
+    values_k = values if c > 0 else alpha.new_zeros((1, 1, 1, 1))
+    image_k = image if c > 0 else alpha.new_zeros((1, 1, 1))
     H_k = H if use_h else common.dummy_h(alpha)
     ragged = common.ragged(out_hw[1], use_h)
     _kernels(common.ti_dtype(alpha))[0](alpha, values_k, H_k, use_h, c, image_k, opacity, ragged)
@@ -265,9 +265,9 @@ def _backward(alpha, values, H, out_hw, g_image, g_opacity):
     alloc = torch.zeros_like if use_h else torch.empty_like
     g_alpha = alloc(alpha)
     g_values = alloc(values)
-    values_k = values if c > 0 else alpha.new_zeros((1, *alpha.shape))
-    g_values_k = g_values if c > 0 else alpha.new_zeros((1, *alpha.shape))
-    g_image_k = g_image if c > 0 else alpha.new_zeros((1, *out_hw))
+    values_k = values if c > 0 else alpha.new_zeros((1, 1, 1, 1))  # no channels: never touched (see _forward)
+    g_values_k = g_values if c > 0 else alpha.new_zeros((1, 1, 1, 1))
+    g_image_k = g_image if c > 0 else alpha.new_zeros((1, 1, 1))
     H_k = H if use_h else common.dummy_h(alpha)
     t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
     ragged = common.ragged(out_hw[1], use_h)
