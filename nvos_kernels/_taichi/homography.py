@@ -70,9 +70,10 @@ def warp_planes(src: torch.Tensor, H_src_from_ref: torch.Tensor, out_hw: tuple[i
     h, w = out_hw
     warped = torch.empty((c, d, h, w), dtype=src.dtype, device=src.device)  # the kernel writes every output
     valid = torch.empty((d, h, w), dtype=torch.uint8, device=src.device)
-    # A source with no channels still has a validity mask: launch on a stand-in channel.
+    # A source with no channels still has a validity mask: launch on a stand-in channel (its size
+    # is the source's, which the taps read); the warped stand-in is never written.
     src_k = src if c > 0 else src.new_zeros((1, hs, ws))
-    out_k = warped if c > 0 else src.new_zeros((1, d, h, w))
+    out_k = warped if c > 0 else src.new_zeros((1, 1, 1, 1))
     _kernels(common.ti_dtype(src))[0](src_k, H_src_from_ref, c, out_k, valid)
     return warped, valid.view(torch.bool)
 
