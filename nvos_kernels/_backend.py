@@ -174,6 +174,11 @@ def dummy_h(like: torch.Tensor) -> torch.Tensor:
     return _identity_h(like.dtype, like.device)
 
 
+def homography_or_identity(like: torch.Tensor, H: torch.Tensor | None) -> tuple[torch.Tensor, bool]:
+    """``(H, True)``, or without a homography ``(dummy_h(like), False)``: a kernel's array and use flag."""
+    return (H, True) if H is not None else (dummy_h(like), False)
+
+
 @functools.cache
 def _identity_h(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     h = torch.eye(3, dtype=dtype, device=device).view(1, 3, 3)

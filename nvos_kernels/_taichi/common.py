@@ -19,7 +19,7 @@ import functools
 import taichi as ti
 import torch
 
-from .._backend import dummy_h, taichi_arch, taichi_init  # noqa: F401 - dummy_h: for the kernel modules
+from .._backend import dummy_h, homography_or_identity, taichi_arch, taichi_init  # noqa: F401 - for the kernels
 
 #: Composite stops marching a ray once its transmittance falls below this.
 T_STOP = 1e-6

@@ -39,7 +39,7 @@ CB = 4
 #: Planes per step of the forward pass where a thread marches one reference ray (loads in flight
 #: hide memory latency), and threads per GPU block (None: Taichi's default); swept by
 #: ``benchmarks/kernel_tuning.py`` (H100: 86–92 % of copy for every unroll in 1..8, within the
-#: spread of two leases; unrolled camera rays, 16 bilinear loads per plane, ran 1.6× slower).
+#: spread of two leases; unrolled camera rays, 16 bilinear loads per plane, ran 1.5× slower).
 UNROLL = 4
 BLOCK_DIM = None
 
@@ -246,13 +246,12 @@ def _kernels(dt):
 
 def _forward(alpha, values, H, out_hw):
     c = values.shape[0]
-    use_h = H is not None
+    H_k, use_h = common.homography_or_identity(alpha, H)
     image = alpha.new_empty((c, *out_hw))  # the kernel writes every pixel: no fill pass
     opacity = alpha.new_empty(tuple(out_hw))
     # No channels (opacity alone): the kernel never reads or writes them, but Taichi needs arrays that hold data.
     values_k = values if c > 0 else alpha.new_zeros((1, 1, 1, 1))
     image_k = image if c > 0 else alpha.new_zeros((1, 1, 1))
-    H_k = H if use_h else common.dummy_h(alpha)
     ragged = common.ragged(out_hw[1], use_h)
     _kernels(common.ti_dtype(alpha))[0](alpha, values_k, H_k, use_h, c, image_k, opacity, ragged)
     return image, opacity
@@ -260,7 +259,7 @@ def _forward(alpha, values, H, out_hw):
 
 def _backward(alpha, values, H, out_hw, g_image, g_opacity):
     c = values.shape[0]
-    use_h = H is not None
+    H_k, use_h = common.homography_or_identity(alpha, H)
     # Reference rays write every voxel's gradient; camera rays scatter-add theirs into zeros.
     alloc = torch.zeros_like if use_h else torch.empty_like
     g_alpha = alloc(alpha)
@@ -268,7 +267,6 @@ def _backward(alpha, values, H, out_hw, g_image, g_opacity):
     values_k = values if c > 0 else alpha.new_zeros((1, 1, 1, 1))  # no channels: never touched (see _forward)
     g_values_k = g_values if c > 0 else alpha.new_zeros((1, 1, 1, 1))
     g_image_k = g_image if c > 0 else alpha.new_zeros((1, 1, 1))
-    H_k = H if use_h else common.dummy_h(alpha)
     t_scratch = alpha.new_empty((alpha.shape[0], *out_hw))
     ragged = common.ragged(out_hw[1], use_h)
     _kernels(common.ti_dtype(alpha))[1](

@@ -126,8 +126,7 @@ def _kernels(dt):
 def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
     out = alpha.new_empty((alpha.shape[0], *out_hw))  # the kernel writes every voxel: no fill pass
-    use_h = H_mpi_from_cam is not None
-    H = H_mpi_from_cam if use_h else common.dummy_h(alpha)
+    H, use_h = common.homography_or_identity(alpha, H_mpi_from_cam)
     _kernels(common.ti_dtype(alpha))[0](alpha, H, use_h, out, common.ragged(out.shape[2], use_h))
     return out
 
@@ -135,7 +134,6 @@ def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_
 def first_surface(alpha: torch.Tensor, gamma: float, H_mpi_from_cam: torch.Tensor | None, out_hw):
     common.init(alpha.device)
     out = torch.empty(tuple(out_hw), dtype=torch.long, device=alpha.device)  # the kernel writes every ray
-    use_h = H_mpi_from_cam is not None
-    H = H_mpi_from_cam if use_h else common.dummy_h(alpha)
+    H, use_h = common.homography_or_identity(alpha, H_mpi_from_cam)
     _kernels(common.ti_dtype(alpha))[1](alpha, gamma, H, use_h, out)
     return out

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 import warp as wp
 
-from .._backend import BackendError, dummy_h, warp_init
+from .._backend import BackendError, homography_or_identity, warp_init  # noqa: F401 - for the kernel modules
 
 #: Composite stops marching a ray once its transmittance falls below this (as the Taichi backend).
 T_STOP = 1e-6
@@ -52,11 +52,6 @@ def init(device: torch.device) -> None:
         )
     if device.type == "cuda" and not wp.is_cuda_available():
         raise BackendError("Warp sees no CUDA device here; use backend='taichi' or 'torch' for CUDA tensors")
-
-
-def homography_or_identity(like: torch.Tensor, H: torch.Tensor | None) -> tuple[torch.Tensor, int]:
-    """``(H, 1)``, or without one the identity stand-in and 0 (the kernels' ``use_h`` flag)."""
-    return (H, 1) if H is not None else (dummy_h(like), 0)
 
 
 def array(t: torch.Tensor) -> wp.array:

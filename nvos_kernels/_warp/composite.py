@@ -177,7 +177,7 @@ def _composite(alpha, values, H, out_hw):
     opacity = alpha.new_empty(tuple(out_hw))
     H_k, use_h = common.homography_or_identity(alpha, H)
     blocks = max((c + CB - 1) // CB, 1)
-    common.launch(_forward, (blocks, *out_hw), [alpha, values, H_k, use_h, image, opacity], alpha.device)
+    common.launch(_forward, (blocks, *out_hw), [alpha, values, H_k, int(use_h), image, opacity], alpha.device)
     return image, opacity
 
 
@@ -189,7 +189,7 @@ def _composite_backward(alpha, values, H, out_hw, g_image, g_opacity):
     common.launch(
         _backward,
         out_hw,
-        [alpha, values, H_k, use_h, g_image, g_opacity, t_scratch, g_alpha, g_values],
+        [alpha, values, H_k, int(use_h), g_image, g_opacity, t_scratch, g_alpha, g_values],
         alpha.device,
     )
     return g_alpha, g_values

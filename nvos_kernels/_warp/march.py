@@ -60,7 +60,7 @@ def transmittance(alpha: torch.Tensor, H_mpi_from_cam: torch.Tensor | None, out_
     common.init(alpha.device)
     out = alpha.new_empty((alpha.shape[0], *out_hw))  # the kernel writes every voxel: no fill pass
     H, use_h = common.homography_or_identity(alpha, H_mpi_from_cam)
-    common.launch(_transmittance, tuple(out_hw), [alpha, H, use_h, out], alpha.device)
+    common.launch(_transmittance, tuple(out_hw), [alpha, H, int(use_h), out], alpha.device)
     return out
 
 
@@ -69,5 +69,5 @@ def first_surface(alpha: torch.Tensor, gamma: float, H_mpi_from_cam: torch.Tenso
     out = torch.empty(tuple(out_hw), dtype=torch.long, device=alpha.device)  # the kernel writes every ray
     H, use_h = common.homography_or_identity(alpha, H_mpi_from_cam)
     g = common.WP_FLOAT[alpha.dtype](gamma)
-    common.launch(_first_surface, tuple(out_hw), [alpha, g, H, use_h, out], alpha.device)
+    common.launch(_first_surface, tuple(out_hw), [alpha, g, H, int(use_h), out], alpha.device)
     return out
