@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     )
 
     cuda = torch.device(device).type == "cuda"
-    queued_clone_s = time_queued(alpha.clone, device, calls=args.repeats) if cuda else None
+    queued_yard = 2 * d * rays * F32 / time_queued(alpha.clone, device, calls=args.repeats) / 1e9 if cuda else None
 
     def timed(fn, nbytes) -> dict:
         """ms and % of the clone's GB/s, synchronised per call; on CUDA also queued (``_common.time_queued``)."""
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         out = {"ms": 1e3 * t, "pct_clone": 100 * nbytes / t / 1e9 / yard}
         if cuda:
             q = time_queued(fn, device, calls=args.repeats)
-            out |= {"queued_ms": 1e3 * q, "queued_pct_clone": 100 * nbytes / q / (2 * d * rays * F32 / queued_clone_s)}
+            out |= {"queued_ms": 1e3 * q, "queued_pct_clone": 100 * nbytes / q / 1e9 / queued_yard}
         return out
 
     rows = []
