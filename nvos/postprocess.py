@@ -31,7 +31,6 @@ distance in ``v_IBR`` from voxel p to the nearest foreground scribble voxel.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,10 +38,8 @@ import torch
 import nvos_kernels as nk
 
 from .config import option
+from .selection import Lifted, Selection
 from .volume import MPI
-
-if TYPE_CHECKING:
-    from .select import Lifted, Selection
 
 
 @dataclass

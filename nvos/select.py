@@ -14,12 +14,9 @@ A :class:`Selection` renders its mask and cut-out into any camera and saves to `
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -32,9 +29,10 @@ from .config import option
 from .features import VoxelFeatures, parse_features
 from .postprocess import PostprocessConfig, refine
 from .scribbles import Scribbles
-from .volume import MPI, load_npz, mpi_from_arrays, save_npz
+from .selection import SELECTION_FORMAT, Lifted, Selection
+from .volume import MPI
 
-SELECTION_FORMAT = "nvos-selection"
+__all__ = ["SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "lift", "select"]
 
 
 @dataclass
@@ -52,15 +50,6 @@ class SelectConfig:
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
     progress: bool = option(True, "show progress bars")
-
-
-@dataclass
-class Lifted:
-    """Scribble voxels: (N, 3) int64 indices (d, y, x) into the MPI grid, deduplicated."""
-
-    foreground: torch.Tensor
-    background: torch.Tensor
-    dropped: dict[str, int] = field(default_factory=dict)  # scribble pixels that hit empty space, per kind
 
 
 def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, backend: str | None = None) -> Lifted:
@@ -104,85 +93,6 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
 
     fg, bg = voxels(fg_keys), voxels(bg_keys)
     return Lifted(fg.to(mpi.device), bg.to(mpi.device), dropped)
-
-
-@dataclass
-class Selection:
-    """A per-voxel selection of an MPI.
-
-    Attributes:
-        mpi: the volume it selects in.
-        probability: (D, H', W') float32 classifier foreground probability (0 for empty voxels).
-        labels: (D, H', W') bool final selection (after post-processing when enabled).
-        info: what was done: features used, training report, timings in seconds, counts.
-        cameras: optional cameras of the capture (e.g. the scene's views), saved with the selection
-            so exports can render per-view masks in them; ``None`` when unknown.
-        camera_names: optional names of ``cameras`` (file stems of per-view exports).
-    """
-
-    mpi: MPI
-    probability: torch.Tensor
-    labels: torch.Tensor
-    info: dict[str, Any] = field(default_factory=dict)
-    cameras: list[Camera] | None = None
-    camera_names: list[str] | None = None
-
-    def render(self, camera: Camera, *, backend: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Mask and cut-out of the selection as seen from ``camera``.
-
-        The mask is ``Σ_d T_d α_d m_d`` with the transmittance of the whole scene, so what
-        hides the object in that view hides its mask too; the cut-out is ``Σ_d T_d α_d m_d c_d``
-        (the visible object on black).
-
-        Returns:
-            mask (H, W) float32 in [0, 1]; cutout (H, W, 3) float32.
-        """
-        m = self.labels.to(self.mpi.alpha.dtype).unsqueeze(0)
-        values = torch.cat([m, m * self.mpi.color[:3]], dim=0)
-        image, _ = self.mpi.render(camera, values, backend=backend)
-        image = image.cpu().numpy()
-        return image[0], np.clip(image[1:].transpose(1, 2, 0), 0, 1)
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the selection with its MPI to one ``.npz`` (no pickle), atomically."""
-        arrays = dict(
-            format=np.array(SELECTION_FORMAT), version=np.array(1),
-            probability=self.probability.cpu().numpy().astype(np.float16),
-            labels=np.packbits(self.labels.cpu().numpy().reshape(-1)),
-            info=np.array(json.dumps(self.info, default=str)),
-            **self.mpi.arrays(),
-        )
-        if self.cameras:  # optional arrays: files without them load as before (cameras=None)
-            arrays.update(camera_K=np.stack([c.K for c in self.cameras]),
-                          camera_R=np.stack([c.R for c in self.cameras]),
-                          camera_t=np.stack([c.t for c in self.cameras]),
-                          camera_size=np.array([c.size for c in self.cameras]))
-            if self.camera_names:
-                arrays["camera_names"] = np.array([str(n) for n in self.camera_names])
-        return save_npz(path, arrays)
-
-    @staticmethod
-    def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Selection:
-        """Read a selection written by :meth:`save`."""
-        f = load_npz(path, SELECTION_FORMAT, ["alpha", "color", "probability", "labels", "depths", "K", "R", "t",
-                                              "image_size", "offset"])
-        mpi = mpi_from_arrays(f, path, device)
-        n = int(np.prod(mpi.shape))
-        bits = np.unpackbits(f["labels"])
-        if f["probability"].shape != mpi.shape or len(bits) < n:
-            raise ValueError(f"{path}: selection arrays do not match the MPI shape {mpi.shape}")
-        labels = torch.from_numpy(bits[:n].reshape(mpi.shape).astype(bool)).to(device)
-        prob = torch.from_numpy(f["probability"].astype(np.float32)).to(device)
-        info = json.loads(str(f["info"])) if "info" in f else {}
-        cameras = names = None
-        if "camera_K" in f:
-            try:
-                cameras = [Camera(K, R, t, int(w), int(h)) for K, R, t, (h, w) in
-                           zip(f["camera_K"], f["camera_R"], f["camera_t"], f["camera_size"], strict=True)]
-            except (ValueError, TypeError) as e:
-                raise ValueError(f"{path}: invalid cameras in selection file: {e}") from None
-            names = [str(n) for n in f["camera_names"]] if "camera_names" in f else None
-        return Selection(mpi, prob, labels, info, cameras, names)
 
 
 def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config: SelectConfig | None = None,
