@@ -28,6 +28,7 @@ class DemoConfig:
     size: str = option("default", f"scene size: one of {', '.join(SIZES)}")
     scene_seed: int = option(0, "seed of the scene's textures")
     scribble_seed: int = option(0, "seed of the generated scribbles")
+    scribble_style: str = option("generated", "style of the generated scribbles: generated, outline, sparse")
     device: str = option("cpu", "torch device: cpu or cuda")
 
 
@@ -65,7 +66,8 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
     scene = make_scene(config.preset, config.size, config.scene_seed)
     t_scene = time.perf_counter() - t0
     ref, test = scene.reference, scene.test
-    scribbles = generate_scribbles(scene.object_mask(ref), config.scribble_seed, view=ref)
+    scribbles = generate_scribbles(scene.object_mask(ref), config.scribble_seed, view=ref,
+                                   style=config.scribble_style)
     mpi = scene.gt_mpi.to(config.device)
     features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi, scene.images,
                                                 scene.cameras, ref, backend=select_config.backend)

@@ -7,7 +7,7 @@ Protocol:
        and a corner view).
     2. Scribbles on the reference view: NVOS files (``--scribbles DIR`` with ``pos_*.png`` /
        ``neg_*.png``), else :func:`nvos.scribbles.generate_scribbles` from the reference's
-       ground-truth mask with ``--scribble-seed``.
+       ground-truth mask with ``--scribble-seed`` in ``--scribble-style`` (generated, outline, sparse).
     3. The MPI in the reference view: ``--mpi FILE``; else for synthetic scenes the exact
        ground-truth MPI (unless ``--fit``); else fitted with :func:`nvos.fit.fit` (the test
        view held out of the fit) and cached (:func:`obtain_mpi`), so a rerun reuses it.
@@ -74,6 +74,9 @@ class EvalConfig:
     scribbles: str | None = option(None, "folder of NVOS scribbles (pos_*.png, neg_*.png) on the reference view; "
                                          "default: generated from the reference's ground-truth mask")
     scribble_seed: int = option(0, "seed of the generated scribbles")
+    scribble_style: str = option("generated", "style of the generated scribbles: generated (several random "
+                                              "strokes), outline (a stroke along the object's medial axis and a "
+                                              "loop around it), sparse (one short stroke of each kind)")
     methods: str = option(",".join(METHODS), "comma-separated methods to run and score")
     cache_dir: str | None = option(None, "where fitted MPIs are cached (default: $NVOS_CACHE_DIR, else --out)")
 
@@ -149,11 +152,14 @@ def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None 
 # ---------------------------------------------------------------- evaluation
 
 
-def reference_scribbles(scene: Scene, reference: int, folder: str | None, seed: int) -> tuple[Scribbles, str]:
-    """Scribbles on the reference view: read from ``folder`` or generated from its mask."""
+def reference_scribbles(scene: Scene, reference: int, folder: str | None, seed: int,
+                        style: str = "generated") -> tuple[Scribbles, str]:
+    """Scribbles on the reference view: read from ``folder`` or generated from its mask in ``style``
+    (:data:`nvos.scribbles.SCRIBBLE_STYLES`)."""
     if folder:
         return read_scribble_folder(folder, view=reference, size=scene.size), f"files in {folder}"
-    return generate_scribbles(ground_truth(scene, reference), seed, view=reference), f"generated, seed {seed}"
+    scribbles = generate_scribbles(ground_truth(scene, reference), seed, view=reference, style=style)
+    return scribbles, f"generated, style {style}, seed {seed}"
 
 
 def ground_truth(scene: Scene, view: int) -> np.ndarray:
@@ -185,7 +191,8 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
         raise ValueError(f"the test view must differ from the reference view ({scene.names[ref]})")
     scene.test = test
     gt_test = ground_truth(scene, test)
-    scribbles, scribble_source = reference_scribbles(scene, ref, config.scribbles, config.scribble_seed)
+    scribbles, scribble_source = reference_scribbles(scene, ref, config.scribbles, config.scribble_seed,
+                                                     config.scribble_style)
     t_scene = time.perf_counter() - t0
     mpi, mpi_info = obtain_mpi(scene, spec, ref, mpi_path=config.mpi, fit=config.fit, fit_config=fit_config,
                                scale=config.scale, cache_dir=config.cache_dir or default_cache_dir(out),

@@ -11,6 +11,23 @@ eroded the same way, half of them started in a band just outside the object boun
 (where people correct a selection), half anywhere in the background. Each stroke starts
 as far as it can from the strokes of its kind drawn before it (among 64 random
 candidates), so strokes spread over the object and around it as a person's would.
+
+Styles (``generate_scribbles(..., style=...)``, names in :data:`SCRIBBLE_STYLES`):
+
+- ``generated``: the strokes above (the default; its output for a seed never changes).
+- ``outline``: as people draw on a photo: one foreground stroke along the object's medial axis
+  (the longest path, by a double Dijkstra sweep, along the Zhang-Suen skeleton of the largest
+  component of the mask eroded by the brush; for a round blob, whose skeleton is about a point,
+  its longest chord along the principal axis through its deepest pixel) and one loop around the object in the background
+  (the outer contour of the mask dilated by 2-4 brush widths, the seed picks the margin;
+  stretches on the image border are left out, so a loop around an object that touches the
+  border is open there).
+- ``sparse``: one short foreground stroke deep inside the object and one short background
+  stroke started just outside it, each about a tenth of the image's short side.
+
+Every style draws with the same brush (default ≈ 1 % of the image diagonal), is deterministic
+from its seed, and clips its strokes: foreground only inside the mask, background only outside
+it, never both.
 """
 
 from __future__ import annotations
@@ -23,6 +40,9 @@ import cv2
 import numpy as np
 
 from .io_utils import imread, to_uint8, write_png
+
+#: Scribble styles of :func:`generate_scribbles` (module docstring).
+SCRIBBLE_STYLES = ("generated", "outline", "sparse")
 
 FG_COLOR = (40, 90, 255)  # RGB blue
 BG_COLOR = (255, 50, 40)  # RGB red
@@ -130,16 +150,25 @@ def write_scribbles(folder: str | os.PathLike, scribbles: Scribbles, name: str =
 
 
 def generate_scribbles(mask: np.ndarray, seed: int = 0, *, foreground_strokes: int = 3,
-                       background_strokes: int = 6, brush: int | None = None, view: int = 0) -> Scribbles:
+                       background_strokes: int = 6, brush: int | None = None, view: int = 0,
+                       style: str = "generated") -> Scribbles:
     """Human-like scribbles from a ground-truth mask (see the module docstring).
 
     Args:
         mask: (H, W) bool object mask on the view.
         seed: makes the strokes reproducible.
-        foreground_strokes, background_strokes: number of strokes of each kind.
+        foreground_strokes, background_strokes: number of strokes of each kind (``generated`` only;
+            ``outline`` and ``sparse`` draw one stroke of each kind).
         brush: stroke radius in pixels (default ≈ 1 % of the image diagonal, at least 1).
         view: the view index stored with the scribbles.
+        style: one of :data:`SCRIBBLE_STYLES`.
+
+    Raises:
+        ValueError: an unknown style, a mask that is not (H, W), empty, or covers (nearly) the
+            whole image.
     """
+    if style not in SCRIBBLE_STYLES:
+        raise ValueError(f"unknown scribble style {style!r}; choose from {', '.join(SCRIBBLE_STYLES)}")
     mask = np.asarray(mask, dtype=bool)
     if mask.ndim != 2:
         raise ValueError(f"mask must be (H, W), got {mask.shape}")
@@ -148,6 +177,10 @@ def generate_scribbles(mask: np.ndarray, seed: int = 0, *, foreground_strokes: i
     h, w = mask.shape
     brush = brush if brush is not None else max(1, round(0.01 * np.hypot(h, w)))
     rng = np.random.default_rng(seed)
+    if style == "outline":
+        return _outline(mask, rng, brush, view)
+    if style == "sparse":
+        return _sparse(mask, rng, brush, view)
     keep_out = 2 * brush + 1
     fg_region = _erode(mask, keep_out)
     if not fg_region.any():  # a thin object: stay on its medial pixels
@@ -168,6 +201,197 @@ def generate_scribbles(mask: np.ndarray, seed: int = 0, *, foreground_strokes: i
         _draw(negative, _walk(_spread_start(starts, negative, rng), bg_region, rng, step, 2 * length), brush)
     positive_mask = positive > 0
     return Scribbles(positive_mask, (negative > 0) & ~positive_mask, view)
+
+
+def _no_room() -> ValueError:
+    return ValueError("mask covers (nearly) the whole image: no room for background scribbles")
+
+
+def _finish(positive: np.ndarray, negative: np.ndarray, mask: np.ndarray, view: int) -> Scribbles:
+    """Clip drawn strokes: foreground inside the mask, background outside it and off the foreground."""
+    fg = (positive > 0) & mask
+    bg = (negative > 0) & ~mask & ~fg
+    if not bg.any():
+        raise _no_room()
+    return Scribbles(fg, bg, view)
+
+
+def _outline(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) -> Scribbles:
+    """The ``outline`` style: a medial-axis stroke inside, a loop around outside (module docstring)."""
+    h, w = mask.shape
+    if not _erode(~mask, brush).any():
+        raise _no_room()
+    width = 2 * brush + 1
+    margin = int(round(rng.uniform(2.0, 4.0) * width))
+    positive = np.zeros((h, w), np.uint8)
+    inner = next((m for m in (_erode(mask, brush + 1), _erode(mask, 1)) if m.any()), mask)
+    _draw(positive, _medial_stroke(_largest_component(inner)), brush)
+    negative = np.zeros((h, w), np.uint8)
+    for pad in (margin, width, brush + 1):  # smaller margins only when the loop would leave the image
+        for run in _loop_runs(_dilate(mask, pad)):
+            _draw(negative, run, brush)
+        if (negative.astype(bool) & ~mask).any():
+            break
+    return _finish(positive, negative, mask, view)
+
+
+def _sparse(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) -> Scribbles:
+    """The ``sparse`` style: one short stroke deep inside the object, one just outside it."""
+    h, w = mask.shape
+    keep_out = 2 * brush + 1
+    fg_region = _erode(mask, keep_out)
+    if not fg_region.any():
+        fg_region = _erode(mask, 1) if _erode(mask, 1).any() else mask
+    bg_region = _erode(~mask, keep_out)
+    if not bg_region.any():
+        bg_region = _erode(~mask, brush)
+        if not bg_region.any():
+            raise _no_room()
+    step = max(1.0, 0.025 * min(h, w))
+    length = max(2, round(0.1 * min(h, w) / step))  # about a tenth of the image's short side
+    depth = cv2.distanceTransform(np.pad(fg_region, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    deep = fg_region & (depth >= 0.5 * depth.max())  # start well inside, so the stroke has room
+    distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+    near = bg_region & (distance < keep_out + 0.1 * min(h, w))
+    band = near & (distance < keep_out + 0.05 * min(h, w))
+    near, band = (near if near.any() else bg_region), (band if band.any() else bg_region)
+    positive = np.zeros((h, w), np.uint8)
+    negative = np.zeros((h, w), np.uint8)
+    _draw(positive, _longest_walk(_spread_start(deep, positive, rng), fg_region, rng, step, length), brush)
+    _draw(negative, _longest_walk(_spread_start(band, negative, rng), near, rng, step, length), brush)
+    return _finish(positive, negative, mask, view)
+
+
+def _longest_walk(start, region, rng, step, length, tries: int = 8) -> np.ndarray:
+    """The longest of a few walks from ``start`` (in a narrow region one walk may stop at once)."""
+    return max((_walk(start, region, rng, step, length) for _ in range(tries)), key=len)
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+
+
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return mask
+    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def _skeleton(mask: np.ndarray) -> np.ndarray:
+    """Zhang-Suen thinning: the 8-connected, one-pixel-wide medial axis of ``mask``."""
+    ys, xs = np.nonzero(mask)
+    y0, x0 = ys.min(), xs.min()
+    img = np.pad(mask[y0 : ys.max() + 1, x0 : xs.max() + 1], 1).astype(np.uint8)
+    while True:
+        changed = False
+        for sub in (0, 1):
+            # Neighbours P2..P9, clockwise from north.
+            p = [img[:-2, 1:-1], img[:-2, 2:], img[1:-1, 2:], img[2:, 2:],
+                 img[2:, 1:-1], img[2:, :-2], img[1:-1, :-2], img[:-2, :-2]]
+            count = sum(q.astype(np.int32) for q in p)
+            transitions = sum(((p[i] == 0) & (p[(i + 1) % 8] == 1)).astype(np.int32) for i in range(8))
+            n, e, s, wst = p[0], p[2], p[4], p[6]
+            if sub == 0:
+                side = ((n & e & s) == 0) & ((e & s & wst) == 0)
+            else:
+                side = ((n & e & wst) == 0) & ((n & s & wst) == 0)
+            remove = (img[1:-1, 1:-1] == 1) & (count >= 2) & (count <= 6) & (transitions == 1) & side
+            if remove.any():
+                img[1:-1, 1:-1][remove] = 0
+                changed = True
+        if not changed:
+            break
+    out = np.zeros_like(mask, dtype=bool)
+    core = img[1:-1, 1:-1] > 0
+    out[y0 : y0 + core.shape[0], x0 : x0 + core.shape[1]] = core
+    return out
+
+
+def _medial_stroke(mask: np.ndarray) -> np.ndarray:
+    """(N, 2) int32 x, y: the skeleton's longest path; for a round blob, whose skeleton is about a
+    point, the blob's longest chord along its principal axis through its deepest pixel instead."""
+    path = _medial_path(mask)
+    reach = np.sqrt(mask.sum() / np.pi)  # the radius of a disk of this area
+    if len(path) >= reach:
+        return path
+    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+    angle = 0.5 * np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"])
+    direction = np.array([np.cos(angle), np.sin(angle)])
+    depth = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    y, x = np.unravel_index(int(np.argmax(depth)), mask.shape)
+    h, w = mask.shape
+    ends = []
+    for sign in (-1, 1):
+        t = 0
+        while True:
+            q = np.round(np.array([x, y]) + sign * (t + 1) * direction).astype(int)
+            if not (0 <= q[0] < w and 0 <= q[1] < h and mask[q[1], q[0]]):
+                break
+            t += 1
+        ends.append(np.round(np.array([x, y]) + sign * t * direction).astype(np.int32))
+    chord = np.stack(ends)
+    return chord if np.hypot(*(chord[1] - chord[0])) + 1 > len(path) else path
+
+
+def _medial_path(mask: np.ndarray) -> np.ndarray:
+    """(N, 2) int32 x, y: a longest path along the skeleton of ``mask`` (double Dijkstra sweep)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    ys, xs = np.nonzero(_skeleton(mask))
+    if len(ys) == 0:  # thinning erases some tiny blobs (a 2x2 square): their deepest pixel
+        depth = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        y, x = np.unravel_index(int(np.argmax(depth)), mask.shape)
+        return np.array([[x, y]], np.int32)
+    index = -np.ones(mask.shape, np.int64)
+    index[ys, xs] = np.arange(len(ys))
+    h, w = mask.shape
+    rows, cols, weights = [], [], []
+    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):  # each 8-neighbour pair once
+        ny, nx = ys + dy, xs + dx
+        ok = (ny >= 0) & (ny < h) & (nx >= 0) & (nx < w)
+        j = np.full(len(ys), -1, np.int64)
+        j[ok] = index[ny[ok], nx[ok]]
+        ok = j >= 0
+        rows.append(np.nonzero(ok)[0])
+        cols.append(j[ok])
+        weights.append(np.full(int(ok.sum()), np.hypot(dy, dx)))
+    n = len(ys)
+    graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    _, labels = connected_components(graph, directed=False)
+    keep = np.nonzero(labels == np.bincount(labels).argmax())[0]
+    graph = graph[keep][:, keep]
+    far = dijkstra(graph, directed=False, indices=0)
+    a = int(np.argmax(far))
+    far, previous = dijkstra(graph, directed=False, indices=a, return_predecessors=True)
+    path = [int(np.argmax(far))]
+    while path[-1] != a:
+        path.append(int(previous[path[-1]]))
+    nodes = keep[np.array(path[::-1])]
+    return np.stack([xs[nodes], ys[nodes]], axis=1).astype(np.int32)
+
+
+def _loop_runs(region: np.ndarray) -> list[np.ndarray]:
+    """The outer contour of ``region``'s largest blob as polylines, without its stretches on the image border."""
+    contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return []
+    loop = max(contours, key=cv2.contourArea).reshape(-1, 2)
+    h, w = region.shape
+    on_border = (loop[:, 0] == 0) | (loop[:, 1] == 0) | (loop[:, 0] == w - 1) | (loop[:, 1] == h - 1)
+    if not on_border.any():
+        return [np.concatenate([loop, loop[:1]]).astype(np.int32)]  # closed
+    loop, on_border = np.roll(loop, -int(np.argmax(on_border)), 0), np.roll(on_border, -int(np.argmax(on_border)))
+    runs, start = [], None
+    for i, border in enumerate([*on_border, True]):
+        if not border and start is None:
+            start = i
+        elif border and start is not None:
+            runs.append(loop[start:i].astype(np.int32))
+            start = None
+    return runs
 
 
 def _erode(mask: np.ndarray, radius: int) -> np.ndarray:

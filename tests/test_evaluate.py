@@ -86,6 +86,22 @@ def test_eval_with_mpi_file_and_scribble_folder(tmp_path, synth):
     assert metrics["ours"]["iou"] > 0.85
 
 
+def test_eval_scribble_style_is_drawn_and_recorded(tmp_path, synth, capsys):
+    from nvos.scribbles import generate_scribbles, read_scribble_folder
+
+    out = tmp_path / "st"
+    args = ["eval", "synthetic:easy:tiny", "--methods", "projected_scribbles", "--out", str(out), *TINY]
+    assert main([*args, "--scribble-style", "outline", "--scribble-seed", "2"]) == 0
+    run = json.loads((out / "metrics.json").read_text())["_run"]
+    assert run["scribbles"] == "generated, style outline, seed 2"
+    assert run["config"]["eval"]["scribble_style"] == "outline"
+    want = generate_scribbles(synth.masks[synth.reference], 2, style="outline")
+    got = read_scribble_folder(out / "scribbles")
+    assert np.array_equal(got.positive, want.positive) and np.array_equal(got.negative, want.negative)
+    assert main([*args, "--scribble-style", "dots"]) == 2
+    assert "unknown scribble style 'dots'; choose from generated, outline, sparse" in capsys.readouterr().err
+
+
 def test_eval_clear_errors(tmp_path, synth, capsys):
     root = write_llff(tmp_path / "nomask", synth, masks=False)
     assert main(["eval", str(root), "--out", str(tmp_path / "x"), "--mpi", "none.npz", *TINY]) == 2

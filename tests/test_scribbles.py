@@ -1,10 +1,19 @@
 """Scribble files (NVOS format) and the scribble generator."""
 
+import hashlib
+
 import cv2
 import numpy as np
 import pytest
 
-from nvos.scribbles import Scribbles, generate_scribbles, read_scribble_folder, read_scribbles, write_scribbles
+from nvos.scribbles import (
+    SCRIBBLE_STYLES,
+    Scribbles,
+    generate_scribbles,
+    read_scribble_folder,
+    read_scribbles,
+    write_scribbles,
+)
 
 
 def _disk(h=60, w=80, c=(40, 30), r=15):
@@ -79,3 +88,113 @@ def test_bad_scribbles_are_clear_errors(tmp_path):
         read_scribbles([], [tmp_path / "neg.png"])
     with pytest.raises(ValueError, match="one size"):
         Scribbles(np.zeros((2, 3)), np.zeros((3, 2)))
+
+
+# ---------------------------------------------------------------- styles
+
+
+def _ellipse(h=120, w=200):
+    m = np.zeros((h, w), np.uint8)
+    cv2.ellipse(m, (100, 60), (70, 15), 20, 0, 360, 1, -1)
+    return m > 0
+
+
+def _ell_shape(h=120, w=200):
+    m = np.zeros((h, w), bool)
+    m[20:100, 30:50] = True
+    m[80:100, 30:150] = True
+    return m
+
+
+def _two_blobs():
+    return _disk(80, 120, (30, 40), 12) | _disk(80, 120, (85, 40), 16)
+
+
+MASKS = {"disk": _disk, "at_border": lambda: _disk(c=(5, 30), r=20), "ellipse": _ellipse, "L": _ell_shape,
+         "two_blobs": _two_blobs, "tiny": lambda: np.pad(np.ones((2, 2), bool), 10)}
+
+
+def _components(mask):
+    return cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)[0] - 1
+
+
+def test_generated_style_is_the_default_and_its_output_never_changes():
+    mask = _disk()
+    a, b = generate_scribbles(mask, 4), generate_scribbles(mask, 4, style="generated")
+    assert np.array_equal(a.positive, b.positive) and np.array_equal(a.negative, b.negative)
+    # Pinned: the strokes of seed 4 before styles existed (results and benchmarks depend on them).
+    digest = hashlib.sha1(np.packbits(a.positive).tobytes() + np.packbits(a.negative).tobytes()).hexdigest()
+    assert digest == "eebdea49cb5ded1e3d06e8aecdf208ae0e934b67"
+    assert SCRIBBLE_STYLES == ("generated", "outline", "sparse")
+
+
+@pytest.mark.parametrize("style", SCRIBBLE_STYLES)
+@pytest.mark.parametrize("shape", sorted(MASKS))
+def test_every_style_is_seeded_and_stays_on_its_side(style, shape):
+    mask = MASKS[shape]()
+    a, b = generate_scribbles(mask, 3, style=style, view=2), generate_scribbles(mask, 3, style=style, view=2)
+    assert np.array_equal(a.positive, b.positive) and np.array_equal(a.negative, b.negative)
+    assert a.view == 2 and a.positive.any() and a.negative.any()
+    if not (style == "generated" and shape == "tiny"):  # generated's thin-object fallback predates the styles
+        assert not (a.positive & ~mask).any(), "foreground strokes stay inside the object"
+    assert not (a.negative & mask).any(), "background strokes stay outside the object"
+    assert not (a.positive & a.negative).any()
+    a.check(mask.shape)
+
+
+def test_outline_is_a_medial_stroke_and_a_loop_around_the_object():
+    mask = _ell_shape()  # arms 80 and 120 px long, 20 px wide; brush 2
+    s = generate_scribbles(mask, 0, style="outline")
+    assert _components(s.positive) == 1 and _components(s.negative) == 1
+    ys, xs = np.nonzero(s.positive)
+    assert ys.max() - ys.min() > 50 and xs.max() - xs.min() > 80, "the stroke runs along both arms"
+    # The stroke follows the medial axis: every stroke pixel is well inside the 20 px wide arms.
+    depth = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    assert depth[s.positive].min() >= 5
+    # The loop is closed around the object and never touches it.
+    outside = np.pad(~s.negative, 1).astype(np.uint8)
+    cv2.floodFill(outside, None, (0, 0), 2)
+    assert (outside[1:-1, 1:-1][mask] == 1).all(), "the object lies inside the loop"
+    gap = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+    assert gap[s.negative].min() > 2
+    # The seed picks the loop's margin.
+    assert not np.array_equal(s.negative, generate_scribbles(mask, 1, style="outline").negative)
+
+
+def test_outline_of_a_round_object_is_a_chord_and_at_the_border_an_open_loop():
+    mask = _disk(c=(5, 30), r=20)  # cut by the left image border
+    s = generate_scribbles(mask, 0, style="outline")
+    ys, xs = np.nonzero(s.positive)
+    assert max(np.ptp(ys), np.ptp(xs)) > 20, "a stroke across the blob, not a dot at its centre"
+    assert mask[11:50, 0].all() and not s.negative[11:50, 0].any(), "no stroke along the image border"
+    assert s.negative[:, 1:5].any(), "the loop reaches the border on both sides"
+
+
+def test_sparse_is_one_short_stroke_of_each_kind_near_the_object():
+    mask = _ellipse()
+    for seed in range(4):
+        s = generate_scribbles(mask, seed, style="sparse")
+        assert _components(s.positive) == 1 and _components(s.negative) == 1
+        for stroke in (s.positive, s.negative):
+            ys, xs = np.nonzero(stroke)
+            extent = np.hypot(np.ptp(ys), np.ptp(xs))
+            assert 4 < extent < 0.1 * 120 + 2 * 5 + 2, "about a tenth of the short side, plus the brush"
+        gap = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+        assert gap[s.negative].min() < 0.05 * 120 + 6, "the background stroke starts near the object"
+    a, b = (generate_scribbles(mask, k, style="sparse") for k in (0, 1))
+    assert not np.array_equal(a.positive, b.positive)
+
+
+@pytest.mark.parametrize("style", SCRIBBLE_STYLES)
+def test_style_errors(style):
+    with pytest.raises(ValueError, match="mask is empty"):
+        generate_scribbles(np.zeros((10, 10), bool), style=style)
+    with pytest.raises(ValueError, match="no room for background"):
+        generate_scribbles(np.ones((10, 10), bool), style=style)
+    with pytest.raises(ValueError, match="must be \\(H, W\\)"):
+        generate_scribbles(np.ones((2, 10, 10), bool), style=style)
+
+
+def test_unknown_style_names_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown scribble style 'dots'; choose from generated, outline, sparse"):
+        generate_scribbles(_disk(), style="dots")
