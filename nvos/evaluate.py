@@ -6,8 +6,9 @@ Protocol:
        scene's documented defaults (:mod:`nvos.io.common`; synthetic scenes: the grid's centre
        and a corner view).
     2. Scribbles on the reference view: NVOS files (``--scribbles DIR`` with ``pos_*.png`` /
-       ``neg_*.png``), else :func:`nvos.scribbles.generate_scribbles` from the reference's
-       ground-truth mask with ``--scribble-seed`` in ``--scribble-style`` (generated, outline, sparse).
+       ``neg_*.png``; drawn at another scale of the same image: resized to the view), else
+       :func:`nvos.scribbles.generate_scribbles` from the reference's ground-truth mask with
+       ``--scribble-seed`` in ``--scribble-style`` (generated, outline, sparse).
     3. The MPI in the reference view: ``--mpi FILE``; else for synthetic scenes the exact
        ground-truth MPI (unless ``--fit``); else fitted with :func:`nvos.fit.fit` (the test
        view held out of the fit) and cached (:func:`obtain_mpi`), so a rerun reuses it.
@@ -154,8 +155,8 @@ def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None 
 
 def reference_scribbles(scene: Scene, reference: int, folder: str | None, seed: int,
                         style: str = "generated") -> tuple[Scribbles, str]:
-    """Scribbles on the reference view: read from ``folder`` or generated from its mask in ``style``
-    (:data:`nvos.scribbles.SCRIBBLE_STYLES`)."""
+    """Scribbles on the reference view: read from ``folder`` (resized to the view when drawn at another
+    scale) or generated from its mask in ``style`` (:data:`nvos.scribbles.SCRIBBLE_STYLES`)."""
     if folder:
         return read_scribble_folder(folder, view=reference, size=scene.size), f"files in {folder}"
     scribbles = generate_scribbles(ground_truth(scene, reference), seed, view=reference, style=style)

@@ -2,7 +2,10 @@
 
 File format (NVOS): PNG images the size of the view, ``pos_*.png`` for foreground and
 ``neg_*.png`` for background strokes; any non-black pixel is a scribble. Several files of
-one kind are united.
+one kind are united. Strokes drawn on the photo at another size (the full-size photo, a view
+loaded with ``--scale``) are resized to the view when the aspect ratio matches within a pixel
+of rounding (:func:`fit_to_size`): max-pooled over each view pixel's footprint when shrinking,
+so no stroke vanishes however thin, nearest neighbour when growing.
 
 Generator: human-like strokes from a ground-truth mask, deterministic from a seed. A
 foreground stroke is a smooth random walk that stays inside the object eroded by the
@@ -105,9 +108,48 @@ def read_mask_image(path: str | os.PathLike) -> np.ndarray:
     return image > 0
 
 
+def same_aspect(shape: tuple[int, int], size: tuple[int, int]) -> bool:
+    """Whether an image of ``shape`` (H, W) scaled by one factor gives ``size`` within a pixel of rounding."""
+    (h, w), (th, tw) = shape, size
+    low = max((th - 1) / h, (tw - 1) / w)
+    high = min((th + 1) / h, (tw + 1) / w)
+    return low <= high
+
+
+def fit_to_size(mask: np.ndarray, size: tuple[int, int], name: str = "scribble image") -> np.ndarray:
+    """(H, W) bool: ``mask`` resized to ``size`` = (H, W), keeping every stroke.
+
+    Shrinking an axis max-pools each output pixel's footprint (every input pixel falls in exactly
+    one output pixel, so a stroke thinner than an output pixel still marks it); growing one takes
+    the nearest input pixel. Raises ``ValueError`` (naming ``name``, both sizes) when the aspect
+    ratios differ by more than a pixel of rounding at ``size``.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    h, w = mask.shape
+    th, tw = (int(n) for n in size)
+    if (h, w) == (th, tw):
+        return mask
+    if not same_aspect((h, w), (th, tw)):
+        raise ValueError(f"{name} is {h}x{w} (HxW) but the view is {th}x{tw}, and not the same aspect ratio: "
+                         f"draw the strokes on the view's image (at any scale of it)")
+
+    def axis(m: np.ndarray, n: int, target: int, ax: int) -> np.ndarray:
+        if target < n:  # max-pool: output pixel i covers input pixels [i*n/target, (i+1)*n/target)
+            return np.logical_or.reduceat(m, (np.arange(target) * n) // target, axis=ax)
+        if target > n:  # nearest neighbour of each output pixel's centre
+            return np.take(m, ((np.arange(target) + 0.5) * n / target).astype(np.int64), axis=ax)
+        return m
+
+    return axis(axis(mask, h, th, 0), w, tw, 1)
+
+
 def read_scribbles(positive: list[str | os.PathLike], negative: list[str | os.PathLike], view: int = 0,
                    size: tuple[int, int] | None = None) -> Scribbles:
-    """Read and unite foreground and background scribble images; check them against ``size``."""
+    """Read and unite foreground and background scribble images; check them against ``size``.
+
+    With ``size``, images of another size but the view's aspect ratio are resized to it
+    (:func:`fit_to_size`); another aspect ratio is a ``ValueError`` naming the file and both sizes.
+    """
     if not positive:
         raise ValueError("no foreground scribble image given (pos_*.png)")
     if not negative:
@@ -115,11 +157,10 @@ def read_scribbles(positive: list[str | os.PathLike], negative: list[str | os.Pa
 
     def unite(paths):
         masks = [(Path(p), read_mask_image(p)) for p in paths]
+        if size is not None:
+            masks = [(p, fit_to_size(m, size, f"scribble image {p}")) for p, m in masks]
         shape = masks[0][1].shape
         for p, m in masks:
-            if size is not None and m.shape != tuple(size):
-                raise ValueError(f"scribble image {p} is {m.shape[0]}x{m.shape[1]} (HxW) but the view is "
-                                 f"{size[0]}x{size[1]}")
             if m.shape != shape:
                 raise ValueError(f"scribble image {p} is {m.shape} but {masks[0][0]} is {shape}")
         return np.logical_or.reduce([m for _, m in masks])
@@ -131,7 +172,8 @@ def read_scribbles(positive: list[str | os.PathLike], negative: list[str | os.Pa
 
 
 def read_scribble_folder(folder: str | os.PathLike, view: int = 0, size: tuple[int, int] | None = None) -> Scribbles:
-    """Read the ``pos_*.png`` and ``neg_*.png`` of an NVOS scribble folder."""
+    """Read the ``pos_*.png`` and ``neg_*.png`` of an NVOS scribble folder (checked against and resized to
+    ``size`` as in :func:`read_scribbles`)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"scribble folder {folder} does not exist")

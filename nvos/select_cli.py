@@ -8,8 +8,9 @@
    ``$NVOS_CACHE_DIR``, else ``--out``), so a second selection on the same scene does not fit
    again.
 3. Read the scribbles (any non-black pixel is a stroke; several ``--pos`` / ``--neg`` images
-   are united); they must be the size of view I at the loaded scale, with at least one
-   foreground and one background stroke.
+   are united), drawn on view I at any size of it (the full-size photo too): resized to the
+   loaded scale when the aspect ratio matches (:func:`nvos.scribbles.fit_to_size`, no stroke
+   lost), with at least one foreground and one background stroke.
 4. Select (:func:`nvos.select.select`) and write to ``--out``: ``selection.npz`` (with the
    capture's cameras and view names), ``scribbles_overlay.png``, and for every view
    ``views/<name>_mask.png`` and ``views/<name>_cutout.png``.
@@ -88,9 +89,10 @@ def register(subparsers) -> None:
     p.add_argument("scene", metavar="SCENE", help="capture folder (poses_bounds.npy, cameras_sphere.npz or "
                                                   "transforms.json) or synthetic:PRESET[:SIZE]")
     p.add_argument("--pos", action="append", required=True, metavar="POS.png",
-                   help="foreground scribble image, the size of view --ref (non-black = stroke; repeatable)")
+                   help="foreground scribble image drawn on view --ref, at any scale of it (non-black = stroke; "
+                        "repeatable)")
     p.add_argument("--neg", action="append", required=True, metavar="NEG.png",
-                   help="background scribble image, the size of view --ref (repeatable)")
+                   help="background scribble image drawn on view --ref, at any scale of it (repeatable)")
     add_options(p, _SelectCommand)
     add_options(p, SelectConfig)
     add_fit_options(p)

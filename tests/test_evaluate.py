@@ -102,6 +102,24 @@ def test_eval_scribble_style_is_drawn_and_recorded(tmp_path, synth, capsys):
     assert "unknown scribble style 'dots'; choose from generated, outline, sparse" in capsys.readouterr().err
 
 
+def test_eval_and_select_read_scribbles_drawn_at_full_size(tmp_path, synth, capsys):
+    from nvos.scribbles import generate_scribbles, read_scribble_folder
+
+    s = generate_scribbles(synth.masks[synth.reference], 0)
+    big = tmp_path / "full"  # the strokes drawn on the photo at twice the view's size
+    for name, m in (("pos_0.png", s.positive), ("neg_0.png", s.negative)):
+        write_png(big / name, np.kron(m, np.ones((2, 2), bool)).astype(np.uint8) * 255)
+    out = tmp_path / "ev"
+    assert main(["eval", "synthetic:easy:tiny", "--scribbles", str(big), "--methods", "projected_scribbles",
+                 "--out", str(out), *TINY]) == 0
+    used = read_scribble_folder(out / "scribbles")
+    assert np.array_equal(used.positive, s.positive) and np.array_equal(used.negative, s.negative)
+    write_png(tmp_path / "wide.png", np.ones((36, 60), np.uint8) * 255)
+    assert main(["select", "synthetic:easy:tiny", "--pos", str(tmp_path / "wide.png"), "--neg",
+                 str(big / "neg_0.png"), "--out", str(tmp_path / "s"), *TINY]) == 2
+    assert "wide.png is 36x60 (HxW) but the view is 36x48, and not the same aspect ratio" in capsys.readouterr().err
+
+
 def test_eval_clear_errors(tmp_path, synth, capsys):
     root = write_llff(tmp_path / "nomask", synth, masks=False)
     assert main(["eval", str(root), "--out", str(tmp_path / "x"), "--mpi", "none.npz", *TINY]) == 2

@@ -9,6 +9,7 @@ import pytest
 from nvos.scribbles import (
     SCRIBBLE_STYLES,
     Scribbles,
+    fit_to_size,
     generate_scribbles,
     read_scribble_folder,
     read_scribbles,
@@ -74,7 +75,7 @@ def test_bad_scribbles_are_clear_errors(tmp_path):
     cv2.imwrite(str(tmp_path / "empty.png"), np.zeros((6, 8), np.uint8))
     cv2.imwrite(str(tmp_path / "small.png"), pos[:4])
     (tmp_path / "broken.png").write_bytes(b"not a png at all")
-    with pytest.raises(ValueError, match=r"small.png is 4x8 \(HxW\) but the view is 6x8"):
+    with pytest.raises(ValueError, match=r"small.png is 4x8 \(HxW\) but the view is 6x8, and not the same aspect"):
         read_scribbles([tmp_path / "small.png"], [tmp_path / "neg.png"], size=(6, 8))
     with pytest.raises(ValueError, match="foreground scribbles are empty"):
         read_scribbles([tmp_path / "empty.png"], [tmp_path / "neg.png"], size=(6, 8))
@@ -198,3 +199,48 @@ def test_style_errors(style):
 def test_unknown_style_names_the_valid_ones():
     with pytest.raises(ValueError, match="unknown scribble style 'dots'; choose from generated, outline, sparse"):
         generate_scribbles(_disk(), style="dots")
+
+
+# ---------------------------------------------------------------- strokes drawn at another scale
+
+
+def test_strokes_on_the_full_size_photo_shrink_to_any_scale_keeping_every_stroke(tmp_path):
+    full = (600, 800)
+    pos, neg = np.zeros(full, np.uint8), np.zeros(full, np.uint8)
+    pos[100:400, 300] = 255  # a one-pixel-wide stroke
+    pos[550, 20] = 255  # a single dab
+    neg[10:20, 700:760] = 255
+    cv2.imwrite(str(tmp_path / "pos_0.png"), pos)
+    cv2.imwrite(str(tmp_path / "neg_0.png"), neg)
+    for scale in (0.5, 0.37, 0.1, 0.013):  # view sizes as the loaders round them
+        size = (round(600 * scale), round(800 * scale))
+        s = read_scribble_folder(tmp_path, size=size)
+        assert s.size == size
+        # Max-pooling: each view pixel is a stroke iff a full-size stroke pixel falls in its footprint.
+        rows, cols = (np.arange(n) * f // n for n, f in zip(size, full, strict=True))
+        want = np.logical_or.reduceat(np.logical_or.reduceat(pos > 0, rows, axis=0), cols, axis=1)
+        assert np.array_equal(s.positive, want)
+        assert s.positive[550 * size[0] // 600, 20 * size[1] // 800], "the single dab survives"
+        assert s.positive[:, 300 * size[1] // 800].sum() >= round(300 * scale) - 1, "the thin line stays a line"
+        assert s.negative.any() and not (s.positive & s.negative).any()
+
+
+def test_strokes_on_a_smaller_image_grow_by_nearest_neighbour():
+    small = np.zeros((6, 8), bool)
+    small[2, 3] = small[5, 0] = True
+    assert np.array_equal(fit_to_size(small, (12, 16)), np.kron(small, np.ones((2, 2), bool)))
+    assert fit_to_size(small, (6, 8)) is not None and np.array_equal(fit_to_size(small, (6, 8)), small)
+    assert fit_to_size(small, (7, 9)).shape == (7, 9)  # 6x8 at 1.15 rounds to 7x9: the same aspect
+
+
+def test_another_aspect_ratio_is_a_clear_error(tmp_path):
+    stroke = np.zeros((600, 800), np.uint8)
+    stroke[300, 400] = 255
+    cv2.imwrite(str(tmp_path / "pos_wide.png"), stroke)
+    cv2.imwrite(str(tmp_path / "neg_0.png"), stroke[::-1].copy())
+    with pytest.raises(ValueError, match=r"pos_wide.png is 600x800 \(HxW\) but the view is 300x300, and not the same "
+                                         r"aspect ratio"):
+        read_scribble_folder(tmp_path, size=(300, 300))
+    with pytest.raises(ValueError, match="not the same aspect ratio"):
+        fit_to_size(stroke > 0, (152, 200))  # 600x800 at 0.25 is 150x200; two rows off is not rounding
+    assert fit_to_size(stroke > 0, (151, 200)).shape == (151, 200)  # one row off is
