@@ -130,10 +130,12 @@ def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None 
     if gt is not None and not fit:
         return gt.to(device), {"source": "ground truth (synthetic)"}
     try:
-        from .fit import FitConfig, fit
+        from .fit import FitConfig, budget_line, fit, resolve_budget
     except ImportError as e:
         raise ValueError(f"fitting an MPI needs nvos.fit, which is not available ({e}); pass --mpi FILE") from None
-    fit_config = replace(fit_config or FitConfig(), device=device)
+    # The device's budget (time_limit -1) resolved before the key: an automatic and an explicit budget
+    # of the same seconds are one fit.
+    fit_config = resolve_budget(replace(fit_config or FitConfig(), device=device))
     if fit_config.holdout == "test":  # hold out the view we score, whatever --test chose
         fit_config = replace(fit_config, holdout="none" if scene.test == reference else str(scene.test))
     path = cache_path(spec, scale, scene.names[reference], fit_config, cache_dir)
@@ -141,6 +143,7 @@ def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None 
     if path.is_file():
         report = json.loads(report_path.read_text()) if report_path.is_file() else {}
         return MPI.load(path, device), {**report, "source": "cache", "path": str(path)}
+    print(budget_line(fit_config), flush=True)
     t0 = time.perf_counter()
     result = fit(scene, reference, fit_config)
     report = {"fit_seconds": time.perf_counter() - t0, "heldout_psnr": result.heldout_psnr,

@@ -23,6 +23,12 @@ it converges in minutes.
 4. **Coarse to fine**: the first levels fit a 2×, 4×, … down-sampled MPI to down-sampled
    photos; the logits are up-sampled bilinearly to the next level.
 
+Budget: at most ``steps`` steps and ``time_limit`` seconds of optimisation (shared out over the
+levels). The default ``time_limit`` -1 is chosen by the device (:func:`resolve_budget`,
+:data:`AUTO_TIME_LIMIT`: 300 s on the CPU, where a full-size capture would otherwise fit for
+hours; no limit on CUDA); 0 is no limit. ``nvos fit`` / ``eval`` / ``select`` print the budget
+(:func:`budget_line`) before fitting.
+
 View-dependent colour (``basis > 0``): the colour of a voxel seen along a ray with direction
 ``(x, y, 1)`` in the reference camera frame (``x = d_x/d_z``, ``y = d_y/d_z``, divided by the
 reference's half field of view ``(W/2)/f_x``, ``(H/2)/f_y``) is ``k0 + Σ_n B_n(x, y) k_n``
@@ -36,7 +42,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +62,13 @@ from .volume import MPI, disparity_depths
 #: The view-dependent basis, in this order (``basis`` takes the first N).
 BASIS_TERMS = ("x", "y", "xy", "x2-y2", "x2", "y2")
 
+#: ``FitConfig.time_limit`` of this value is chosen by the device (:func:`resolve_budget`).
+AUTO = -1.0
+#: Seconds of optimisation an automatic budget allows, by device type (0: no limit, the step count
+#: decides). On a CPU a full-size capture runs ~7 s a step (3000 steps: six hours); a CUDA GPU
+#: runs the default 3000 steps in minutes. Other device types get the CPU's budget.
+AUTO_TIME_LIMIT = {"cpu": 300.0, "cuda": 0.0}
+
 
 @dataclass
 class FitConfig:
@@ -68,7 +81,8 @@ class FitConfig:
     holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
                                   "'test' = the scene's test view, 'none' = fit every view")
     steps: int = option(3000, "most optimisation steps in total (over all levels)")
-    time_limit: float = option(0.0, "stop after this many seconds of optimisation (0: no limit)")
+    time_limit: float = option(AUTO, "stop after this many seconds of optimisation (0: no limit; -1: by device, "
+                                     f"{AUTO_TIME_LIMIT['cpu']:.0f} s on the CPU, no limit on CUDA)")
     levels: int = option(2, "coarse-to-fine levels (1: fit at full size only; each coarser level halves the size)")
     coarse_fraction: float = option(0.3, "share of the steps and time spent on the coarser levels")
     views_per_step: int = option(4, "training views rendered per step")
@@ -100,8 +114,9 @@ class FitConfig:
             raise ValueError(f"margin must be >= 0 (or -1 for automatic), got {self.margin}")
         if self.max_margin < 0:
             raise ValueError(f"max_margin must be >= 0, got {self.max_margin}")
-        if self.steps < 0 or self.time_limit < 0:
-            raise ValueError(f"steps and time_limit must be >= 0, got {self.steps}, {self.time_limit}")
+        if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
+            raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
+                             f"{self.time_limit}")
         if self.levels < 1:
             raise ValueError(f"levels must be >= 1, got {self.levels}")
         if not 0 <= self.coarse_fraction < 1:
@@ -145,6 +160,34 @@ class FitResult:
     history: list[tuple[int, int, float, float]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- budget
+
+
+def auto_time_limit(device: str | torch.device) -> float:
+    """Seconds an automatic budget allows on ``device`` (:data:`AUTO_TIME_LIMIT`; 0 = no limit)."""
+    try:
+        kind = torch.device(device).type
+    except (RuntimeError, TypeError):
+        kind = str(device)
+    return AUTO_TIME_LIMIT.get(kind, AUTO_TIME_LIMIT["cpu"])
+
+
+def resolve_budget(config: FitConfig) -> FitConfig:
+    """``config`` with an automatic ``time_limit`` (-1) replaced by its device's (:func:`auto_time_limit`);
+    an explicit one, 0 (no limit) included, is kept."""
+    if config.time_limit != AUTO:
+        return config
+    return replace(config, time_limit=auto_time_limit(config.device))
+
+
+def budget_line(config: FitConfig) -> str:
+    """One line saying how long a fit with ``config`` may run, and which flags change it."""
+    config = resolve_budget(config)
+    limit = f"or {config.time_limit:g} s" if config.time_limit else "(no time limit)"
+    return (f"fit budget: {config.steps} steps {limit} on {config.device} "
+            f"(change with --steps / --time-limit, 0: no limit)")
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -359,6 +402,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
     """
     config = config or FitConfig()
     config.check()
+    config = resolve_budget(config)
     ref = scene.reference if reference is None else scene.view(reference)
     held = holdout_views(scene, ref, config.holdout)
     train = [i for i in range(len(scene)) if i not in held]
@@ -467,7 +511,8 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
     timings["total"] = time.perf_counter() - t0
     info: dict[str, Any] = dict(reference=scene.names[ref], holdout=[scene.names[i] for i in held], margin=margin,
                                 planes=config.planes, shape=list(mpi.shape), channels=int(mpi.color.shape[0]),
-                                steps=step, train_views=len(train), device=str(device))
+                                steps=step, time_limit=config.time_limit, train_views=len(train),
+                                device=str(device))
     if device.type == "cuda":
         info["peak_cuda_bytes"] = int(torch.cuda.max_memory_allocated(device))
     return FitResult(mpi, heldout, train_psnr, history, timings, info)
@@ -536,6 +581,7 @@ def register(subparsers) -> None:
         config = from_args(FitConfig, args)
         config.check()
         scene = load_fit_scene(args.scene, args.scale)
+        print(budget_line(config), flush=True)
         result = fit(scene, args.ref, config)
         result.mpi.save(args.out)
         scores = "  ".join(f"{k} {v:.2f} dB" for k, v in result.heldout_psnr.items()) or "none held out"

@@ -6,7 +6,8 @@
 2. The MPI in view I: ``--mpi FILE``, else the fitted MPI cached for this scene and these fit
    settings, else fit one (:func:`nvos.evaluate.obtain_mpi`: cached in ``--cache-dir``, else
    ``$NVOS_CACHE_DIR``, else ``--out``), so a second selection on the same scene does not fit
-   again.
+   again. The fit's budget is chosen by the device and printed first (:func:`nvos.fit.budget_line`:
+   300 s on the CPU, the step count on CUDA; ``--steps`` / ``--time-limit`` change it).
 3. Read the scribbles (any non-black pixel is a stroke; several ``--pos`` / ``--neg`` images
    are united), drawn on view I at any size of it (the full-size photo too): resized to the
    loaded scale when the aspect ratio matches (:func:`nvos.scribbles.fit_to_size`, no stroke

@@ -56,7 +56,7 @@ def test_eval_synthetic_writes_every_method(tmp_path):
     assert (out / "reference_scribbles.png").is_file() and (out / "scribbles" / "pos_0.png").is_file()
 
 
-def test_eval_capture_fits_once_then_reuses_the_cache(tmp_path, synth, fake_fit):
+def test_eval_capture_fits_once_then_reuses_the_cache(tmp_path, synth, fake_fit, capsys):
     root = write_llff(tmp_path / "cap", synth)
     args = ["eval", str(root), "--methods", "ours,grabcut", "--ref", "view007", "--test", "view000",
             "--steps", "10", *TINY]
@@ -64,9 +64,14 @@ def test_eval_capture_fits_once_then_reuses_the_cache(tmp_path, synth, fake_fit)
     first = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert first["_run"]["mpi"]["source"] == "fitted" and len(fake_fit) == 1
     assert fake_fit[0][1].holdout == "0" and fake_fit[0][1].steps == 10  # the scored view is held out of the fit
+    assert fake_fit[0][1].time_limit == 300 and first["_run"]["mpi"]["fit"]["time_limit"] == 300
+    assert "fit budget: 10 steps or 300 s on cpu (change with --steps / --time-limit" in capsys.readouterr().out
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     second = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert second["_run"]["mpi"]["source"] == "cache" and len(fake_fit) == 1
+    assert "fit budget" not in capsys.readouterr().out  # nothing is fitted
+    # The key holds the resolved budget: the device's 300 s given explicitly is the same fit.
+    assert main([*args, "--out", str(tmp_path / "a"), "--time-limit", "300"]) == 0 and len(fake_fit) == 1
     assert second["_run"]["mpi"]["heldout_psnr"] == {"view000": 99.0}  # the fit's report is cached beside it
     assert second["ours"]["iou"] == pytest.approx(first["ours"]["iou"]) and first["ours"]["iou"] > 0.85
     assert set(second) == {"ours", "grabcut", "_run"}
@@ -118,6 +123,18 @@ def test_eval_and_select_read_scribbles_drawn_at_full_size(tmp_path, synth, caps
     assert main(["select", "synthetic:easy:tiny", "--pos", str(tmp_path / "wide.png"), "--neg",
                  str(big / "neg_0.png"), "--out", str(tmp_path / "s"), *TINY]) == 2
     assert "wide.png is 36x60 (HxW) but the view is 36x48, and not the same aspect ratio" in capsys.readouterr().err
+
+
+def test_cache_keys_of_explicit_budgets_are_unchanged():
+    from nvos.evaluate import cache_path
+    from nvos.fit import FitConfig, resolve_budget
+
+    # Pinned: the keys these settings had before time_limit defaulted to "by device", so existing
+    # caches stay valid (explicit --time-limit; on CUDA the automatic budget is the old default 0).
+    spec, ref = "synthetic:easy:tiny", "view007"
+    assert cache_path(spec, 1.0, ref, FitConfig(time_limit=240), "c").name == "mpi-synthetic_easy_tiny-19217ec163d6.npz"
+    auto_cuda = resolve_budget(FitConfig(device="cuda"))
+    assert cache_path(spec, 1.0, ref, auto_cuda, "c").name == "mpi-synthetic_easy_tiny-80fabdfd03fc.npz"
 
 
 def test_eval_clear_errors(tmp_path, synth, capsys):

@@ -15,7 +15,20 @@ import torch
 import nvos_kernels as nk
 from nvos import MPI, SelectConfig, generate_scribbles, mask_metrics, select
 from nvos.cli import main
-from nvos.fit import FitConfig, auto_margin, fit, fit_mpi, holdout_views, ray_basis, render_fitted, sweep_init
+from nvos.fit import (
+    AUTO,
+    FitConfig,
+    auto_margin,
+    auto_time_limit,
+    budget_line,
+    fit,
+    fit_mpi,
+    holdout_views,
+    ray_basis,
+    render_fitted,
+    resolve_budget,
+    sweep_init,
+)
 from nvos.metrics import psnr
 from nvos.synthetic import make_scene
 
@@ -124,6 +137,7 @@ def test_fit_with_basis_and_coarse_to_fine_runs(tiny):
         (dict(temperature=0), "temperature must be > 0"),
         (dict(init_max_alpha=1.0), "init_max_alpha must be in"),
         (dict(lr_alpha=-1), "lr_alpha must be >= 0"),
+        (dict(time_limit=-2), "time_limit must be >= 0"),
         (dict(device="gpu0"), "unknown device 'gpu0'"),
         (dict(holdout="view007"), "reference view 'view007' cannot be held out"),
         (dict(holdout=",".join(f"view{i:03d}" for i in range(20) if i != 7)), "at least two training views"),
@@ -150,6 +164,7 @@ def test_cli_fit_runs_headless_and_writes_an_mpi(tmp_path, capsys):
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "held-out PSNR: view000" in text and str(out) in text
+    assert text.startswith("fit budget: 3 steps or 300 s on cpu (change with --steps / --time-limit, 0: no limit)\n")
     mpi = MPI.load(out)
     assert mpi.shape[0] == 8 and mpi.camera.size == (36, 48)
 
@@ -161,3 +176,22 @@ def test_cli_fit_bad_scene_is_a_clear_error(tmp_path, capsys):
     assert "unknown synthetic preset 'nope'" in capsys.readouterr().err
     assert main(["fit", "synthetic:easy:tiny", "--planes", "1", "--no-progress"]) == 2
     assert "planes must be >= 2" in capsys.readouterr().err
+
+
+def test_budget_is_chosen_by_the_device():
+    assert FitConfig().time_limit == AUTO == -1
+    assert auto_time_limit("cpu") == 300 and auto_time_limit("cuda") == 0 and auto_time_limit("cuda:1") == 0
+    assert auto_time_limit("mps") == 300  # other devices: the CPU's budget
+    assert resolve_budget(FitConfig()).time_limit == 300
+    assert resolve_budget(FitConfig(device="cuda")).time_limit == 0  # the step count decides
+    assert resolve_budget(FitConfig(time_limit=0)).time_limit == 0  # an explicit 0 is still no limit
+    assert resolve_budget(FitConfig(device="cuda", time_limit=50)).time_limit == 50
+    assert budget_line(FitConfig(steps=7)) == ("fit budget: 7 steps or 300 s on cpu (change with --steps / "
+                                               "--time-limit, 0: no limit)")
+    assert "3000 steps (no time limit) on cuda" in budget_line(FitConfig(device="cuda"))
+    assert "(no time limit) on cpu" in budget_line(FitConfig(time_limit=0))
+    FitConfig().check()
+
+
+def test_fit_resolves_the_automatic_budget(fitted):
+    assert fitted.info["time_limit"] == 300.0
