@@ -55,6 +55,7 @@ class BaselineConfig:
     sigma: float = option(10.0, "2D graph cut: colour sigma of the pairwise term, in 0-255 units")
     smoothness: float = option(50.0, "2D graph cut: lambda, weight of the pairwise term (unaries lie in [0, 1])")
     grabcut_iterations: int = option(10, "GrabCut iterations")
+    lift: str = option("weight", "3D graph cut: lifting rule of the scribbles (as the selection's --lift)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface voxel")
     seed: int = option(0, "seed of K-means")
 
@@ -72,7 +73,7 @@ def lift_mask(mpi: MPI, mask: np.ndarray, camera: Camera, gamma: float = 0.01, *
     if not background.any():  # lift wants both kinds: spare one corner pixel of a full-frame mask
         mask, background = mask.copy(), np.zeros_like(mask)
         mask[0, 0], background[0, 0] = False, True
-    lifted = lift(mpi, Scribbles(mask, background), camera, gamma, backend=backend)
+    lifted = lift(mpi, Scribbles(mask, background), camera, gamma, rule="first-surface", backend=backend)
     hit = torch.zeros(mpi.shape, dtype=torch.int32, device=mpi.device)
     hit[tuple(lifted.foreground.T)] = 1
     # Every voxel in front of a hit voxel on its MPI ray: reversed cumulative sum along the planes.
@@ -159,7 +160,7 @@ def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles, c
         labels = lift_mask(mpi, mask, camera, config.gamma, backend=backend)
         info = {"method": name, "mask_2d": mask}
     elif name == "graph_cut_3d":
-        lifted = lift(mpi, scribbles, camera, config.gamma, backend=backend)
+        lifted = lift(mpi, scribbles, camera, config.gamma, rule=config.lift, backend=backend)
         empty = mpi.alpha < SelectConfig().min_alpha  # as in ours: nothing there renders
         labels = graph_cut_baseline(mpi, lifted, PostprocessConfig(), empty, backend=backend)
         info = {"method": name}

@@ -288,13 +288,13 @@ def register(subparsers) -> None:
     add_options(p, EvalConfig)
     add_options(p, SelectConfig)
     add_options(p, MVSConfig)
-    add_options(p, BaselineConfig, skip=("seed", "gamma"))
+    add_options(p, BaselineConfig, skip=("seed", "gamma", "lift"))
     add_fit_options(p)
 
     def run(args) -> int:
         config = from_args(EvalConfig, args)
         select_config = from_args(SelectConfig, args)
-        baseline_config = from_args(BaselineConfig, args)  # seed and gamma: the selection's flags
+        baseline_config = from_args(BaselineConfig, args)  # seed, gamma, lift: the selection's flags
         torch.manual_seed(select_config.seed)
         result = run_eval(args.scene, config, select_config, baseline_config, fit_config_from_args(args),
                           from_args(MVSConfig, args))

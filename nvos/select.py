@@ -1,8 +1,8 @@
 """The selection pipeline: scribbles on a view -> a per-voxel selection of the MPI.
 
-1. Lift: each scribble pixel goes to the first voxel along its ray after which the
-   transmittance is below γ (``nvos_kernels.first_surface``); pixels whose ray never gets
-   that opaque hit empty space and are dropped.
+1. Lift: each scribble pixel goes to the voxel of largest rendering weight ``T·α`` along its
+   ray (or, the paper's rule, the first voxel after which the transmittance is below γ);
+   pixels whose ray is (nearly) empty are dropped.
 2. Features ``v_IBR`` + ``v_XYZ`` (+ ``v_MVS`` when given) per voxel (:mod:`nvos.features`).
 3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
@@ -32,14 +32,16 @@ from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
 from .volume import MPI
 
-__all__ = ["SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "lift", "select"]
+__all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "lift", "select"]
 
 
 @dataclass
 class SelectConfig:
     """Settings of one selection (each field is also a CLI option)."""
 
-    gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface voxel (paper: 0.01)")
+    lift: str = option("weight", "lifting rule: 'weight' (each stroke pixel to its ray's voxel of largest rendering "
+                                 "weight T*alpha) or 'first-surface' (the paper's: first voxel after which T < gamma)")
+    gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     min_alpha: float = option(1e-3, "voxels more transparent than this are empty: background, not classified")
     max_steps: int = option(400, "classifier: most Adam steps (a 10%% held-out split picks the number)")
@@ -52,14 +54,37 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
 
-def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, backend: str | None = None) -> Lifted:
-    """Lift scribble pixels of ``camera``'s view to MPI voxels (first surface with T < γ).
+#: How a stroke pixel finds its voxel (``SelectConfig.lift``).
+LIFT_RULES = ("weight", "first-surface")
+
+
+def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, rule: str = "weight",
+         min_opacity: float = 0.5, backend: str | None = None) -> Lifted:
+    """Lift scribble pixels of ``camera``'s view to MPI voxels, one voxel per pixel.
+
+    Rules:
+        ``weight``: the voxel of largest rendering weight ``T_d α_d`` along the pixel's ray —
+        where what the pixel shows sits, also when the volume is semi-transparent (a fitted
+        object rarely stops a ray on its own); rays whose opacity ``Σ T_d α_d`` stays below
+        ``min_opacity`` are empty space.
+        ``first-surface`` (the paper's): the first voxel after which ``T < γ``; right on opaque
+        volumes, far behind the surface where a fit left it semi-transparent.
 
     Raises:
-        ValueError: wrong scribble size, empty scribbles, or every scribble of a kind in empty space.
+        ValueError: wrong scribble size, empty scribbles, unknown rule, or every scribble of a kind
+        in empty space.
     """
     scribbles.check(camera.size)
-    first = mpi.first_surface(camera, gamma, backend=backend).cpu()
+    if rule == "weight":
+        weights = mpi.rendering_weights(camera, backend=backend)
+        first = weights.argmax(dim=0)
+        first = torch.where(weights.sum(0) >= min_opacity, first, -1).cpu()
+        empty_rule = f"rays with opacity < {min_opacity}"
+    elif rule == "first-surface":
+        first = mpi.first_surface(camera, gamma, backend=backend).cpu()
+        empty_rule = f"no voxel along their rays reaches transmittance < {gamma}"
+    else:
+        raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
     reference = mpi.is_reference(camera)
     H = None if reference else mpi.H_mpi_from_cam(camera).double().cpu()
     d_planes, h, w = mpi.shape
@@ -70,8 +95,8 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
         hit = d >= 0
         dropped[kind] = int((~hit).sum())
         if not hit.any():
-            raise ValueError(f"all {len(v)} {kind} scribble pixels hit empty space (no voxel along their rays "
-                             f"reaches transmittance < {gamma}); draw them on the object / scene content")
+            raise ValueError(f"all {len(v)} {kind} scribble pixels hit empty space ({empty_rule}); "
+                             f"draw them on the object / scene content")
         d, u, v = d[hit], torch.from_numpy(u)[hit], torch.from_numpy(v)[hit]
         if reference:
             x, y = u + mpi.offset, v + mpi.offset
@@ -132,7 +157,7 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         return time.perf_counter()
 
     t = time.perf_counter()
-    lifted = lift(mpi, scribbles, camera, config.gamma, backend=config.backend)
+    lifted = lift(mpi, scribbles, camera, config.gamma, rule=config.lift, backend=config.backend)
     t = stage("lift", t)
 
     feats = VoxelFeatures(mpi, use, mvs)

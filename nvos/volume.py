@@ -123,6 +123,42 @@ class MPI:
             return nk.first_surface(self.alpha, gamma, backend=backend)[o : o + h, o : o + w]
         return nk.first_surface(self.alpha, gamma, self.H_mpi_from_cam(camera), camera.size, backend=backend)
 
+    def rendering_weights(self, camera: Camera, *, backend: str | None = None) -> torch.Tensor:
+        """(D, H, W) rendering weight ``T_d α_d`` of every plane along ``camera``'s rays.
+
+        From the transmittance of the MPI with an opaque plane appended (at the last plane's
+        homography): ``T_d α_d = T_d − T_{d+1}``, exactly, for every plane including the last.
+        """
+        closed = torch.cat([self.alpha, torch.ones_like(self.alpha[:1])])
+        if self.is_reference(camera):
+            o = self.offset
+            h, w = camera.size
+            T = nk.transmittance(closed, backend=backend)[:, o : o + h, o : o + w]
+        else:
+            H = self.H_mpi_from_cam(camera)
+            T = nk.transmittance(closed, torch.cat([H, H[-1:]]), camera.size, backend=backend)
+        return T[:-1] - T[1:]
+
+    def splat(self, camera: Camera, pixels: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
+        """(C, D, H', W') per-pixel values ``pixels`` (C, H, W) of ``camera`` spread onto the voxels
+        their rays render, each voxel receiving ``Σ_pixels T_d α_d · value`` (with the bilinear
+        sampling weights): the adjoint of :meth:`render` in its values. Splatting ones gives each
+        voxel's rendering weight in that view; a ratio of two splats is a weighted vote.
+        """
+        pixels = pixels.to(self.alpha)
+        if self.is_reference(camera):
+            o = self.offset
+            h, w = camera.size
+            out = self.alpha.new_zeros((pixels.shape[0], *self.shape))
+            weights = self.rendering_weights(camera, backend=backend)
+            out[:, :, o : o + h, o : o + w] = weights.unsqueeze(0) * pixels.unsqueeze(1)
+            return out
+        values = self.alpha.new_zeros((pixels.shape[0], *self.shape), requires_grad=True)
+        with torch.enable_grad():
+            image, _ = self.render(camera, values, backend=backend)
+            (grad,) = torch.autograd.grad(image, values, grad_outputs=pixels)
+        return grad
+
     def is_reference(self, camera: Camera) -> bool:
         """Whether ``camera`` is the MPI's reference camera (its rays run along the plane axis)."""
         c = self.camera
