@@ -209,11 +209,13 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
         features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi,
                                                     scene.images, scene.cameras, ref, backend=backend)
         select_config = replace(select_config, features=features)
+    # The photos the selection may refine against: every view but the one it is scored on.
+    photos = [(scene.cameras[v], scene.images[v]) for v in range(len(scene)) if v != test]
     result: dict[str, Any] = {}
     for name in tqdm(methods, desc="methods", disable=not select_config.progress or len(methods) < 2):
         t = time.perf_counter()
         if name == "ours":
-            selection = select(mpi, scribbles, cam_ref, select_config, mvs=mvs)
+            selection = select(mpi, scribbles, cam_ref, select_config, mvs=mvs, photos=photos)
         else:
             selection = run_baseline(name, mpi, scene.images[ref], scribbles, cam_ref, baseline_config,
                                      backend=backend)

@@ -8,6 +8,9 @@
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
    are background: nothing there renders.
 5. Optional post-processing (graph cut), when available.
+6. With the capture's photos: multi-view refinement (:mod:`nvos.multiview`): the selection
+   rendered into the nearest views, refined against each photo, voted back into the voxels,
+   and cut again.
 
 A :class:`Selection` renders its mask and cut-out into any camera and saves to ``.npz``.
 """
@@ -27,6 +30,7 @@ from .camera import Camera
 from .classifier import predict, train_classifier
 from .config import option
 from .features import VoxelFeatures, parse_features
+from .multiview import multiview_votes, nearest_photos
 from .postprocess import PostprocessConfig, refine
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
@@ -50,6 +54,15 @@ class SelectConfig:
     precision: str = option("float32", "classifier inference: float32, or bfloat16 / float16 autocast (fast path)")
     cuda_graph: bool = option(True, "classifier training on a GPU: replay each step as one captured CUDA graph")
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
+    refine_views: int = option(8, "multi-view refinement: capture views (the scribbled one and the nearest others) "
+                                  "whose photos refine the selection when photos are given; 0: off")
+    refine_band: float = option(0.15, "multi-view refinement: beyond this share of the image's short side around "
+                                      "the rendered mask, pixels are definite background")
+    refine_core: float = option(0.03, "multi-view refinement: the rendered mask eroded by this share of the "
+                                      "image's short side is definite foreground")
+    refine_iterations: int = option(5, "multi-view refinement: GrabCut iterations per view")
+    refine_min_weight: float = option(0.05, "multi-view refinement: voxels with less rendering weight, summed over "
+                                            "the views, keep the classifier's probability")
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
     progress: bool = option(True, "show progress bars")
 
@@ -122,7 +135,8 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
 
 def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config: SelectConfig | None = None,
            mvs: torch.Tensor | None = None, postprocess_config: PostprocessConfig | None = None,
-           on_stage: Callable[[str, int, int], None] | None = None) -> Selection:
+           on_stage: Callable[[str, int, int], None] | None = None,
+           photos: list[tuple[Camera, np.ndarray]] | None = None) -> Selection:
     """Select the object the scribbles mark.
 
     Args:
@@ -133,6 +147,9 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         mvs: optional multi-view feature volume (C, D, H', W') for the ``mvs`` feature.
         postprocess_config: energy weights of the graph cut (when ``config.postprocess``).
         on_stage: called as ``on_stage(name, done, total)`` after each stage (progress for UIs).
+        photos: optional capture views as (camera, (H, W, 3) photo in [0, 1]) — the scribbled view's
+            among them — for the multi-view refinement (:mod:`nvos.multiview`); never a view held
+            out for scoring.
 
     Returns:
         A :class:`Selection`.
@@ -142,8 +159,9 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
     use = parse_features(config.features)
     if "mvs" in use and mvs is None:
         raise ValueError("features include 'mvs' but no multi-view feature volume was given")
+    photos = nearest_photos(photos, camera, config.refine_views) if photos and config.refine_views > 0 else []
     timings: dict[str, float] = {}
-    total = 5 if config.postprocess else 4
+    total = 4 + int(config.postprocess) + (1 + int(config.postprocess)) * bool(photos)
     stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
 
     def stage(name: str, t0: float) -> float:
@@ -178,25 +196,29 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
                                                  precision=config.precision)
     t = stage("inference", t)
 
-    selected = probability > 0.5
     info: dict[str, Any] = dict(
         features=list(use), config=asdict(config), timings=timings, train=asdict(report),
         scribble_voxels={"foreground": len(lifted.foreground), "background": len(lifted.background)},
         scribble_pixels_in_empty_space=lifted.dropped, occupied_voxels=len(occupied),
     )
-    selection = Selection(mpi, probability, selected, info)
+    selection = Selection(mpi, probability, probability > 0.5, info)
+    empty = mpi.alpha < config.min_alpha  # empty voxels stay background: nothing there renders
     if config.postprocess:
-        t = time.perf_counter()
-        empty = mpi.alpha < config.min_alpha  # empty voxels stay background: nothing there renders
         selection.labels = refine(selection, lifted, postprocess_config, empty, backend=config.backend)
-        if mpi.device.type == "cuda":
-            torch.cuda.synchronize(mpi.device)
-        timings["postprocess"] = time.perf_counter() - t
-        stages.set_postfix_str("postprocess")
-        stages.update(1)
-        if on_stage:
-            on_stage("postprocess", total, total)
+        t = stage("postprocess", t)
         info["postprocess"] = asdict(postprocess_config or PostprocessConfig())
+    if photos:
+        vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, scribbles), band=config.refine_band,
+                                          core=config.refine_core, iterations=config.refine_iterations,
+                                          seed=config.seed, backend=config.backend)
+        seen = weight >= config.refine_min_weight
+        selection.probability = torch.where(seen & ~empty, vote.float(), probability)
+        selection.labels = selection.probability > 0.5
+        info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum())}
+        t = stage("multiview", t)
+        if config.postprocess:
+            selection.labels = refine(selection, lifted, postprocess_config, empty, backend=config.backend)
+            t = stage("postprocess_multiview", t)
     stages.close()
     info["selected_voxels"] = int(selection.labels.sum())
     return selection

@@ -116,6 +116,8 @@ class ServedScene:
         path: closed loop of cameras for the novel-view slider.
         cameras, camera_names: the capture's cameras (recorded with selections for per-view
             masks), or ``None`` for a bare MPI.
+        photos: the capture's views as (camera, photo) for the selection's multi-view refinement,
+            or ``None`` when only the volume is known.
     """
 
     name: str
@@ -124,6 +126,7 @@ class ServedScene:
     path: list[Camera]
     cameras: list[Camera] | None = None
     camera_names: list[str] | None = None
+    photos: list[tuple[Camera, np.ndarray]] | None = None
 
 
 def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedScene:
@@ -139,7 +142,8 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         ref = scene.reference
         order = ex.order_cameras(scene.cameras, scene.cameras[ref])
         return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_mpi.to(config.device), scene.images[ref],
-                           [scene.cameras[i] for i in order], list(scene.cameras), list(scene.names))
+                           [scene.cameras[i] for i in order], list(scene.cameras), list(scene.names),
+                           list(zip(scene.cameras, scene.images, strict=True)))
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             tag = str(z["format"]) if "format" in z.files else None
@@ -164,6 +168,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         match = [i for i, c in enumerate(scene.cameras) if mpi.is_reference(c)]
         if match:
             served.image = scene.images[match[0]].astype(np.float32)
+        served.photos = list(zip(scene.cameras, scene.images, strict=True))
         return served
     raise FileNotFoundError(f"{spec}: not a synthetic preset ({', '.join(PRESETS)}), an .npz file or a folder")
 
@@ -342,7 +347,7 @@ class App:
             raise ApiError(422, "draw at least one background (bg) stroke before selecting")
         with self._sessions_lock:
             if session.busy:
-                raise ApiError(409, "a selection is already running in this session; wait for it to finish")
+                raise ApiError(409, "a selection is already running for this client session; wait for it to finish")
             session.strokes = strokes
             session.state, session.stage, session.done, session.total = "queued", "queued", 0, 0
             session.error = None
@@ -360,7 +365,7 @@ class App:
                     session.stage, session.done, session.total = name, done, total
 
                 selection = select(self.scene.mpi, scribbles, self.scene.mpi.camera, self.select_config,
-                                   on_stage=on_stage)
+                                   on_stage=on_stage, photos=self.scene.photos)
                 selection.cameras, selection.camera_names = self.scene.cameras, self.scene.camera_names
                 # Render the reference mask now, inside the job: the overlay then costs nothing.
                 mask, _ = selection.render(self.scene.mpi.camera, backend=self.select_config.backend)
@@ -378,7 +383,7 @@ class App:
 
     def _selection(self, session: Session) -> Selection:
         if session.selection is None:
-            raise ApiError(409, "no selection yet in this session: POST /api/sessions/{id}/select first")
+            raise ApiError(409, "no selection yet for this client session: POST /api/sessions/{id}/select first")
         return session.selection
 
     def render_view(self, session: Session, t: float) -> bytes:

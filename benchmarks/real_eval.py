@@ -1,0 +1,128 @@
+"""Selections on fitted volumes: every masked scene × scribble style × method in one table.
+
+The NVOS protocol (``nvos eval``) on each scene, with the scene's documented reference and test
+views and an MPI fitted from its photos with the test view held out (cached: a rerun reuses the
+fits). Per scene and scribble style (``generated``, ``outline``, ``sparse``: :mod:`nvos.scribbles`)
+every method is scored in the test view and in the reference view the strokes were drawn on
+(IoU), with the seconds of the selection itself. ``ours`` is the default pipeline; the ablation
+rows are ours with parts switched off:
+
+- ``ours_paper``: the paper's lift (first voxel after which T < γ), no multi-view refinement;
+- ``ours_no_multiview``: the rendering-weight lift, no multi-view refinement.
+
+Scenes: the real masked captures in ``../shared/data`` (SPIn-NeRF statue, DTU scan 24; absent
+ones are skipped and named) and, with ``--synthetic``, the synthetic presets on their exact MPI
+and on an MPI fitted to their photos (``--fit``), so a fitted row stands beside its exact one.
+
+    python benchmarks/real_eval.py --out bench-real                       # CPU sizes, ~30 min on 2 cores
+    python benchmarks/real_eval.py --synthetic --styles generated --out bench-real
+    python benchmarks/real_eval.py --device cuda --paper --out bench-real-gpu   # 1008 px wide, 64 planes
+
+Writes ``<out>/real_eval.json`` (rows + environment) and each run's ``metrics.json`` and pictures
+under ``<out>/<scene>/<style>/``.
+"""
+
+# ruff: noqa: E402 - imports follow the sys.path fix below
+from __future__ import annotations
+
+import os
+import sys
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path = [p for p in sys.path if os.path.abspath(p or ".") != _HERE] + [_HERE]
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from _common import ROOT, environment, print_table, write_json
+
+from nvos.baselines import BASELINES
+from nvos.evaluate import EvalConfig, run_eval
+from nvos.fit import FitConfig
+from nvos.scribbles import SCRIBBLE_STYLES
+from nvos.select import SelectConfig
+
+DATA = ROOT.parent / "shared" / "data"
+#: name -> (folder, CPU scale, paper scale, extra fit settings); scales give the CPU and the paper's sizes.
+REAL_SCENES = {
+    "statue": (DATA / "spinnerf" / "statue", 0.25, 1.0, {}),
+    "dtu_scan24": (DATA / "dtu" / "scan24", 0.125, 0.5, {"max_margin": 48}),
+}
+SYNTHETIC = ("easy", "occlusion", "camouflage")
+#: ablation rows: name -> changes to the selection's settings
+OURS_VARIANTS = {
+    "ours": {},
+    "ours_no_multiview": {"refine_views": 0},
+    "ours_paper": {"lift": "first-surface", "refine_views": 0},
+}
+
+
+def runs(args) -> list[tuple[str, str, FitConfig | None, bool]]:
+    """(scene name, spec, fit settings, fit?) for every scene asked for."""
+    out = []
+    cpu_fit = FitConfig(planes=32, steps=300, time_limit=args.time_limit)
+    paper_fit = FitConfig(planes=64, steps=3000, time_limit=0)
+    for name, (folder, cpu_scale, paper_scale, extra) in REAL_SCENES.items():
+        if args.scenes and name not in args.scenes.split(","):
+            continue
+        if not folder.is_dir():
+            print(f"skipped {name}: {folder} is absent")
+            continue
+        fit = replace(paper_fit if args.paper else cpu_fit, **extra)
+        out.append((name, f"{folder}@{paper_scale if args.paper else cpu_scale}", fit, True))
+    if args.synthetic:
+        for preset in SYNTHETIC:
+            out.append((f"{preset}_exact", f"synthetic:{preset}@1", None, False))
+            out.append((f"{preset}_fitted", f"synthetic:{preset}@1", FitConfig(time_limit=args.synthetic_time_limit),
+                        True))
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="bench-real", help="output folder (also the MPI cache unless $NVOS_CACHE_DIR)")
+    p.add_argument("--scenes", default="", help=f"comma-separated real scenes (default: {','.join(REAL_SCENES)})")
+    p.add_argument("--styles", default=",".join(SCRIBBLE_STYLES), help="comma-separated scribble styles")
+    p.add_argument("--synthetic", action="store_true", help="also the synthetic presets, exact and fitted")
+    p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True, help="the real captures")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--paper", action="store_true", help="the paper's size (1008 px wide, 64 planes; GPU)")
+    p.add_argument("--time-limit", type=float, default=150.0, help="seconds of fitting per real capture (CPU)")
+    p.add_argument("--synthetic-time-limit", type=float, default=120.0, help="seconds of fitting per preset")
+    p.add_argument("--seed", type=int, default=0, help="scribble seed")
+    p.add_argument("--json", default=None, help="where to write the rows (default: <out>/real_eval.json)")
+    args = p.parse_args()
+    if not args.real:
+        args.scenes = "-"
+    cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
+    rows = []
+    for name, spec_scale, fit, fitted in runs(args):
+        spec, scale = spec_scale.rsplit("@", 1)
+        for style in args.styles.split(","):
+            for variant, changes in OURS_VARIANTS.items():
+                methods = ",".join(["ours", *BASELINES]) if variant == "ours" else "ours"
+                out = Path(args.out) / name / style / variant
+                config = EvalConfig(out=str(out), scale=float(scale), device=args.device, fit=fitted,
+                                    scribble_style=style, scribble_seed=args.seed, methods=methods, cache_dir=cache)
+                select_config = SelectConfig(progress=False, **changes)
+                result = run_eval(spec, config, select_config, fit_config=fit)
+                mpi = result["_run"]["mpi"]
+                for method, m in result.items():
+                    if method.startswith("_"):
+                        continue
+                    rows.append(dict(scene=name, style=style, method=variant if method == "ours" else method,
+                                     iou=m["iou"], ref_iou=m.get("reference_view", {}).get("iou"), acc=m["acc"],
+                                     seconds=m["seconds"], heldout_psnr=mpi.get("heldout_psnr"),
+                                     mpi=mpi["source"], shape=mpi["shape"]))
+                print_table(rows[-len(result) + 1:], COLUMNS)
+    print_table(rows, COLUMNS)
+    write_json(args.json or str(Path(args.out) / "real_eval.json"), {"rows": rows, **environment(args.device)})
+    return 0
+
+
+COLUMNS = [("scene", "scene"), ("style", "style"), ("method", "method"), ("iou", "test IoU"),
+           ("ref_iou", "ref IoU"), ("seconds", "s")]
+
+if __name__ == "__main__":
+    sys.exit(main())

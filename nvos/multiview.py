@@ -1,0 +1,102 @@
+"""Multi-view refinement: the 3D selection checked against the photos of the capture.
+
+A volume fitted from photos puts some of an object's opacity in the wrong place (fog in front of
+it, a shell behind it), and the classifier extrapolates far from the strokes; so a selection that
+is right where the strokes are can leak into the backdrop or miss parts of the object in other
+views. The photos still show where the object's edges are. For each capture view (the scribbled
+one and those nearest to it; never a view held out for scoring):
+
+1. render the selection's mask into the view (``Σ_d T_d α_d m_d``);
+2. refine it against that view's photo with GrabCut initialised by the rendered mask: probable
+   foreground where the mask is ≥ 0.5, probable background elsewhere, definite background
+   beyond a band around the mask (``band`` × the image's short side); on the scribbled view the
+   strokes are definite;
+3. splat the refined mask back onto the voxels with the rendering weights (:meth:`MPI.splat`).
+
+A voxel's vote is ``Σ_views splat(refined) / Σ_views splat(1)``: the share of its rendering
+weight, over the views, that falls on refined-foreground pixels. Voxels with enough rendering
+weight (``min_weight``, summed over the views) take their vote as foreground probability, the
+others keep the classifier's; the graph cut then runs again on that probability. The views
+disagree where one of them refined wrongly, and the vote settles it by weight: no single view's
+2D mistake becomes the selection.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from .camera import Camera
+from .scribbles import Scribbles
+from .volume import MPI
+
+
+def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None, band: float, core: float,
+                iterations: int, seed: int = 0) -> np.ndarray:
+    """(H, W) bool: a rendered soft ``mask`` refined against ``image`` (module docstring, step 2)."""
+    fg = mask >= 0.5
+    if not fg.any():
+        return fg
+    h, w = fg.shape
+    near = cv2.dilate(fg.astype(np.uint8), _disc(band * min(h, w))) > 0
+    inner = cv2.erode(fg.astype(np.uint8), _disc(core * min(h, w))) > 0
+    trimap = np.where(inner, cv2.GC_FGD, np.where(fg, cv2.GC_PR_FGD, np.where(near, cv2.GC_PR_BGD, cv2.GC_BGD)))
+    trimap = trimap.astype(np.uint8)
+    if scribbles is not None:
+        trimap[scribbles.positive] = cv2.GC_FGD
+        trimap[scribbles.negative] = cv2.GC_BGD
+    if not (trimap == cv2.GC_BGD).any() and not (trimap == cv2.GC_PR_BGD).any():
+        return fg  # the mask covers the whole view: nothing to learn a background from
+    bgr = cv2.cvtColor((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(seed)
+    cv2.grabCut(bgr, trimap, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    return (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
+
+
+def nearest_photos(views: list[tuple[Camera, np.ndarray]], camera: Camera, k: int) -> list[tuple[Camera, np.ndarray]]:
+    """The ``k`` views whose camera centres are nearest ``camera``'s (the scribbled view itself first)."""
+    order = sorted(range(len(views)), key=lambda i: float(np.linalg.norm(views[i][0].center - camera.center)))
+    return [views[i] for i in order[:k]]
+
+
+def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
+                    scribbled: tuple[Camera, Scribbles] | None, *, band: float = 0.15, core: float = 0.03,
+                    iterations: int = 5, seed: int = 0,
+                    backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
+
+    Args:
+        labels: (D, H', W') bool selection to refine.
+        scribbled: the scribbled view's camera and strokes (definite labels where that view is refined).
+        band, core, iterations: :func:`refine_mask`'s settings.
+
+    Returns:
+        vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
+        refined 2D masks in the order of ``views``.
+    """
+    m = labels.to(mpi.alpha.dtype).unsqueeze(0)
+    votes = torch.zeros(mpi.shape, dtype=mpi.alpha.dtype, device=mpi.device)
+    weight = torch.zeros_like(votes)
+    refined = []
+    for camera, image in views:
+        rendered, _ = mpi.render(camera, m, backend=backend)
+        strokes = scribbled[1] if scribbled is not None and _same_camera(camera, scribbled[0]) else None
+        mask = refine_mask(image, rendered[0].cpu().numpy(), strokes, band, core, iterations, seed)
+        refined.append(mask)
+        pixels = torch.stack([torch.from_numpy(mask), torch.ones(mask.shape, dtype=torch.bool)])
+        splat = mpi.splat(camera, pixels.to(mpi.device), backend=backend)
+        votes += splat[0]
+        weight += splat[1]
+    vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)
+    return vote, weight, refined
+
+
+def _disc(radius: float) -> np.ndarray:
+    r = max(1, round(radius))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _same_camera(a: Camera, b: Camera) -> bool:
+    return (a.size == b.size and np.allclose(a.K, b.K) and np.allclose(a.R, b.R) and np.allclose(a.t, b.t))
