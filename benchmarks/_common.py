@@ -58,7 +58,7 @@ def time_interleaved(fns: dict[str, Callable[[], Any]], device: str, *, warmup: 
 
     On a shared machine, load comes and goes within seconds; functions timed side by side
     meet the same load, so their ratio holds where blocks of runs timed one after the other
-    can differ by 2× (the 2-core workstation: ``benchmarks/RESULTS.md ## kernels``).
+    can differ by 2× (the 2-core VM CPU: ``benchmarks/RESULTS.md ## kernels``).
     """
     names = list(fns)
     for name in names:

@@ -28,6 +28,7 @@ command_of() {
     gradient_conditioning) echo benchmarks/gradient_conditioning.py --device cuda --planes 192 ;;
     maxflow) echo benchmarks/maxflow.py --size 8m,full --energy smooth --device cuda --backend "$backends" ;;
     mvs_features) echo benchmarks/mvs_features.py --device cuda --mvs-weights "$data/weights/mvsnerf-v0.tar" ;;
+    # fast = plain's 400-step budget: on the GPU a 150-step budget moved the answer (fast vs plain IoU 0.984 < 0.99)
     selection) echo benchmarks/selection.py --size paper --device cuda --updates 5 --fast-max-steps 400 ;;
     fit_fern) echo benchmarks/fit.py --scene "$data/llff/fern" --factor 4 --device cuda --holdout image001 \
                    --time-limit 240 --views-per-step 8 ;;

@@ -12,7 +12,9 @@ reaches). On CUDA each is also timed queued (back-to-back calls synchronised onc
 clone timed so), which leaves out the host's ~0.15 ms per Taichi launch. GB/s counts the
 minimum traffic, as ``benchmarks/kernels.py`` does: transmittance reads alpha and writes T;
 first_surface reads alpha and writes one int64 per ray; composite reads alpha and C values and
-writes C + 1 channels. Alpha is drawn in [0, 0.02], so every ray crosses every plane.
+writes C + 1 channels. Alpha is drawn in [0, 0.02], so every ray crosses every plane. The
+yardsticks are timed in the same run because machines of one kind differ: two H200s ran the same
+composite 18 % apart, so only figures of one run compare.
 
 Usage:
     python benchmarks/kernel_tuning.py --device cuda --size paper --json out/tuning.json

@@ -7,7 +7,14 @@ synchronised inside the timed region, median and spread), and reports achieved
 GB/s against the device's measured copy bandwidth (a big ``torch.clone``), plus the torch
 allocator's peak memory on CUDA. On CUDA the ``q-`` columns time ``--repeats`` back-to-back
 calls synchronised once, against a clone timed the same way: what a pipeline sees, where the
-host's launch work (~0.15 ms per Taichi launch) overlaps the GPU's instead of adding to it.
+host's launch work overlaps the GPU's instead of adding to it. A Taichi launch costs the host
+~0.15 ms (H100: a 4×8×16 composite takes 188 µs synchronised, 151 µs per call queued; at paper
+size the public composite 1,985 / 1,722 µs, the raw Taichi launch 1,897 / 1,719 µs, so the
+wrapper's checks, dispatch and allocations add ~50–90 µs synchronised and nothing measurable
+queued); the twin launches cheaply (queuing moves it by < 2 %). On the 2-core VM CPU a public
+call costs 0.15–0.3 ms besides its kernel: the launch into Taichi's thread pool (~0.13 ms; every
+top-level loop is one dispatch, ~0.1 ms even when empty), mostly argument handling and template
+lookup, and ~20 µs per ndarray argument, against ~15–25 µs for a torch op.
 
 Bytes counted (the minimum traffic; float32): transmittance reads alpha and writes T;
 first_surface reads alpha and writes an int64 index; composite reads alpha and C values and
@@ -197,7 +204,8 @@ def scattered_rtol(extent: int) -> float:
     an ulp on a share of the samples (15 % on the paper's camera), and each such tap weight moves
     by as much: two twins that differ only there give alpha gradients 8.5e-4 apart at max|g| 3.8
     (2.2 ulp relative), the Taichi kernel and the twin 1.1e-3 (2.4 ulp) on the CPU and 5.5e-4 on
-    the H100 (``benchmarks/gradient_conditioning.py``). Four ulps, relative to max|g|.
+    the H100 (``benchmarks/gradient_conditioning.py``). Not fast math: with ``fast_math=False``
+    the H100's gap stays 5.2e-4. Four ulps, relative to max|g|.
     """
     return max(RTOL, 4 * 2.0 ** (math.floor(math.log2(extent)) - 23))
 

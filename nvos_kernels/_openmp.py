@@ -7,7 +7,12 @@ that window, as in any training step that mixes the two, shares its cores with s
 threads: on a 2-core machine the composite's forward + backward on the small benchmark size
 took 11.8–13.4 ms (medians of three runs) at the default and 7.7–10.1 ms at 10,000 spins,
 while the torch twin's own time stayed within noise (8.2–9.5 and 7.9–9.8 ms;
-``benchmarks/RESULTS.md ## kernels``).
+``benchmarks/RESULTS.md ## kernels``). The wait policy's extremes bracket it: best of 40
+interleaved calls, 13.1 ms (twin 9.0) with ``OMP_WAIT_POLICY=ACTIVE``, 7.9 ms (twin 10.6) with
+``PASSIVE``. A whole fit does not show it: ``benchmarks/fit.py --scene synthetic:easy:small --ref
+view000 --steps 150 --holdout test`` optimised in 30.6 / 36.3 s with this policy and 33.8 / 31.1 s
+without (two runs each, alternating), within noise; where a fit step spends its time was not
+profiled.
 
 libgomp reads its settings once, when it is loaded (``import torch``), so the policy can only
 be set before that: importing this module runs :func:`limit_idle_spinning`, and it is the first

@@ -27,8 +27,12 @@ T_STOP = 1e-6
 TI_DTYPE = {torch.float32: ti.f32, torch.float64: ti.f64}
 
 #: Adjacent rays one CPU thread marches together where rays run along the plane axis: their
-#: loads and products are contiguous, so LLVM vectorises them. A GPU thread takes ``GPU_LANES``
-#: (swept by ``benchmarks/kernel_tuning.py``).
+#: loads and products are contiguous, so LLVM vectorises them (on the 2-core VM CPU at the small
+#: benchmark size the transmittance kernel alone took 0.64 ms against 1.26 ms with one ray per
+#: thread; 8 or 32 lanes were no better than 16, and a row-at-a-time layout, planes outer, was
+#: 1.7× slower). A GPU thread takes ``GPU_LANES``: 2 or 4 rays per thread lowered the H100's
+#: transmittance to 70 % and 44 % of the copy bandwidth, the composite unchanged (swept by
+#: ``benchmarks/kernel_tuning.py``; ``benchmarks/RESULTS.md ## kernels``).
 CPU_LANES = 16
 GPU_LANES = 1
 

@@ -22,8 +22,9 @@ behind the stopping point (until their own transmittance, counted from there, fa
 sample gradients are scattered to the four bilinear taps with atomic adds. On the CPU both
 passes march ``common.lanes`` adjacent reference rays per thread (each ray joins the backward
 walk at its own last plane; the bookkeeping of where that is stays branch-free, so the lanes
-vectorise). Reference rays write every voxel's gradient (zeros behind the last plane); camera
-rays scatter-add into zeroed buffers.
+vectorise: on the 2-core VM CPU at the small benchmark size that took the backward kernel from
+7.6 to 4.5 ms, best of its calls). Reference rays write every voxel's gradient (zeros behind
+the last plane); camera rays scatter-add into zeroed buffers.
 """
 
 import taichi as ti
@@ -38,8 +39,13 @@ CB = 4
 
 #: Planes per step of the forward pass where a thread marches one reference ray (loads in flight
 #: hide memory latency), and threads per GPU block (None: Taichi's default); swept by
-#: ``benchmarks/kernel_tuning.py`` (H100: 86–92 % of copy for every unroll in 1..8, within the
-#: spread of two leases; unrolled camera rays, 16 bilinear loads per plane, ran 1.5× slower).
+#: ``benchmarks/kernel_tuning.py`` (``benchmarks/RESULTS.md ## kernels``). On an H100 every unroll
+#: in 1..8 and block size in 64..512 reaches 86–92 % of the copy bandwidth, within the run-to-run
+#: spread: the kernel reads at ~90 % of what the GPU reads (``torch.sum`` of the same inputs reaches
+#: 103–104 % of a clone's GB/s). 4 is kept for GPUs with more bandwidth, which may need more
+#: bytes in flight (an H200 reached 75 % at one plane per step; 4 planes not measured there).
+#: Camera rays march one plane per step: unrolled (16 bilinear loads per plane) they ran 1.5×
+#: slower on the H100 (4.38 vs 2.98 ms).
 UNROLL = 4
 BLOCK_DIM = None
 

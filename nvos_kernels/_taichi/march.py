@@ -14,9 +14,12 @@ from . import common
 from .common import bilerp3, load_h, taps
 
 #: Planes loaded per step (independent loads in flight hide memory latency) and threads per GPU
-#: block, per kernel. Swept by ``benchmarks/kernel_tuning.py`` on the H200 at the paper's size:
-#: transmittance 4 × 256 reached 76 % of the copy bandwidth (one plane per step and Taichi's
-#: default block: 70 %), first_surface 8 × 256 71 % (43 %).
+#: block, per kernel. Swept by ``benchmarks/kernel_tuning.py`` at the paper's size
+#: (``benchmarks/RESULTS.md ## kernels``): on an H200, transmittance 4 × 256 reaches 76 % of the
+#: copy bandwidth and first_surface 8 × 256 71 % (2 planes per step: 59 %); on an H100 the same
+#: constants reach 90 % and 94 % in back-to-back calls. The loop is 2-D over rays with the planes
+#: inside: a plain Taichi 3-D copy kernel (one ndrange over all voxels) reached only 43 % of
+#: ``torch.clone`` on the same shape on the H200, limited by its index arithmetic.
 UNROLL_TRANSMITTANCE = 4
 UNROLL_FIRST_SURFACE = 8
 BLOCK_DIM = 256
