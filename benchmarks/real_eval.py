@@ -43,7 +43,7 @@ from nvos.fit import FitConfig
 from nvos.scribbles import SCRIBBLE_STYLES
 from nvos.select import SelectConfig
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = Path(ROOT).parent / "shared" / "data"
 #: name -> (folder, CPU scale, paper scale, extra fit settings); scales give the CPU and the paper's sizes.
 REAL_SCENES = {
     "statue": (DATA / "spinnerf" / "statue", 0.25, 1.0, {}),

@@ -63,7 +63,7 @@ def nearest_photos(views: list[tuple[Camera, np.ndarray]], camera: Camera, k: in
 
 def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
                     scribbled: tuple[Camera, Scribbles] | None, *, band: float = 0.15, core: float = 0.03,
-                    iterations: int = 5, seed: int = 0,
+                    iterations: int = 5, agreement: float = 0.0, seed: int = 0,
                     backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
 
@@ -71,6 +71,8 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
         labels: (D, H', W') bool selection to refine.
         scribbled: the scribbled view's camera and strokes (definite labels where that view is refined).
         band, core, iterations: :func:`refine_mask`'s settings.
+        agreement: a view whose refined mask overlaps its rendered one by less than this IoU votes
+            with the rendered mask (refinement adjusts edges; a view it overturns is not trusted).
 
     Returns:
         vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
@@ -83,7 +85,11 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
     for camera, image in views:
         rendered, _ = mpi.render(camera, m, backend=backend)
         strokes = scribbled[1] if scribbled is not None and _same_camera(camera, scribbled[0]) else None
-        mask = refine_mask(image, rendered[0].cpu().numpy(), strokes, band, core, iterations, seed)
+        before = rendered[0].cpu().numpy()
+        mask = refine_mask(image, before, strokes, band, core, iterations, seed)
+        kept = before >= 0.5
+        if agreement > 0 and (mask & kept).sum() < agreement * max((mask | kept).sum(), 1):
+            mask = kept
         refined.append(mask)
         pixels = torch.stack([torch.from_numpy(mask), torch.ones(mask.shape, dtype=torch.bool)])
         splat = mpi.splat(camera, pixels.to(mpi.device), backend=backend)

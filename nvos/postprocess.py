@@ -51,6 +51,9 @@ class PostprocessConfig:
     smoothness: float = option(0.1, "alpha: weight of the pairwise term")
     sigma: float = option(1.0, "sigma of the pairwise feature contrast")
     falloff: float = option(0.04, "lambda: scribble-distance falloff, as a fraction of the MPI's width")
+    far: float = option(0.0, "far-field prior: cost of foreground at distance far_range or more from every "
+                             "foreground scribble voxel (rising linearly from 0 on them); 0: off")
+    far_range: float = option(0.25, "far-field prior: its range, as a fraction of the MPI's width")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 
@@ -195,6 +198,8 @@ def _energy_terms(mpi: MPI, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: to
     d_fg, d_bg = scribble_distances(mpi, lifted, backend=backend)
     lam = config.falloff * mpi.shape[2]  # in lateral voxel units, like the distances
     cost_fg = config.w1 * unary_fg + config.w2 * torch.exp(-d_bg / lam)
+    if config.far > 0:  # voxels far from every foreground stroke need the classifier's evidence
+        cost_fg = cost_fg + config.far * (d_fg / (config.far_range * mpi.shape[2])).clamp(max=1)
     cost_bg = config.w1 * unary_bg + config.w2 * torch.exp(-d_fg / lam)
     edges = pairwise_edges(mpi, ibr_features(mpi), config.smoothness, config.sigma)
     return cost_fg, cost_bg, edges

@@ -1,0 +1,152 @@
+"""Selections on a volume fitted from the photos (the only kind a user has), not the exact one.
+
+A tiny synthetic capture (easy/tiny: 36×48, 20 views) fitted in ~2 s (24 planes, 60 steps):
+measured on the 2-core CPU, test-view IoU with the generated scribbles — the paper's pipeline
+(first-surface lift, no refinement) 0.745, the rendering-weight lift 0.938, with the multi-view
+refinement 0.938; the exact MPI 0.971. Outline strokes: 0.585 / 0.867 / 0.877 (exact 0.944).
+The bounds below leave ~0.04 of slack and fail for the paper's lift.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from nvos import SelectConfig, generate_scribbles, lift, mask_metrics, select
+from nvos.fit import FitConfig, fit
+from nvos.multiview import multiview_votes, nearest_photos, refine_mask
+from nvos.scribbles import Scribbles
+from nvos.synthetic import make_scene
+
+FAST = dict(planes=24, steps=60, views_per_step=2, lr_alpha=0.3, lr_color=0.15, levels=1, progress=False,
+            eval_every=0)
+MIN_FITTED_IOU = {"generated": 0.90, "outline": 0.83}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("easy", "tiny")
+
+
+@pytest.fixture(scope="module")
+def fitted(scene):
+    return fit(scene, None, FitConfig(**FAST)).mpi
+
+
+def photos(scene):
+    return [(scene.cameras[v], scene.images[v]) for v in range(len(scene)) if v != scene.test]
+
+
+def test_iou(scene, mpi, scribbles, config):
+    mask, _ = select(mpi, scribbles, scene.cameras[scene.reference], config, photos=photos(scene)).render(
+        scene.cameras[scene.test])
+    return mask_metrics(mask, scene.object_mask(scene.test))["iou"]
+
+
+test_iou.__test__ = False  # a helper, not a test
+
+
+@pytest.mark.parametrize("style", sorted(MIN_FITTED_IOU))
+def test_selection_on_a_fitted_volume_holds_where_the_papers_lift_fails(scene, fitted, style):
+    strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference, style=style)
+    ours = test_iou(scene, fitted, strokes, SelectConfig(progress=False))
+    paper = test_iou(scene, fitted, strokes, SelectConfig(lift="first-surface", refine_views=0, progress=False))
+    assert ours >= MIN_FITTED_IOU[style], (style, ours)
+    assert paper < MIN_FITTED_IOU[style] - 0.05, (style, paper)  # the fitted volume defeats the paper's rule
+
+
+def test_weight_lift_lands_on_the_surface_of_a_fitted_volume(scene, fitted):
+    """Foreground strokes go to the plane of the exact MPI's surface (±2 planes), not behind it."""
+    ref = scene.reference
+    strokes = generate_scribbles(scene.object_mask(ref), 0, view=ref)
+    exact = scene.gt_mpi
+    truth = exact.first_surface(scene.cameras[ref]).cpu()  # the exact volume is opaque: its rule is right
+    depth_of = {}
+    for rule in ("weight", "first-surface"):
+        fg = lift(fitted, strokes, scene.cameras[ref], rule=rule).foreground.cpu()
+        d, y, x = fg.T
+        o = fitted.offset
+        depth_of[rule] = (d - truth[y - o, x - o]).abs()
+    assert exact.shape[0] == fitted.shape[0]  # same planes: depths compare one to one
+    assert (depth_of["weight"] <= 2).float().mean() >= 0.8
+    assert (depth_of["first-surface"] <= 2).float().mean() < 0.5
+
+
+def test_rendering_weights_sum_to_the_opacity_and_splat_is_renders_adjoint(scene):
+    mpi = scene.gt_mpi
+    torch.manual_seed(0)
+    for camera in (scene.cameras[scene.reference], scene.cameras[scene.test]):
+        weights = mpi.rendering_weights(camera)
+        _, opacity = mpi.render(camera)
+        assert torch.allclose(weights.sum(0), opacity, atol=1e-5)
+        assert float(weights.min()) >= -1e-6
+        pixels, values = torch.rand(2, *camera.size), torch.rand(2, *mpi.shape)
+        image, _ = mpi.render(camera, values)
+        lhs, rhs = float((mpi.splat(camera, pixels) * values).sum()), float((image * pixels).sum())
+        assert lhs == pytest.approx(rhs, rel=1e-4)
+
+
+def test_refine_mask_keeps_the_strokes_and_follows_the_photo():
+    """A blob on a two-colour photo: rendered masks a little too small or too large snap to the blob."""
+    h, w = 60, 80
+    yy, xx = np.mgrid[:h, :w]
+    r2 = (yy - 30) ** 2 + (xx - 40) ** 2
+    blob = r2 < 15**2
+    image = np.where(blob[..., None], [0.9, 0.2, 0.1], [0.1, 0.3, 0.8]).astype(np.float32)
+    image += np.random.default_rng(0).normal(0, 0.03, image.shape).astype(np.float32)
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    # Too large by 2 px (the definite core, eroded by 3 px, stays inside the blob) and too small by 4 px.
+    for radius in (17, 11):
+        rendered = (r2 < radius**2).astype(np.float32)
+        refined = refine_mask(image, rendered, None, band=0.15, core=0.05, iterations=5)
+        assert iou(refined, blob) > 0.95 > iou(rendered > 0.5, blob), radius
+    strokes = Scribbles(np.zeros((h, w), bool), np.zeros((h, w), bool))
+    strokes.negative[30, 40] = True  # a definite background stroke inside the blob stays background
+    assert not refine_mask(image, (r2 < 17**2).astype(np.float32), strokes, 0.15, 0.05, 5)[30, 40]
+    assert not refine_mask(image, np.zeros((h, w), np.float32), None, 0.15, 0.05, 5).any()
+
+
+def test_votes_are_shares_of_rendering_weight(scene):
+    """Every voxel's vote lies in [0, 1]; the selection's own voxels, refined in views that see them, vote fg."""
+    mpi = scene.gt_mpi
+    labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
+    views = nearest_photos(photos(scene), scene.cameras[scene.reference], 4)
+    assert views[0][0] is scene.cameras[scene.reference]
+    vote, weight, refined = multiview_votes(mpi, labels, views, None)
+    assert len(refined) == 4 and float(vote.min()) >= 0 and float(vote.max()) <= 1 + 1e-6
+    seen = labels & (weight > 0.5)
+    assert float(vote[seen].mean()) > 0.8
+
+
+def test_a_view_whose_refinement_overturns_the_selection_keeps_its_rendered_mask(scene, monkeypatch):
+    import nvos.multiview as mv
+
+    mpi = scene.gt_mpi
+    labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
+    views = nearest_photos(photos(scene), scene.cameras[scene.reference], 3)
+    monkeypatch.setattr(mv, "refine_mask", lambda image, mask, *a, **k: np.zeros(mask.shape, bool))  # overturns all
+    seen = labels & (multiview_votes(mpi, labels, views, None)[1] > 0.5)
+    overturned, _, _ = multiview_votes(mpi, labels, views, None, agreement=0.0)
+    guarded, _, _ = multiview_votes(mpi, labels, views, None, agreement=0.7)
+    assert float(overturned[seen].max()) == 0
+    assert float(guarded[seen].mean()) > 0.8
+
+
+def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
+    from nvos.postprocess import PostprocessConfig, refine
+    from nvos.selection import Selection
+
+    mpi = scene.gt_mpi
+    strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference)
+    lifted = lift(mpi, strokes, scene.cameras[scene.reference])
+    occupied = mpi.alpha >= 1e-3
+    everything = Selection(mpi, occupied.float(), occupied, {})  # a classifier that calls every voxel foreground
+    plain = refine(everything, lifted, PostprocessConfig(), ~occupied)
+    far = refine(everything, lifted, PostprocessConfig(far=1.0), ~occupied)
+    target = torch.from_numpy(scene.gt_voxel_ids == scene.target)
+    assert int(far.sum()) < int(plain.sum())
+    kept_object = float((far & target).sum() / (plain & target).sum())
+    kept_rest = float((far & ~target).sum() / (plain & ~target).sum())
+    assert kept_rest < 0.5 * kept_object, (kept_object, kept_rest)  # what is far from the strokes goes first
