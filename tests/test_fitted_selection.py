@@ -3,7 +3,7 @@
 A tiny synthetic capture (easy/tiny: 36×48, 20 views) fitted in ~2 s (24 planes, 60 steps):
 measured on the 2-core CPU, test-view IoU with the generated scribbles — the paper's pipeline
 (first-surface lift, no refinement) 0.745, the rendering-weight lift 0.938, with the multi-view
-refinement 0.938; the exact MPI 0.971. Outline strokes: 0.585 / 0.867 / 0.877 (exact 0.944).
+refinement 0.938; the exact MPI 0.971. Outline strokes: 0.585 / 0.862 / 0.877 (exact 0.944).
 The bounds below leave ~0.04 of slack and fail for the paper's lift.
 """
 

@@ -1,0 +1,83 @@
+"""Why selections on a fitted MPI fail: the fitted volume against the exact one, voxel by voxel.
+
+A synthetic preset is fitted from its photos on the exact MPI's own grid (same planes and margin),
+so the two compare one to one:
+
+- lift: where the reference view's stroke pixels land under each rule (``weight``, ``first-surface``),
+  as planes behind the exact MPI's surface (its first-surface voxel: the exact volume is opaque);
+- fog: the share of the test view's rendering weight carried by voxels with α < 0.1, and the share
+  of non-empty voxels (α ≥ 0.01);
+- oracle: the exact ground-truth voxel labels rendered through each volume into the test view (IoU):
+  what perfect voxel labels would score on that volume.
+
+    python benchmarks/fitted_diagnosis.py --preset easy --time-limit 120 --cache cache
+"""
+
+# ruff: noqa: E402 - imports follow the sys.path fix below
+from __future__ import annotations
+
+import os
+import sys
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path = [p for p in sys.path if os.path.abspath(p or ".") != _HERE] + [_HERE]
+
+import argparse
+
+import torch
+from _common import environment, write_json
+
+from nvos.evaluate import obtain_mpi
+from nvos.fit import FitConfig
+from nvos.metrics import mask_metrics
+from nvos.scribbles import SCRIBBLE_STYLES, generate_scribbles
+from nvos.select import LIFT_RULES, lift
+from nvos.selection import Selection
+from nvos.synthetic import make_scene
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="easy")
+    p.add_argument("--time-limit", type=float, default=120.0, help="seconds of fitting (CPU)")
+    p.add_argument("--cache", default="cache", help="folder of fitted MPIs (reused)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    scene = make_scene(args.preset)
+    exact, ref, test = scene.gt_mpi, scene.reference, scene.test
+    fitted, info = obtain_mpi(scene, f"synthetic:{args.preset}", ref, fit=True,
+                              fit_config=FitConfig(time_limit=args.time_limit), cache_dir=args.cache)
+    if fitted.shape != exact.shape or fitted.offset != exact.offset:
+        raise SystemExit(f"the fit's grid {fitted.shape} (margin {fitted.offset}) is not the exact MPI's "
+                         f"{exact.shape} (margin {exact.offset}): voxels do not compare one to one")
+    truth = exact.first_surface(scene.cameras[ref]).cpu()
+    out = {"preset": args.preset, "heldout_psnr": info.get("heldout_psnr"), "lift": {}, "fog": {}, "oracle_iou": {}}
+    for style in SCRIBBLE_STYLES:
+        strokes = generate_scribbles(scene.object_mask(ref), 0, view=ref, style=style)
+        for rule in LIFT_RULES:
+            lifted = lift(fitted, strokes, scene.cameras[ref], rule=rule)
+            for kind in ("foreground", "background"):
+                d, y, x = getattr(lifted, kind).cpu().T
+                behind = (d - truth[y - fitted.offset, x - fitted.offset]).float()
+                out["lift"][f"{style}/{rule}/{kind}"] = {"within_2_planes": float((behind.abs() <= 2).float().mean()),
+                                                         "median_planes_behind": float(behind.median())}
+    labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
+    for name, mpi in (("exact", exact), ("fitted", fitted)):
+        seen = mpi.splat(scene.cameras[test], torch.ones(1, *scene.cameras[test].size))[0]
+        out["fog"][name] = {"weight_share_alpha_below_0.1": float(seen[mpi.alpha < 0.1].sum() / seen.sum()),
+                            "non_empty_share": float((mpi.alpha >= 0.01).float().mean())}
+        mask, _ = Selection(mpi, labels.float(), labels, {}).render(scene.cameras[test])
+        out["oracle_iou"][name] = mask_metrics(mask, scene.object_mask(test))["iou"]
+    for key, v in out["lift"].items():
+        print(f"lift {key:<40} within 2 planes {v['within_2_planes']:.3f}   median {v['median_planes_behind']:+.0f}")
+    for name in ("exact", "fitted"):
+        f = out["fog"][name]
+        print(f"{name:<7} fog share {f['weight_share_alpha_below_0.1']:.3f}   non-empty {f['non_empty_share']:.3f}   "
+              f"oracle IoU {out['oracle_iou'][name]:.3f}")
+    write_json(args.json or os.path.join(args.cache, f"fitted_diagnosis_{args.preset}.json"),
+               {**out, **environment("cpu")})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
