@@ -91,6 +91,29 @@ class Scribbles:
         if both.any():
             raise ValueError(f"{int(both.sum())} pixels are marked both foreground and background")
 
+    def fenced_off(self) -> np.ndarray:
+        """(H, W) bool: pixels that background strokes fence off from every foreground stroke.
+
+        The regions left between the background strokes (4-connected, the image border closing
+        them) that hold no foreground stroke: what a loop drawn around the object leaves outside
+        it. Empty when the background strokes enclose nothing (open strokes).
+        """
+        free = (~self.negative).astype(np.uint8)
+        _, regions = cv2.connectedComponents(free, connectivity=4)
+        inside = np.unique(regions[self.positive])
+        return (regions > 0) & ~np.isin(regions, inside)
+
+    def with_fenced_background(self, most: int, seed: int = 0) -> Scribbles:
+        """These scribbles with up to ``most`` pixels of :meth:`fenced_off` added as background
+        (a seeded random sample, so the strokes that were drawn keep their weight)."""
+        ys, xs = np.nonzero(self.fenced_off())
+        if len(ys) == 0:
+            return self
+        pick = np.random.default_rng(seed).choice(len(ys), size=min(most, len(ys)), replace=False)
+        negative = self.negative.copy()
+        negative[ys[pick], xs[pick]] = True
+        return Scribbles(self.positive, negative, self.view)
+
 
 # ---------------------------------------------------------------- files
 

@@ -43,6 +43,9 @@ __all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selectio
 class SelectConfig:
     """Settings of one selection (each field is also a CLI option)."""
 
+    fenced: float = option(4.0, "regions that background strokes fence off from every foreground stroke (outside a "
+                                "loop around the object) are background: this many times the drawn stroke pixels "
+                                "of them are sampled as background strokes; 0: off")
     lift: str = option("weight", "lifting rule: 'weight' (each stroke pixel to its ray's voxel of largest rendering "
                                  "weight T*alpha) or 'first-surface' (the paper's: first voxel after which T < gamma)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
@@ -177,6 +180,11 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         return time.perf_counter()
 
     t = time.perf_counter()
+    definite = scribbles  # what the scribbled view's photo is refined with (module nvos.multiview)
+    if config.fenced > 0:
+        drawn = int(scribbles.positive.sum() + scribbles.negative.sum())
+        definite = Scribbles(scribbles.positive, scribbles.negative | scribbles.fenced_off(), scribbles.view)
+        scribbles = scribbles.with_fenced_background(round(config.fenced * drawn), config.seed)
     lifted = lift(mpi, scribbles, camera, config.gamma, rule=config.lift, backend=config.backend)
     t = stage("lift", t)
 
@@ -210,7 +218,7 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         t = stage("postprocess", t)
         info["postprocess"] = asdict(postprocess_config or PostprocessConfig())
     if photos:
-        vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, scribbles), band=config.refine_band,
+        vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, definite), band=config.refine_band,
                                           core=config.refine_core, iterations=config.refine_iterations,
                                           agreement=config.refine_agreement,
                                           seed=config.seed, backend=config.backend)

@@ -244,3 +244,26 @@ def test_another_aspect_ratio_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="not the same aspect ratio"):
         fit_to_size(stroke > 0, (152, 200))  # 600x800 at 0.25 is 150x200; two rows off is not rounding
     assert fit_to_size(stroke > 0, (151, 200)).shape == (151, 200)  # one row off is
+
+
+def test_a_loop_around_the_object_fences_off_everything_outside_it():
+    h, w = 50, 60
+    loop = np.zeros((h, w), np.uint8)
+    cv2.circle(loop, (30, 25), 15, 1, 2)
+    positive = np.zeros((h, w), bool)
+    positive[25, 30] = True
+    yy, xx = np.mgrid[:h, :w]
+    outside = (yy - 25) ** 2 + (xx - 30) ** 2 > 17**2
+    strokes = Scribbles(positive, loop > 0)
+    fenced = strokes.fenced_off()
+    assert fenced[outside].all() and not fenced[(yy - 25) ** 2 + (xx - 30) ** 2 < 13**2].any()
+    sampled = strokes.with_fenced_background(100, seed=0)
+    added = sampled.negative & ~strokes.negative
+    assert added.sum() == 100 and fenced[added].all() and not (sampled.negative & sampled.positive).any()
+    assert (strokes.with_fenced_background(100, seed=0).negative == sampled.negative).all()  # seeded
+    # An open stroke beside the object fences nothing off; with the foreground stroke outside the loop, its inside is.
+    open_stroke = np.zeros((h, w), bool)
+    open_stroke[5:45, 50] = True
+    assert not Scribbles(positive, open_stroke).fenced_off().any()
+    inside = Scribbles(outside & (yy == 2) & (xx == 3), loop > 0).fenced_off()
+    assert inside[25, 30] and not inside[outside].any()
