@@ -43,11 +43,11 @@ from nvos.fit import FitConfig
 from nvos.scribbles import SCRIBBLE_STYLES
 from nvos.select import SelectConfig
 
-DATA = Path(ROOT).parent / "shared" / "data"
-#: name -> (folder, CPU scale, paper scale, extra fit settings); scales give the CPU and the paper's sizes.
+#: name -> (folder under --data, CPU scale, paper scale, extra fit settings). The statue's masks are 504x378
+#: (``images_2/label``): its "paper" size is that, the largest with ground truth.
 REAL_SCENES = {
-    "statue": (DATA / "spinnerf" / "statue", 0.25, 1.0, {}),
-    "dtu_scan24": (DATA / "dtu" / "scan24", 0.125, 0.5, {"max_margin": 48}),
+    "statue": ("spinnerf/statue", 0.25, 1.0, {}),
+    "dtu_scan24": ("dtu/scan24", 0.125, 0.5, {"max_margin": 48}),
 }
 SYNTHETIC = ("easy", "occlusion", "camouflage")
 #: ablation rows: name -> changes to the selection's settings
@@ -62,10 +62,11 @@ def runs(args) -> list[tuple[str, str, FitConfig | None, bool]]:
     """(scene name, spec, fit settings, fit?) for every scene asked for."""
     out = []
     cpu_fit = FitConfig(planes=32, steps=300, time_limit=args.time_limit)
-    paper_fit = FitConfig(planes=64, steps=3000, time_limit=0)
+    paper_fit = FitConfig(planes=64, steps=3000, time_limit=args.paper_time_limit)
     for name, (folder, cpu_scale, paper_scale, extra) in REAL_SCENES.items():
         if args.scenes and name not in args.scenes.split(","):
             continue
+        folder = Path(args.data) / folder
         if not folder.is_dir():
             print(f"skipped {name}: {folder} is absent")
             continue
@@ -86,9 +87,12 @@ def main() -> int:
     p.add_argument("--styles", default=",".join(SCRIBBLE_STYLES), help="comma-separated scribble styles")
     p.add_argument("--synthetic", action="store_true", help="also the synthetic presets, exact and fitted")
     p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True, help="the real captures")
+    p.add_argument("--data", default=str(Path(ROOT).parent / "shared" / "data"), help="folder of the real captures")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--paper", action="store_true", help="the paper's size (1008 px wide, 64 planes; GPU)")
+    p.add_argument("--paper", action="store_true", help="the paper's size (64 planes, 3000 steps; DTU 800x600, "
+                                                        "statue 504x378: its masks' size; GPU)")
     p.add_argument("--time-limit", type=float, default=150.0, help="seconds of fitting per real capture (CPU)")
+    p.add_argument("--paper-time-limit", type=float, default=240.0, help="seconds of fitting per capture, --paper")
     p.add_argument("--synthetic-time-limit", type=float, default=120.0, help="seconds of fitting per preset")
     p.add_argument("--seed", type=int, default=0, help="scribble seed")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/real_eval.json)")
