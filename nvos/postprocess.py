@@ -238,6 +238,27 @@ def refine(selection: Selection, lifted: Lifted, config: PostprocessConfig | Non
                      selection.info, backend)
 
 
+def connected_to_seeds(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
+    """(D, H, W) bool: ``labels`` restricted to their 6-connected components that hold a seed voxel
+    (``seeds`` (N, 3) indices (d, y, x), e.g. the foreground strokes'): a part of the selection that
+    no stroke reaches through selected voxels — a look-alike elsewhere in the scene — is dropped.
+    Labelled on the CPU within the selection's bounding box."""
+    from scipy import ndimage
+
+    if not labels.any() or len(seeds) == 0:
+        return torch.zeros_like(labels)
+    nz = [torch.nonzero(labels.any(dim=dims)).flatten() for dims in ((1, 2), (0, 2), (0, 1))]
+    box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in nz)
+    components, _ = ndimage.label(labels[box].cpu().numpy())
+    start = torch.tensor([b.start for b in box], device=seeds.device)
+    stop = torch.tensor([b.stop for b in box], device=seeds.device)
+    inside = seeds[((seeds >= start) & (seeds < stop)).all(1)] - start
+    keep = np.unique(components[tuple(inside.cpu().numpy().T)])
+    out = torch.zeros_like(labels)
+    out[box] = torch.from_numpy(np.isin(components, keep[keep > 0])).to(labels.device)
+    return out
+
+
 def graph_cut_baseline(mpi: MPI, lifted: Lifted, config: PostprocessConfig | None = None,
                        fixed_bg: torch.Tensor | None = None, *, backend: str | None = None,
                        chunk: int = 1 << 16) -> torch.Tensor:

@@ -31,7 +31,7 @@ from .classifier import predict, train_classifier
 from .config import option
 from .features import VoxelFeatures, parse_features
 from .multiview import multiview_votes, nearest_photos
-from .postprocess import PostprocessConfig, refine
+from .postprocess import PostprocessConfig, connected_to_seeds, refine
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
 from .volume import MPI
@@ -57,6 +57,7 @@ class SelectConfig:
     precision: str = option("float32", "classifier inference: float32, or bfloat16 / float16 autocast (fast path)")
     cuda_graph: bool = option(True, "classifier training on a GPU: replay each step as one captured CUDA graph")
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
+    connected: bool = option(True, "keep only the parts of the selection 6-connected to a foreground stroke's voxels")
     refine_views: int = option(8, "multi-view refinement: capture views (the scribbled one and the nearest others) "
                                   "whose photos refine the selection when photos are given; 0: off")
     refine_band: float = option(0.15, "multi-view refinement: beyond this share of the image's short side around "
@@ -166,7 +167,8 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         raise ValueError("features include 'mvs' but no multi-view feature volume was given")
     photos = nearest_photos(photos, camera, config.refine_views) if photos and config.refine_views > 0 else []
     timings: dict[str, float] = {}
-    total = 4 + int(config.postprocess) + (1 + int(config.postprocess)) * bool(photos)
+    cleaning = int(config.postprocess or config.connected)
+    total = 4 + cleaning + (1 + cleaning) * bool(photos)
     stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
 
     def stage(name: str, t0: float) -> float:
@@ -213,22 +215,31 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
     )
     selection = Selection(mpi, probability, probability > 0.5, info)
     empty = mpi.alpha < config.min_alpha  # empty voxels stay background: nothing there renders
-    if config.postprocess:
-        selection.labels = refine(selection, lifted, postprocess_config, empty, backend=config.backend)
+    cleans = bool(cleaning)
+
+    def clean() -> None:  # the graph cut, then only what the foreground strokes reach
+        if config.postprocess:
+            selection.labels = refine(selection, lifted, postprocess_config, empty, backend=config.backend)
+        if config.connected:
+            selection.labels = connected_to_seeds(selection.labels, lifted.foreground)
+
+    if cleans:
+        clean()
         t = stage("postprocess", t)
+    if config.postprocess:
         info["postprocess"] = asdict(postprocess_config or PostprocessConfig())
     if photos:
         vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, definite), band=config.refine_band,
                                           core=config.refine_core, iterations=config.refine_iterations,
-                                          agreement=config.refine_agreement,
-                                          seed=config.seed, backend=config.backend)
+                                          agreement=config.refine_agreement, seed=config.seed,
+                                          backend=config.backend)
         seen = weight >= config.refine_min_weight
         selection.probability = torch.where(seen & ~empty, vote.float(), probability)
-        selection.labels = selection.probability > 0.5
+        selection.labels = (selection.probability > 0.5) & ~empty
         info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum())}
         t = stage("multiview", t)
-        if config.postprocess:
-            selection.labels = refine(selection, lifted, postprocess_config, empty, backend=config.backend)
+        if cleans:
+            clean()
             t = stage("postprocess_multiview", t)
     stages.close()
     info["selected_voxels"] = int(selection.labels.sum())

@@ -113,3 +113,17 @@ def test_fixed_background_holds_against_strong_foreground_unaries():
     labels, result, stats = pp.solve(cost_fg, cost_bg, edges, fixed)
     assert result is not None and stats["undecided"] > 0
     assert not labels[fixed].any()
+
+
+def test_connected_to_seeds_keeps_only_what_the_strokes_reach():
+    from nvos.postprocess import connected_to_seeds
+
+    labels = torch.zeros((6, 10, 12), dtype=torch.bool)
+    labels[1:3, 2:5, 2:5] = True  # the object, holding the seed
+    labels[3:5, 6:9, 8:11] = True  # a look-alike elsewhere, no stroke on it
+    labels[2, 5, 5] = True  # a voxel touching the object's corner edge-wise only: dropped too
+    seeds = torch.tensor([[1, 3, 3], [0, 0, 0]])  # one inside the object, one on an unselected voxel
+    kept = connected_to_seeds(labels, seeds)
+    assert kept[1:3, 2:5, 2:5].all() and int(kept.sum()) == 18
+    assert not connected_to_seeds(labels, torch.tensor([[0, 0, 0]])).any()
+    assert not connected_to_seeds(torch.zeros_like(labels), seeds).any()
