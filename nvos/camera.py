@@ -104,6 +104,11 @@ class Camera:
         S = np.array([[factor, 0, 0.5 * factor - 0.5], [0, factor, 0.5 * factor - 0.5], [0, 0, 1]])
         return Camera(S @ self.K, self.R, self.t, round(self.width * factor), round(self.height * factor))
 
+    def same_as(self, other: Camera) -> bool:
+        """Whether ``other`` is this camera (same image size, intrinsics and pose, to rounding)."""
+        return (other.size == self.size and np.allclose(other.K, self.K) and np.allclose(other.R, self.R)
+                and np.allclose(other.t, self.t))
+
     def padded(self, offset: int) -> Camera:
         """The same camera with the image grown by ``offset`` pixels on every side."""
         K = self.K.copy()

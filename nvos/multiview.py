@@ -84,7 +84,7 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
     refined = []
     for camera, image in views:
         rendered, _ = mpi.render(camera, m, backend=backend)
-        strokes = scribbled[1] if scribbled is not None and _same_camera(camera, scribbled[0]) else None
+        strokes = scribbled[1] if scribbled is not None and camera.same_as(scribbled[0]) else None
         before = rendered[0].cpu().numpy()
         mask = refine_mask(image, before, strokes, band, core, iterations, seed)
         kept = before >= 0.5
@@ -102,7 +102,3 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
 def _disc(radius: float) -> np.ndarray:
     r = max(1, round(radius))
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-
-def _same_camera(a: Camera, b: Camera) -> bool:
-    return (a.size == b.size and np.allclose(a.K, b.K) and np.allclose(a.R, b.R) and np.allclose(a.t, b.t))

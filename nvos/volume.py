@@ -161,9 +161,7 @@ class MPI:
 
     def is_reference(self, camera: Camera) -> bool:
         """Whether ``camera`` is the MPI's reference camera (its rays run along the plane axis)."""
-        c = self.camera
-        return (camera.size == c.size and np.allclose(camera.K, c.K) and np.allclose(camera.R, c.R)
-                and np.allclose(camera.t, c.t))
+        return self.camera.same_as(camera)
 
     def voxel_points(self, planes: slice = slice(None)) -> np.ndarray:
         """World coordinates of voxel centres, (D, H', W', 3) for the chosen planes."""
