@@ -31,12 +31,14 @@ def main() -> None:
     parser.add_argument("--preset", default="easy")
     parser.add_argument("--size", default="default")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--refine-views", type=int, default=SelectConfig().refine_views,
+                        help="views of the multi-view refinement (0: the volume-only selection)")
     args = parser.parse_args()
 
     from playwright.sync_api import sync_playwright
 
     app = App(load_served_scene(args.preset, ServeConfig(size=args.size)),
-              SelectConfig(max_steps=INTERACTIVE_MAX_STEPS, progress=False))
+              SelectConfig(max_steps=INTERACTIVE_MAX_STEPS, refine_views=args.refine_views, progress=False))
     app.warm_up().join()
     server = serve_in_thread(app)
     scene = make_scene(args.preset, args.size)
