@@ -33,8 +33,23 @@ from .volume import MPI
 
 
 def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None, band: float, core: float,
-                iterations: int, seed: int = 0) -> np.ndarray:
-    """(H, W) bool: a rendered soft ``mask`` refined against ``image`` (module docstring, step 2)."""
+                iterations: int, seed: int = 0, *, size: int = 0) -> np.ndarray:
+    """(H, W) bool: a rendered soft ``mask`` refined against ``image`` (module docstring, step 2);
+    views larger than ``size`` pixels on their longer side are refined at that size and the result
+    resized back (0: at full size)."""
+    h, w = mask.shape
+    if 0 < size < max(h, w):
+        small = (max(1, round(w * size / max(h, w))), max(1, round(h * size / max(h, w))))
+
+        def shrink(a, interpolation=cv2.INTER_AREA):
+            return cv2.resize(a.astype(np.float32), small, interpolation=interpolation)
+
+        strokes = None
+        if scribbles is not None:
+            positive = shrink(scribbles.positive, cv2.INTER_NEAREST) > 0
+            strokes = Scribbles(positive, (shrink(scribbles.negative, cv2.INTER_NEAREST) > 0) & ~positive)
+        refined = refine_mask(shrink(image), shrink(mask), strokes, band, core, iterations, seed)
+        return cv2.resize(refined.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
     fg = mask >= 0.5
     if not fg.any():
         return fg
@@ -63,7 +78,7 @@ def nearest_photos(views: list[tuple[Camera, np.ndarray]], camera: Camera, k: in
 
 def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
                     scribbled: tuple[Camera, Scribbles] | None, *, band: float = 0.15, core: float = 0.03,
-                    iterations: int = 5, agreement: float = 0.0, seed: int = 0,
+                    iterations: int = 5, agreement: float = 0.0, size: int = 0, seed: int = 0,
                     backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
 
@@ -73,6 +88,9 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
         band, core, iterations: :func:`refine_mask`'s settings.
         agreement: a view whose refined mask overlaps its rendered one by less than this IoU votes
             with the rendered mask (refinement adjusts edges; a view it overturns is not trusted).
+        size: refine views larger than this (longer side, pixels) at this size, the refined mask
+            resized back (GrabCut costs ~2.5 s for a 1008×756 view on one CPU core, ~0.06 s at 160×120);
+            0: at full size.
 
     Returns:
         vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
@@ -86,7 +104,7 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
         rendered, _ = mpi.render(camera, m, backend=backend)
         strokes = scribbled[1] if scribbled is not None and camera.same_as(scribbled[0]) else None
         before = rendered[0].cpu().numpy()
-        mask = refine_mask(image, before, strokes, band, core, iterations, seed)
+        mask = refine_mask(image, before, strokes, band, core, iterations, seed, size=size)
         kept = before >= 0.5
         if agreement > 0 and (mask & kept).sum() < agreement * max((mask | kept).sum(), 1):
             mask = kept

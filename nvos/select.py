@@ -65,6 +65,8 @@ class SelectConfig:
     refine_core: float = option(0.03, "multi-view refinement: the rendered mask eroded by this share of the "
                                       "image's short side is definite foreground")
     refine_iterations: int = option(5, "multi-view refinement: GrabCut iterations per view")
+    refine_size: int = option(320, "multi-view refinement: views larger than this (longer side, pixels) are refined "
+                                   "at this size (GrabCut's time grows with the pixels); 0: full size")
     refine_agreement: float = option(0.7, "multi-view refinement: a view whose refined mask overlaps the rendered "
                                           "one by less than this IoU keeps the rendered mask; 0: every view votes")
     refine_min_weight: float = option(0.05, "multi-view refinement: voxels with less rendering weight, summed over "
@@ -231,7 +233,8 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
     if photos:
         vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, definite), band=config.refine_band,
                                           core=config.refine_core, iterations=config.refine_iterations,
-                                          agreement=config.refine_agreement, seed=config.seed,
+                                          agreement=config.refine_agreement, size=config.refine_size,
+                                          seed=config.seed,
                                           backend=config.backend)
         seen = weight >= config.refine_min_weight
         selection.probability = torch.where(seen & ~empty, vote.float(), probability)

@@ -102,6 +102,8 @@ def test_refine_mask_keeps_the_strokes_and_follows_the_photo():
         rendered = (r2 < radius**2).astype(np.float32)
         refined = refine_mask(image, rendered, None, band=0.15, core=0.05, iterations=5)
         assert iou(refined, blob) > 0.95 > iou(rendered > 0.5, blob), radius
+        coarse = refine_mask(image, rendered, None, band=0.15, core=0.05, iterations=5, size=40)  # at 40x30
+        assert coarse.shape == blob.shape and iou(coarse, blob) > 0.9, radius
     strokes = Scribbles(np.zeros((h, w), bool), np.zeros((h, w), bool))
     strokes.negative[30, 40] = True  # a definite background stroke inside the blob stays background
     assert not refine_mask(image, (r2 < 17**2).astype(np.float32), strokes, 0.15, 0.05, 5)[30, 40]
