@@ -23,6 +23,9 @@ disagree where one of them refined wrongly, and the vote settles it by weight: n
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 import torch
@@ -99,16 +102,21 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
     m = labels.to(mpi.alpha.dtype).unsqueeze(0)
     votes = torch.zeros(mpi.shape, dtype=mpi.alpha.dtype, device=mpi.device)
     weight = torch.zeros_like(votes)
-    refined = []
-    for camera, image in views:
-        rendered, _ = mpi.render(camera, m, backend=backend)
+    rendered = [mpi.render(camera, m, backend=backend)[0][0].cpu().numpy() for camera, _ in views]
+
+    def refine(i: int) -> np.ndarray:
+        camera, image = views[i]
         strokes = scribbled[1] if scribbled is not None and camera.same_as(scribbled[0]) else None
-        before = rendered[0].cpu().numpy()
-        mask = refine_mask(image, before, strokes, band, core, iterations, seed, size=size)
-        kept = before >= 0.5
+        mask = refine_mask(image, rendered[i], strokes, band, core, iterations, seed, size=size)
+        kept = rendered[i] >= 0.5
         if agreement > 0 and (mask & kept).sum() < agreement * max((mask | kept).sum(), 1):
-            mask = kept
-        refined.append(mask)
+            return kept
+        return mask
+
+    # GrabCut runs on the CPU and releases the GIL: the views are refined in parallel.
+    with ThreadPoolExecutor(max_workers=max(1, min(len(views), os.cpu_count() or 1))) as pool:
+        refined = list(pool.map(refine, range(len(views))))
+    for (camera, _), mask in zip(views, refined, strict=True):
         pixels = torch.stack([torch.from_numpy(mask), torch.ones(mask.shape, dtype=torch.bool)])
         splat = mpi.splat(camera, pixels.to(mpi.device), backend=backend)
         votes += splat[0]
