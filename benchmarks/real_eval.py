@@ -100,6 +100,7 @@ def main() -> int:
     if not args.real:
         args.scenes = "-"
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
+    path = args.json or str(Path(args.out) / "real_eval.json")
     rows = []
     for name, spec_scale, fit, fitted in runs(args):
         spec, scale = spec_scale.rsplit("@", 1)
@@ -120,8 +121,8 @@ def main() -> int:
                                      seconds=m["seconds"], heldout_psnr=mpi.get("heldout_psnr"),
                                      mpi=mpi["source"], shape=mpi["shape"]))
                 print_table(rows[-len(result) + 1:], COLUMNS)
+                write_json(path, {"rows": rows, **environment(args.device)})  # after every run: partial results
     print_table(rows, COLUMNS)
-    write_json(args.json or str(Path(args.out) / "real_eval.json"), {"rows": rows, **environment(args.device)})
     return 0
 
 
