@@ -234,8 +234,7 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, definite), band=config.refine_band,
                                           core=config.refine_core, iterations=config.refine_iterations,
                                           agreement=config.refine_agreement, size=config.refine_size,
-                                          seed=config.seed,
-                                          backend=config.backend)
+                                          seed=config.seed, backend=config.backend)
         seen = weight >= config.refine_min_weight
         selection.probability = torch.where(seen & ~empty, vote.float(), probability)
         selection.labels = (selection.probability > 0.5) & ~empty

@@ -35,7 +35,8 @@ class Selection:
 
     Attributes:
         mpi: the volume it selects in.
-        probability: (D, H', W') float32 classifier foreground probability (0 for empty voxels).
+        probability: (D, H', W') float32 foreground probability: the classifier's, or the multi-view
+            vote where the capture views see the voxel (0 for empty voxels).
         labels: (D, H', W') bool final selection (after post-processing when enabled).
         info: what was done: features used, training report, timings in seconds, counts.
         cameras: optional cameras of the capture (e.g. the scene's views), saved with the selection
