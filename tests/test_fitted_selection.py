@@ -152,3 +152,15 @@ def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
     kept_object = float((far & target).sum() / (plain & target).sum())
     kept_rest = float((far & ~target).sum() / (plain & ~target).sum())
     assert kept_rest < 0.5 * kept_object, (kept_object, kept_rest)  # what is far from the strokes goes first
+
+
+def test_select_refines_with_the_nearest_photos_and_says_so(scene, fitted):
+    strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference)
+    camera = scene.cameras[scene.reference]
+    chosen = nearest_photos(photos(scene), camera, 3)
+    distances = [float(np.linalg.norm(c.center - camera.center)) for c, _ in chosen]
+    assert distances == sorted(distances) and distances[0] == 0  # the scribbled view first, then the nearest
+    refined = select(fitted, strokes, camera, SelectConfig(refine_views=3, progress=False), photos=photos(scene))
+    assert refined.info["multiview"]["views"] == 3 and "multiview" in refined.info["timings"]
+    plain = select(fitted, strokes, camera, SelectConfig(progress=False))  # no photos: no refinement
+    assert "multiview" not in plain.info and "multiview" not in plain.info["timings"]
