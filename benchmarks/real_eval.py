@@ -58,8 +58,8 @@ OURS_VARIANTS = {
 }
 
 
-def runs(args) -> list[tuple[str, str, FitConfig | None, bool]]:
-    """(scene name, spec, fit settings, fit?) for every scene asked for."""
+def runs(args) -> list[tuple[str, str, float, FitConfig | None, bool]]:
+    """(scene name, spec, scale, fit settings, fit?) for every scene asked for."""
     out = []
     cpu_fit = FitConfig(planes=32, steps=300, time_limit=args.time_limit)
     paper_fit = FitConfig(planes=64, steps=3000, time_limit=args.paper_time_limit)
@@ -71,11 +71,11 @@ def runs(args) -> list[tuple[str, str, FitConfig | None, bool]]:
             print(f"skipped {name}: {folder} is absent")
             continue
         fit = replace(paper_fit if args.paper else cpu_fit, **extra)
-        out.append((name, f"{folder}@{paper_scale if args.paper else cpu_scale}", fit, True))
+        out.append((name, str(folder), paper_scale if args.paper else cpu_scale, fit, True))
     if args.synthetic:
         for preset in SYNTHETIC:
-            out.append((f"{preset}_exact", f"synthetic:{preset}@1", None, False))
-            out.append((f"{preset}_fitted", f"synthetic:{preset}@1", FitConfig(time_limit=args.synthetic_time_limit),
+            out.append((f"{preset}_exact", f"synthetic:{preset}", 1.0, None, False))
+            out.append((f"{preset}_fitted", f"synthetic:{preset}", 1.0, FitConfig(time_limit=args.synthetic_time_limit),
                         True))
     return out
 
@@ -102,13 +102,12 @@ def main() -> int:
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "real_eval.json")
     rows = []
-    for name, spec_scale, fit, fitted in runs(args):
-        spec, scale = spec_scale.rsplit("@", 1)
+    for name, spec, scale, fit, fitted in runs(args):
         for style in args.styles.split(","):
             for variant, changes in OURS_VARIANTS.items():
                 methods = ",".join(["ours", *BASELINES]) if variant == "ours" else "ours"
                 out = Path(args.out) / name / style / variant
-                config = EvalConfig(out=str(out), scale=float(scale), device=args.device, fit=fitted,
+                config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted,
                                     scribble_style=style, scribble_seed=args.seed, methods=methods, cache_dir=cache)
                 select_config = SelectConfig(progress=False, **changes)
                 result = run_eval(spec, config, select_config, fit_config=fit)

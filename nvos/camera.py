@@ -157,8 +157,11 @@ def plane_homography(ref: Camera, src: Camera, depths: np.ndarray) -> np.ndarray
     return src.K[None] @ planes @ K_ref_inv[None]
 
 
+def by_distance(cameras: list[Camera], center: np.ndarray) -> list[int]:
+    """Indices of ``cameras`` ordered by the distance of their centres to ``center`` (ties: by index)."""
+    return sorted(range(len(cameras)), key=lambda i: float(np.linalg.norm(cameras[i].center - center)))
+
+
 def nearest_views(cameras: list[Camera], index: int, k: int) -> list[int]:
     """Indices of the ``k`` cameras nearest camera ``index`` by centre distance (itself excluded)."""
-    c = cameras[index].center
-    order = sorted((np.linalg.norm(cam.center - c), i) for i, cam in enumerate(cameras) if i != index)
-    return [i for _, i in order[:k]]
+    return [i for i in by_distance(cameras, cameras[index].center) if i != index][:k]

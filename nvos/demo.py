@@ -72,8 +72,7 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
     features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi, scene.images,
                                                 scene.cameras, ref, backend=select_config.backend)
     select_config = replace(select_config, features=features)
-    photos = [(scene.cameras[v], scene.images[v]) for v in range(len(scene)) if v != test]  # test view held out
-    selection = select(mpi, scribbles, scene.cameras[ref], select_config, mvs=mvs, photos=photos)
+    selection = select(mpi, scribbles, scene.cameras[ref], select_config, mvs=mvs, photos=scene.photos(without=test))
     metrics, mask, cutout = evaluate_view(selection, scene.images[test], scene.object_mask(test), scene.cameras[test],
                                           backend=select_config.backend)
     ref_metrics, ref_mask, ref_cutout = evaluate_view(selection, scene.images[ref], scene.object_mask(ref),

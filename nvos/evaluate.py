@@ -209,8 +209,7 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
         features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi,
                                                     scene.images, scene.cameras, ref, backend=backend)
         select_config = replace(select_config, features=features)
-    # The photos the selection may refine against: every view but the one it is scored on.
-    photos = [(scene.cameras[v], scene.images[v]) for v in range(len(scene)) if v != test]
+    photos = scene.photos(without=test)  # what the selection may refine against: never the scored view
     result: dict[str, Any] = {}
     for name in tqdm(methods, desc="methods", disable=not select_config.progress or len(methods) < 2):
         t = time.perf_counter()

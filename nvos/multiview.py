@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 
-from .camera import Camera
+from .camera import Camera, by_distance
 from .scribbles import Scribbles
 from .volume import MPI
 
@@ -56,7 +56,6 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
     fg = mask >= 0.5
     if not fg.any():
         return fg
-    h, w = fg.shape
     near = cv2.dilate(fg.astype(np.uint8), _disc(band * min(h, w))) > 0
     inner = cv2.erode(fg.astype(np.uint8), _disc(core * min(h, w))) > 0
     trimap = np.where(inner, cv2.GC_FGD, np.where(fg, cv2.GC_PR_FGD, np.where(near, cv2.GC_PR_BGD, cv2.GC_BGD)))
@@ -75,8 +74,7 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
 
 def nearest_photos(views: list[tuple[Camera, np.ndarray]], camera: Camera, k: int) -> list[tuple[Camera, np.ndarray]]:
     """The ``k`` views whose camera centres are nearest ``camera``'s (the scribbled view itself first)."""
-    order = sorted(range(len(views)), key=lambda i: float(np.linalg.norm(views[i][0].center - camera.center)))
-    return [views[i] for i in order[:k]]
+    return [views[i] for i in by_distance([c for c, _ in views], camera.center)[:k]]
 
 
 def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],

@@ -57,6 +57,10 @@ class Scene:
     def __len__(self) -> int:
         return len(self.cameras)
 
+    def photos(self, without: int | None = None) -> list[tuple[Camera, np.ndarray]]:
+        """(camera, image) of every view, less view ``without`` (a view held out for scoring)."""
+        return [(c, im) for i, (c, im) in enumerate(zip(self.cameras, self.images, strict=True)) if i != without]
+
     @property
     def size(self) -> tuple[int, int]:
         """(height, width) of every image."""

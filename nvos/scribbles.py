@@ -103,10 +103,11 @@ class Scribbles:
         inside = np.unique(regions[self.positive])
         return (regions > 0) & ~np.isin(regions, inside)
 
-    def with_fenced_background(self, most: int, seed: int = 0) -> Scribbles:
-        """These scribbles with up to ``most`` pixels of :meth:`fenced_off` added as background
-        (a seeded random sample, so the strokes that were drawn keep their weight)."""
-        ys, xs = np.nonzero(self.fenced_off())
+    def with_fenced_background(self, most: int, seed: int = 0, fenced: np.ndarray | None = None) -> Scribbles:
+        """These scribbles with up to ``most`` pixels of :meth:`fenced_off` (or of ``fenced``, when
+        the caller has it already) added as background (a seeded random sample, so the strokes that
+        were drawn keep their weight)."""
+        ys, xs = np.nonzero(self.fenced_off() if fenced is None else fenced)
         if len(ys) == 0:
             return self
         pick = np.random.default_rng(seed).choice(len(ys), size=min(most, len(ys)), replace=False)

@@ -169,8 +169,8 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
         raise ValueError("features include 'mvs' but no multi-view feature volume was given")
     photos = nearest_photos(photos, camera, config.refine_views) if photos and config.refine_views > 0 else []
     timings: dict[str, float] = {}
-    cleaning = int(config.postprocess or config.connected)
-    total = 4 + cleaning + (1 + cleaning) * bool(photos)
+    cleans = config.postprocess or config.connected
+    total = 4 + int(cleans) + (1 + int(cleans)) * bool(photos)
     stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
 
     def stage(name: str, t0: float) -> float:
@@ -187,8 +187,9 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
     definite = scribbles  # what the scribbled view's photo is refined with (module nvos.multiview)
     if config.fenced > 0:
         drawn = int(scribbles.positive.sum() + scribbles.negative.sum())
-        definite = Scribbles(scribbles.positive, scribbles.negative | scribbles.fenced_off(), scribbles.view)
-        scribbles = scribbles.with_fenced_background(round(config.fenced * drawn), config.seed)
+        fenced = scribbles.fenced_off()
+        definite = Scribbles(scribbles.positive, scribbles.negative | fenced, scribbles.view)
+        scribbles = scribbles.with_fenced_background(round(config.fenced * drawn), config.seed, fenced)
     lifted = lift(mpi, scribbles, camera, config.gamma, rule=config.lift, backend=config.backend)
     t = stage("lift", t)
 
@@ -217,7 +218,6 @@ def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config:
     )
     selection = Selection(mpi, probability, probability > 0.5, info)
     empty = mpi.alpha < config.min_alpha  # empty voxels stay background: nothing there renders
-    cleans = bool(cleaning)
 
     def clean() -> None:  # the graph cut, then only what the foreground strokes reach
         if config.postprocess:

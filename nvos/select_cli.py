@@ -61,7 +61,7 @@ def run_select(spec: str, positive: list[str], negative: list[str], *, ref: str 
     mpi, mpi_info = obtain_mpi(scene, spec, reference, mpi_path=mpi_path, fit_config=fit_config, scale=scale,
                                cache_dir=cache_dir or default_cache_dir(out), device=device)
     selection = select(mpi, scribbles, scene.cameras[reference], select_config,
-                       photos=list(zip(scene.cameras, scene.images, strict=True)))
+                       photos=scene.photos())
     selection.cameras, selection.camera_names = list(scene.cameras), list(scene.names)
     out_dir = Path(out)
     selection.save(out_dir / "selection.npz")

@@ -143,7 +143,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         order = ex.order_cameras(scene.cameras, scene.cameras[ref])
         return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_mpi.to(config.device), scene.images[ref],
                            [scene.cameras[i] for i in order], list(scene.cameras), list(scene.names),
-                           list(zip(scene.cameras, scene.images, strict=True)))
+                           scene.photos())
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             tag = str(z["format"]) if "format" in z.files else None
@@ -168,7 +168,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         match = [i for i, c in enumerate(scene.cameras) if mpi.is_reference(c)]
         if match:
             served.image = scene.images[match[0]].astype(np.float32)
-        served.photos = list(zip(scene.cameras, scene.images, strict=True))
+        served.photos = scene.photos()
         return served
     raise FileNotFoundError(f"{spec}: not a synthetic preset ({', '.join(PRESETS)}), an .npz file or a folder")
 
