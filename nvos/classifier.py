@@ -14,6 +14,7 @@ graph and replayed. The batches are drawn up front either way, so both paths tak
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -71,8 +72,8 @@ def _single_threaded(device: torch.device) -> Iterator[None]:
 
 def train_classifier(features: torch.Tensor, labels: torch.Tensor, *, max_steps: int = 400, lr: float = 1e-3,
                      held_out: float = 0.1, eval_every: int = 10, patience: int = 100, batch_size: int = 1024,
-                     seed: int = 0, cuda_graph: bool = False,
-                     progress: Callable[[int], None] | None = None) -> tuple[VoxelMLP, TrainReport]:
+                     seed: int = 0, cuda_graph: bool = False, progress: Callable[[int], None] | None = None,
+                     init: VoxelMLP | None = None) -> tuple[VoxelMLP, TrainReport]:
     """Train the MLP on labelled voxels (Adam on random mini-batches).
 
     Args:
@@ -87,21 +88,28 @@ def train_classifier(features: torch.Tensor, labels: torch.Tensor, *, max_steps:
         progress: called with the number of steps done, for progress bars.
         cuda_graph: on a CUDA device, replay each step as a captured CUDA graph (falls back to
             launching the kernels one by one where capture is not possible).
+        init: warm start (a correction: the strokes grew, the object did not change): a copy of this
+            network trains ``max_steps`` steps on all the voxels, without the held-out run.
 
     Returns:
         The retrained network (eval mode) and a :class:`TrainReport`.
     """
     with _single_threaded(features.device):
         return _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress,
-                      cuda_graph)
+                      cuda_graph, init)
 
 
-def _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress, cuda_graph):
+def _train(features, labels, max_steps, lr, held_out, eval_every, patience, batch_size, seed, progress, cuda_graph,
+           init):
     labels = labels.float()
     n = len(labels)
     positives, negatives = int(labels.sum()), int(n - labels.sum())
     if positives == 0 or negatives == 0:
         raise ValueError(f"training needs foreground and background voxels, got {positives} and {negatives}")
+    if init is not None:
+        net, graphed = _fit(features, labels, max_steps, lr, batch_size, seed, progress, cuda_graph, init=init)
+        net.eval()
+        return net, TrainReport(max_steps, float("nan"), float("nan"), positives, negatives, graphed)
     gen = torch.Generator().manual_seed(seed)
     # Stratified split: hold out 10 % of each class (at least one of each when it has two or more).
     held = torch.zeros(n, dtype=torch.bool)
@@ -131,12 +139,15 @@ def _train(features, labels, max_steps, lr, held_out, eval_every, patience, batc
     return net, TrainReport(best["steps"], best["loss"], best["acc"], positives, negatives, graphed)
 
 
-def _fit(x, y, steps, lr, batch_size, seed, progress, cuda_graph, on_eval=None, eval_every=0):
-    """A fresh MLP trained for ``steps`` Adam steps on random mini-batches (the whole set if smaller).
+def _fit(x, y, steps, lr, batch_size, seed, progress, cuda_graph, on_eval=None, eval_every=0, init=None):
+    """A fresh MLP (or a copy of ``init``) trained for ``steps`` Adam steps on random mini-batches (the
+    whole set if smaller).
 
     Returns the network and whether its steps ran as a CUDA graph.
     """
     def fresh() -> VoxelMLP:
+        if init is not None:
+            return copy.deepcopy(init).train()
         torch.manual_seed(seed)
         return VoxelMLP(x.shape[1]).to(x.device)
 

@@ -13,6 +13,10 @@ one and those nearest to it; never a view held out for scoring):
    strokes are definite;
 3. splat the refined mask back onto the voxels with the rendering weights (:meth:`MPI.splat`).
 
+Steps 1 and 3 go through each view's :class:`~nvos.volume.RenderingOperator` (the view's rendering as a
+sparse matrix and its transpose), which a :class:`~nvos.select.Selector` keeps between corrections.
+Several views may carry strokes: each is refined with its own strokes definite.
+
 A voxel's vote is ``Σ_views splat(refined) / Σ_views splat(1)``: the share of its rendering
 weight, over the views, that falls on refined-foreground pixels. Voxels with enough rendering
 weight (``min_weight``, summed over the views) take their vote as foreground probability, the
@@ -32,7 +36,7 @@ import torch
 
 from .camera import Camera, by_distance
 from .scribbles import Scribbles
-from .volume import MPI
+from .volume import MPI, RenderingOperator
 
 
 def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None, band: float, core: float,
@@ -72,26 +76,38 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
     return (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
 
 
-def nearest_photos(views: list[tuple[Camera, np.ndarray]], camera: Camera, k: int) -> list[tuple[Camera, np.ndarray]]:
-    """The ``k`` views whose camera centres are nearest ``camera``'s (the scribbled view itself first)."""
-    return [views[i] for i in by_distance([c for c, _ in views], camera.center)[:k]]
+def nearest_photos(views: list[tuple[Camera, np.ndarray]], cameras: Camera | list[Camera],
+                   k: int) -> list[tuple[Camera, np.ndarray]]:
+    """The views to refine for strokes on ``cameras`` (one camera or several): every view that is one of
+    ``cameras`` (a stroked view: its strokes are definite there), then the views nearest to any of them,
+    ``k`` in all (more when more views are stroked)."""
+    cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    own = [c for c, _ in views]
+    stroked = [i for i, c in enumerate(own) if any(c.same_as(s) for s in cameras)]
+    rank = {i: r for r, i in enumerate(by_distance(own, cameras[0].center))}
+    others = sorted((i for i in range(len(views)) if i not in stroked),
+                    key=lambda i: (min(float(np.linalg.norm(own[i].center - s.center)) for s in cameras), rank[i]))
+    return [views[i] for i in (stroked + others)[:max(k, len(stroked))]]
 
 
 def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
-                    scribbled: tuple[Camera, Scribbles] | None, *, band: float = 0.15, core: float = 0.03,
+                    scribbled: list[tuple[Camera, Scribbles]] | None, *, band: float = 0.15, core: float = 0.03,
                     iterations: int = 5, agreement: float = 0.0, size: int = 0, seed: int = 0,
-                    backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+                    backend: str | None = None, operators: list[RenderingOperator] | None = None,
+                    ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
 
     Args:
         labels: (D, H', W') bool selection to refine.
-        scribbled: the scribbled view's camera and strokes (definite labels where that view is refined).
+        scribbled: the stroked views' cameras and strokes (definite labels where such a view is refined).
         band, core, iterations: :func:`refine_mask`'s settings.
         agreement: a view whose refined mask overlaps its rendered one by less than this IoU votes
             with the rendered mask (refinement adjusts edges; a view it overturns is not trusted).
         size: refine views larger than this (longer side, pixels) at this size, the refined mask
             resized back (GrabCut costs ~2.5 s for a 1008×756 view on one CPU core, ~0.06 s at 160×120);
             0: at full size.
+        operators: each view's :meth:`MPI.operator` (renders and splats), when the caller keeps them
+            between selections; built here otherwise.
 
     Returns:
         vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
@@ -100,11 +116,12 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
     m = labels.to(mpi.alpha.dtype).unsqueeze(0)
     votes = torch.zeros(mpi.shape, dtype=mpi.alpha.dtype, device=mpi.device)
     weight = torch.zeros_like(votes)
-    rendered = [mpi.render(camera, m, backend=backend)[0][0].cpu().numpy() for camera, _ in views]
+    operators = operators or [mpi.operator(camera, backend=backend) for camera, _ in views]
+    rendered = [op.render(m)[0].cpu().numpy() for op in operators]
 
     def refine(i: int) -> np.ndarray:
         camera, image = views[i]
-        strokes = scribbled[1] if scribbled is not None and camera.same_as(scribbled[0]) else None
+        strokes = next((s for c, s in scribbled or [] if camera.same_as(c)), None)
         mask = refine_mask(image, rendered[i], strokes, band, core, iterations, seed, size=size)
         kept = rendered[i] >= 0.5
         if agreement > 0 and (mask & kept).sum() < agreement * max((mask | kept).sum(), 1):
@@ -114,9 +131,9 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
     # GrabCut runs on the CPU and releases the GIL: the views are refined in parallel.
     with ThreadPoolExecutor(max_workers=max(1, min(len(views), os.cpu_count() or 1))) as pool:
         refined = list(pool.map(refine, range(len(views))))
-    for (camera, _), mask in zip(views, refined, strict=True):
+    for op, mask in zip(operators, refined, strict=True):
         pixels = torch.stack([torch.from_numpy(mask), torch.ones(mask.shape, dtype=torch.bool)])
-        splat = mpi.splat(camera, pixels.to(mpi.device), backend=backend)
+        splat = op.splat(pixels.to(mpi.device))
         votes += splat[0]
         weight += splat[1]
     vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)

@@ -91,8 +91,9 @@ def pairwise_edges(mpi: MPI, features: torch.Tensor, smoothness: float, sigma: f
     return edges
 
 
-def scribble_distances(mpi: MPI, lifted: Lifted, *, backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Metric distance (in lateral voxel units) of every voxel to the nearest fg and bg scribble voxel."""
+def seed_distance(mpi: MPI, seeds_index: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
+    """(D, H', W') metric distance (in lateral voxel units) of every voxel to the nearest of the seed voxels
+    ``seeds_index`` (N, 3) (d, y, x)."""
     _, unit = voxel_spacing(mpi)
     d, h, w = mpi.shape
     dev = mpi.device
@@ -101,12 +102,15 @@ def scribble_distances(mpi: MPI, lifted: Lifted, *, backend: str | None = None) 
         torch.arange(h, dtype=torch.float32, device=dev),
         torch.arange(w, dtype=torch.float32, device=dev),
     )
-    out = []
-    for seeds_index in (lifted.foreground, lifted.background):
-        seeds = torch.zeros(mpi.shape, dtype=torch.bool, device=dev)
-        seeds[tuple(seeds_index.T)] = True
-        out.append(nk.distance_to_seeds(seeds, *coords, backend=backend))
-    return out[0], out[1]
+    seeds = torch.zeros(mpi.shape, dtype=torch.bool, device=dev)
+    seeds[tuple(seeds_index.T)] = True
+    return nk.distance_to_seeds(seeds, *coords, backend=backend)
+
+
+def scribble_distances(mpi: MPI, lifted: Lifted, *, backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Metric distance (in lateral voxel units) of every voxel to the nearest fg and bg scribble voxel."""
+    return (seed_distance(mpi, lifted.foreground, backend=backend),
+            seed_distance(mpi, lifted.background, backend=backend))
 
 
 def incident_weight(edges: torch.Tensor) -> torch.Tensor:
@@ -193,16 +197,50 @@ def _fold(fg: torch.Tensor, bg: torch.Tensor, axis: int, index: int, weight: tor
     face_bg += torch.where(neighbour_fg, weight, 0)  # neighbour fg: labelling p bg cuts the edge
 
 
+class EnergyTerms:
+    """The parts of the energy that the classifier does not change, kept between cuts of one MPI: the
+    pairwise edges (fixed by the volume and the settings) and each kind's scribble distances
+    (recomputed only when that kind's lifted voxels change). A selection cuts twice (before and after
+    the multi-view refinement) on the same strokes, and a correction adds strokes of one kind only.
+    """
+
+    def __init__(self, mpi: MPI, config: PostprocessConfig | None = None, *, backend: str | None = None):
+        self.mpi, self.config, self.backend = mpi, config or PostprocessConfig(), backend
+        self._edges: torch.Tensor | None = None
+        self._distances: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}  # kind -> (seeds, distance)
+
+    @property
+    def edges(self) -> torch.Tensor:
+        if self._edges is None:
+            self._edges = pairwise_edges(self.mpi, ibr_features(self.mpi), self.config.smoothness, self.config.sigma)
+        return self._edges
+
+    def distances(self, lifted: Lifted) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`scribble_distances` of ``lifted``, reusing a kind whose seed voxels did not change."""
+        out = []
+        for kind, seeds in (("foreground", lifted.foreground), ("background", lifted.background)):
+            known = self._distances.get(kind)
+            if known is None or not torch.equal(known[0], seeds):
+                known = (seeds, seed_distance(self.mpi, seeds, backend=self.backend))
+                self._distances[kind] = known
+            out.append(known[1])
+        return out[0], out[1]
+
+    def costs(self, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor):
+        """``(cost_fg, cost_bg, edges)`` of the energy in the module docstring."""
+        config, width = self.config, self.mpi.shape[2]
+        d_fg, d_bg = self.distances(lifted)
+        lam = config.falloff * width  # in lateral voxel units, like the distances
+        cost_fg = config.w1 * unary_fg + config.w2 * torch.exp(-d_bg / lam)
+        if config.far > 0:  # voxels far from every foreground stroke need the classifier's evidence
+            cost_fg = cost_fg + config.far * (d_fg / (config.far_range * width)).clamp(max=1)
+        cost_bg = config.w1 * unary_bg + config.w2 * torch.exp(-d_fg / lam)
+        return cost_fg, cost_bg, self.edges
+
+
 def _energy_terms(mpi: MPI, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor,
                   config: PostprocessConfig, backend: str | None):
-    d_fg, d_bg = scribble_distances(mpi, lifted, backend=backend)
-    lam = config.falloff * mpi.shape[2]  # in lateral voxel units, like the distances
-    cost_fg = config.w1 * unary_fg + config.w2 * torch.exp(-d_bg / lam)
-    if config.far > 0:  # voxels far from every foreground stroke need the classifier's evidence
-        cost_fg = cost_fg + config.far * (d_fg / (config.far_range * mpi.shape[2])).clamp(max=1)
-    cost_bg = config.w1 * unary_bg + config.w2 * torch.exp(-d_fg / lam)
-    edges = pairwise_edges(mpi, ibr_features(mpi), config.smoothness, config.sigma)
-    return cost_fg, cost_bg, edges
+    return EnergyTerms(mpi, config, backend=backend).costs(lifted, unary_fg, unary_bg)
 
 
 def _solve_reduced(cost_fg, cost_bg, edges_fn, probability, config: PostprocessConfig, backend):
@@ -228,14 +266,16 @@ def _solve_reduced(cost_fg, cost_bg, edges_fn, probability, config: PostprocessC
 
 
 def refine(selection: Selection, lifted: Lifted, config: PostprocessConfig | None = None,
-           fixed_bg: torch.Tensor | None = None, *, backend: str | None = None) -> torch.Tensor:
+           fixed_bg: torch.Tensor | None = None, *, backend: str | None = None,
+           terms: EnergyTerms | None = None) -> torch.Tensor:
     """Post-process a classifier selection: (D, H', W') bool labels minimising the energy.
 
     ``fixed_bg``: voxels that must be background (e.g. empty space), a hard constraint.
+    ``terms``: the energy's stroke-only parts kept from earlier cuts of this MPI (their config wins).
     """
     p = selection.probability
-    return _minimise(selection.mpi, lifted, 1 - p, p, p, config or PostprocessConfig(), fixed_bg,
-                     selection.info, backend)
+    terms = terms or EnergyTerms(selection.mpi, config, backend=backend)
+    return _minimise(terms, lifted, 1 - p, p, p, fixed_bg, selection.info)
 
 
 def connected_to_seeds(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
@@ -282,11 +322,12 @@ def graph_cut_baseline(mpi: MPI, lifted: Lifted, config: PostprocessConfig | Non
         unary_fg[idx] = e_fg / total
         unary_bg[idx] = e_bg / total
     unary_fg, unary_bg = unary_fg.view(mpi.shape), unary_bg.view(mpi.shape)
-    return _minimise(mpi, lifted, unary_fg, unary_bg, unary_bg, config or PostprocessConfig(), fixed_bg, {}, backend)
+    return _minimise(EnergyTerms(mpi, config, backend=backend), lifted, unary_fg, unary_bg, unary_bg, fixed_bg, {})
 
 
-def _minimise(mpi, lifted, unary_fg, unary_bg, probability, config, fixed_bg, info, backend):
-    cost_fg, cost_bg, edges = _energy_terms(mpi, lifted, unary_fg, unary_bg, config, backend)
+def _minimise(terms: EnergyTerms, lifted, unary_fg, unary_bg, probability, fixed_bg, info):
+    config, backend = terms.config, terms.backend
+    cost_fg, cost_bg, edges = terms.costs(lifted, unary_fg, unary_bg)
     if config.downsample <= 1 and config.planes <= 0:
         labels, result, stats = solve(cost_fg, cost_bg, edges, fixed_bg, backend=backend)
     else:

@@ -78,14 +78,18 @@ class Scribbles:
     def size(self) -> tuple[int, int]:
         return self.positive.shape  # type: ignore[return-value]
 
-    def check(self, size: tuple[int, int]) -> None:
-        """Raise a clear ``ValueError`` unless these scribbles can drive a selection in a view of ``size``."""
+    def check(self, size: tuple[int, int], *, both: bool = True) -> None:
+        """Raise a clear ``ValueError`` unless these scribbles can drive a selection in a view of ``size``
+        (``both``: on their own, with strokes of both kinds; else as one of several views, with a stroke
+        of either kind)."""
         if self.size != tuple(size):
             raise ValueError(f"scribble images are {self.size[0]}x{self.size[1]} (HxW) but the view is "
                              f"{size[0]}x{size[1]}")
-        if not self.positive.any():
+        if not both and not (self.positive.any() or self.negative.any()):
+            raise ValueError("the scribbles of this view are empty: draw at least one stroke")
+        if both and not self.positive.any():
             raise ValueError("the foreground scribbles are empty: draw at least one foreground (pos) stroke")
-        if not self.negative.any():
+        if both and not self.negative.any():
             raise ValueError("the background scribbles are empty: draw at least one background (neg) stroke")
         both = self.positive & self.negative
         if both.any():

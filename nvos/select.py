@@ -1,16 +1,24 @@
-"""The selection pipeline: scribbles on a view -> a per-voxel selection of the MPI.
+"""The selection pipeline: strokes on one or several views -> a per-voxel selection of the MPI.
 
-1. Lift: each scribble pixel goes to the voxel of largest rendering weight ``T·α`` along its
-   ray (or, the paper's rule, the first voxel after which the transmittance is below γ);
-   pixels whose ray is (nearly) empty are dropped.
+1. Lift: each view's stroke pixels go to the voxel of largest rendering weight ``T·α`` along
+   their rays in that view's camera (or, the paper's rule, the first voxel after which the
+   transmittance is below γ); pixels whose ray is (nearly) empty are dropped. The views' voxels
+   are united; a voxel reached by strokes of both kinds is dropped from both.
 2. Features ``v_IBR`` + ``v_XYZ`` (+ ``v_MVS`` when given) per voxel (:mod:`nvos.features`).
 3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
    are background: nothing there renders.
 5. Optional post-processing (graph cut), when available.
 6. With the capture's photos: multi-view refinement (:mod:`nvos.multiview`): the selection
-   rendered into the nearest views, refined against each photo, voted back into the voxels,
-   and cut again.
+   rendered into every stroked capture view and the views nearest them, refined against each
+   photo (strokes definite), voted back into the voxels, and cut again.
+
+Corrections: a :class:`Selector` keeps what the next selection of its MPI can reuse — each
+stroked view's lift surface, each refined view's rendering operator, the cut's pairwise edges
+and per-kind scribble distances — and, when the new strokes contain the previous ones (strokes
+were added, as a correction does), starts the classifier from the previous one
+(``update_steps`` Adam steps on all strokes instead of the held-out run and a retraining).
+:func:`select` is one selection by a fresh :class:`Selector`.
 
 A :class:`Selection` renders its mask and cut-out into any camera and saves to ``.npz``.
 """
@@ -18,7 +26,7 @@ A :class:`Selection` renders its mask and cut-out into any camera and saves to `
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -27,16 +35,17 @@ import torch
 from tqdm.auto import tqdm
 
 from .camera import Camera
-from .classifier import predict, train_classifier
+from .classifier import VoxelMLP, predict, train_classifier
 from .config import option
 from .features import VoxelFeatures, parse_features
 from .multiview import multiview_votes, nearest_photos
-from .postprocess import PostprocessConfig, connected_to_seeds, refine
+from .postprocess import EnergyTerms, PostprocessConfig, connected_to_seeds, refine
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
-from .volume import MPI
+from .volume import MPI, RenderingOperator
 
-__all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "lift", "select"]
+__all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "Selector", "Strokes", "lift",
+           "lift_views", "select"]
 
 
 @dataclass
@@ -52,13 +61,16 @@ class SelectConfig:
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     min_alpha: float = option(1e-3, "voxels more transparent than this are empty: background, not classified")
     max_steps: int = option(400, "classifier: most Adam steps (a 10%% held-out split picks the number)")
+    update_steps: int = option(100, "corrections: when the strokes only grew since the last selection, the "
+                                    "classifier starts from the last one and trains this many Adam steps on all "
+                                    "strokes (no held-out run); 0: train afresh every time")
     lr: float = option(1e-3, "classifier: Adam learning rate")
     seed: int = option(0, "classifier initialisation and held-out split")
     precision: str = option("float32", "classifier inference: float32, or bfloat16 / float16 autocast (fast path)")
     cuda_graph: bool = option(True, "classifier training on a GPU: replay each step as one captured CUDA graph")
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
     connected: bool = option(True, "keep only the parts of the selection 6-connected to a foreground stroke's voxels")
-    refine_views: int = option(8, "multi-view refinement: capture views (the scribbled one and the nearest others) "
+    refine_views: int = option(8, "multi-view refinement: capture views (the stroked ones and the nearest others) "
                                   "whose photos refine the selection when photos are given; 0: off")
     refine_band: float = option(0.15, "multi-view refinement: beyond this share of the image's short side around "
                                       "the rendered mask, pixels are definite background")
@@ -78,6 +90,21 @@ class SelectConfig:
 #: How a stroke pixel finds its voxel (``SelectConfig.lift``).
 LIFT_RULES = ("weight", "first-surface")
 
+#: Strokes on several views: (the camera they were drawn in, its scribbles) per view.
+Strokes = Sequence[tuple[Camera, Scribbles]]
+
+
+def surface_planes(mpi: MPI, camera: Camera, gamma: float = 0.01, *, rule: str = "weight", min_opacity: float = 0.5,
+                   backend: str | None = None) -> torch.Tensor:
+    """(H, W) int64 (CPU): the plane each pixel of ``camera`` lifts to by ``rule`` (:func:`lift`), −1 for a ray
+    through empty space."""
+    if rule == "weight":
+        weights = mpi.rendering_weights(camera, backend=backend)
+        return torch.where(weights.sum(0) >= min_opacity, weights.argmax(dim=0), -1).cpu()
+    if rule == "first-surface":
+        return mpi.first_surface(camera, gamma, backend=backend).long().cpu()
+    raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
+
 
 def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, rule: str = "weight",
          min_opacity: float = 0.5, backend: str | None = None) -> Lifted:
@@ -95,40 +122,64 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
         ValueError: wrong scribble size, empty scribbles, unknown rule, or every scribble of a kind
         in empty space.
     """
-    scribbles.check(camera.size)
-    if rule == "weight":
-        weights = mpi.rendering_weights(camera, backend=backend)
-        first = weights.argmax(dim=0)
-        first = torch.where(weights.sum(0) >= min_opacity, first, -1).cpu()
-        empty_rule = f"rays with opacity < {min_opacity}"
-    elif rule == "first-surface":
-        first = mpi.first_surface(camera, gamma, backend=backend).cpu()
-        empty_rule = f"no voxel along their rays reaches transmittance < {gamma}"
-    else:
+    return lift_views(mpi, [(camera, scribbles)], gamma, rule=rule, min_opacity=min_opacity, backend=backend)
+
+
+def lift_views(mpi: MPI, strokes: Strokes, gamma: float = 0.01, *, rule: str = "weight", min_opacity: float = 0.5,
+               backend: str | None = None, surfaces: Callable[[Camera], torch.Tensor] | None = None) -> Lifted:
+    """:func:`lift` of every view's strokes, united: a voxel reached by both kinds (from any views) is dropped.
+
+    One view must carry strokes of both kinds; of several, each needs one stroke of either kind and all
+    of them together both kinds (a correction on another view is one stroke).
+
+    Args:
+        strokes: (camera, scribbles drawn in it) per view.
+        surfaces: ``camera -> (H, W)`` :func:`surface_planes` (a cache of them); default: computed.
+
+    Raises:
+        ValueError: no views, a scribble image of the wrong size, a view without strokes, no stroke of a
+        kind over all views, an unknown rule, or every stroke pixel of a kind in empty space.
+    """
+    if rule not in LIFT_RULES:
         raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
-    reference = mpi.is_reference(camera)
-    H = None if reference else mpi.H_mpi_from_cam(camera).double().cpu()
+    if not strokes:
+        raise ValueError("no strokes: give at least one (camera, scribbles) view")
+    for camera, scribbles in strokes:
+        scribbles.check(camera.size, both=len(strokes) == 1)
+    empty_rule = (f"rays with opacity < {min_opacity}" if rule == "weight"
+                  else f"no voxel along their rays reaches transmittance < {gamma}")
     d_planes, h, w = mpi.shape
-    keys, dropped = {}, {}
-    for kind, mask in (("foreground", scribbles.positive), ("background", scribbles.negative)):
-        v, u = np.nonzero(mask)
-        d = first[v, u]
-        hit = d >= 0
-        dropped[kind] = int((~hit).sum())
-        if not hit.any():
-            raise ValueError(f"all {len(v)} {kind} scribble pixels hit empty space ({empty_rule}); "
+    keys: dict[str, list[torch.Tensor]] = {"foreground": [], "background": []}
+    drawn, dropped = {"foreground": 0, "background": 0}, {"foreground": 0, "background": 0}
+    for camera, scribbles in strokes:
+        first = surfaces(camera) if surfaces else surface_planes(mpi, camera, gamma, rule=rule,
+                                                                  min_opacity=min_opacity, backend=backend)
+        reference = mpi.is_reference(camera)
+        H = None if reference else mpi.H_mpi_from_cam(camera).double().cpu()
+        for kind, mask in (("foreground", scribbles.positive), ("background", scribbles.negative)):
+            v, u = np.nonzero(mask)
+            d = first[v, u]
+            hit = d >= 0
+            drawn[kind] += len(v)
+            dropped[kind] += int((~hit).sum())
+            d, u, v = d[hit], torch.from_numpy(u)[hit], torch.from_numpy(v)[hit]
+            if reference:
+                x, y = u + mpi.offset, v + mpi.offset
+            else:
+                p = H[d] @ torch.stack([u.double(), v.double(), torch.ones_like(u, dtype=torch.float64)],
+                                       1).unsqueeze(-1)
+                x, y = (p[:, 0, 0] / p[:, 2, 0]).round().long(), (p[:, 1, 0] / p[:, 2, 0]).round().long()
+                x, y = x.clamp(0, w - 1), y.clamp(0, h - 1)
+            keys[kind].append((d.long() * h + y.long()) * w + x.long())
+    for kind, name in (("foreground", "pos"), ("background", "neg")):
+        if drawn[kind] == 0:
+            raise ValueError(f"the {kind} scribbles are empty on every view: draw at least one {kind} ({name}) stroke")
+        if drawn[kind] == dropped[kind]:
+            raise ValueError(f"all {drawn[kind]} {kind} scribble pixels hit empty space ({empty_rule}); "
                              f"draw them on the object / scene content")
-        d, u, v = d[hit], torch.from_numpy(u)[hit], torch.from_numpy(v)[hit]
-        if reference:
-            x, y = u + mpi.offset, v + mpi.offset
-        else:
-            p = H[d] @ torch.stack([u.double(), v.double(), torch.ones_like(u, dtype=torch.float64)], 1).unsqueeze(-1)
-            x, y = (p[:, 0, 0] / p[:, 2, 0]).round().long(), (p[:, 1, 0] / p[:, 2, 0]).round().long()
-            x, y = x.clamp(0, w - 1), y.clamp(0, h - 1)
-        # Flat voxel indices, sorted and unique: the (d, y, x) order, far cheaper than unique(dim=0).
-        keys[kind] = torch.unique((d.long() * h + y.long()) * w + x.long())
+    # Flat voxel indices, sorted and unique: the (d, y, x) order, far cheaper than unique(dim=0).
+    fg_keys, bg_keys = (torch.unique(torch.cat(keys[k])) for k in ("foreground", "background"))
     # A voxel reached by both kinds of strokes is ambiguous: drop it from both.
-    fg_keys, bg_keys = keys["foreground"], keys["background"]
     both_fg, both_bg = torch.isin(fg_keys, bg_keys), torch.isin(bg_keys, fg_keys)
     fg_keys, bg_keys = fg_keys[~both_fg], bg_keys[~both_bg]
     if len(fg_keys) == 0:
@@ -137,112 +188,208 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
     def voxels(k: torch.Tensor) -> torch.Tensor:
         return torch.stack([k // (h * w), k // w % h, k % w], 1)
 
-    fg, bg = voxels(fg_keys), voxels(bg_keys)
-    return Lifted(fg.to(mpi.device), bg.to(mpi.device), dropped)
+    return Lifted(voxels(fg_keys).to(mpi.device), voxels(bg_keys).to(mpi.device), dropped)
 
 
-def select(mpi: MPI, scribbles: Scribbles, camera: Camera | None = None, config: SelectConfig | None = None,
-           mvs: torch.Tensor | None = None, postprocess_config: PostprocessConfig | None = None,
-           on_stage: Callable[[str, int, int], None] | None = None,
-           photos: list[tuple[Camera, np.ndarray]] | None = None) -> Selection:
-    """Select the object the scribbles mark.
+def as_strokes(scribbles: Scribbles | Strokes, camera: Camera | None, mpi: MPI) -> list[tuple[Camera, Scribbles]]:
+    """Strokes on several views from either form :func:`select` takes (one view's scribbles with its
+    camera, default the MPI's reference camera; or a list of (camera, scribbles))."""
+    if isinstance(scribbles, Scribbles):
+        return [(camera or mpi.camera, scribbles)]
+    if camera is not None:
+        raise ValueError("camera is for one view's scribbles; strokes on several views carry their own cameras")
+    views = list(scribbles)
+    for i, view in enumerate(views):
+        if not (isinstance(view, tuple | list) and len(view) == 2 and isinstance(view[0], Camera)
+                and isinstance(view[1], Scribbles)):
+            raise ValueError(f"strokes[{i}] must be a (Camera, Scribbles) pair, got {type(view).__name__}")
+    return [(c, s) for c, s in views]
+
+
+def _contains(strokes: Strokes, earlier: Strokes) -> bool:
+    """Whether every stroke pixel of ``earlier`` is still in ``strokes``, with its kind, on the same view."""
+    def covered(camera: Camera, old: Scribbles) -> bool:
+        return any(c.same_as(camera) and s.size == old.size and not (old.positive & ~s.positive).any()
+                   and not (old.negative & ~s.negative).any() for c, s in strokes)
+
+    return all(covered(c, s) for c, s in earlier)
+
+
+class Selector:
+    """Selections of one MPI from strokes on any number of views; each :meth:`select` reuses the work of
+    the ones before (module docstring, "Corrections").
 
     Args:
         mpi: the scene volume.
-        scribbles: strokes drawn on ``camera``'s view.
+        config: settings (defaults: :class:`SelectConfig`).
+        mvs: optional multi-view feature volume (C, D, H', W') or sampler, for the ``mvs`` feature.
+        postprocess_config: energy weights of the graph cut (when ``config.postprocess``).
+        photos: optional capture views as (camera, (H, W, 3) photo in [0, 1]) for the multi-view
+            refinement (:mod:`nvos.multiview`); never a view held out for scoring.
+    """
+
+    def __init__(self, mpi: MPI, config: SelectConfig | None = None, *, mvs: torch.Tensor | None = None,
+                 postprocess_config: PostprocessConfig | None = None,
+                 photos: list[tuple[Camera, np.ndarray]] | None = None):
+        self.mpi = mpi
+        self.config = config or SelectConfig()
+        self.use = parse_features(self.config.features)
+        if "mvs" in self.use and mvs is None:
+            raise ValueError("features include 'mvs' but no multi-view feature volume was given")
+        self.features = VoxelFeatures(mpi, self.use, mvs)
+        self.photos = list(photos or [])
+        self.postprocess_config = postprocess_config or PostprocessConfig()
+        self.terms = EnergyTerms(mpi, self.postprocess_config, backend=self.config.backend)
+        self.empty = mpi.alpha < self.config.min_alpha  # empty voxels stay background: nothing there renders
+        self.occupied = torch.nonzero(~self.empty.reshape(-1)).flatten()
+        self._surfaces: list[tuple[Camera, torch.Tensor]] = []
+        self._operators: list[tuple[Camera, RenderingOperator]] = []
+        self._last: tuple[list[tuple[Camera, Scribbles]], VoxelMLP] | None = None
+
+    def surface(self, camera: Camera) -> torch.Tensor:
+        """:func:`surface_planes` of ``camera`` by the configured rule, computed once per camera."""
+        c = self.config
+        return _cached(self._surfaces, camera, lambda: surface_planes(
+            self.mpi, camera, c.gamma, rule=c.lift, backend=c.backend))
+
+    def operator(self, camera: Camera) -> RenderingOperator:
+        """:meth:`MPI.operator` of ``camera``, built once per camera."""
+        return _cached(self._operators, camera, lambda: self.mpi.operator(camera, backend=self.config.backend))
+
+    def select(self, strokes: Scribbles | Strokes, camera: Camera | None = None,
+               on_stage: Callable[[str, int, int], None] | None = None) -> Selection:
+        """Select the object the strokes mark: one view's ``Scribbles`` drawn in ``camera`` (default: the
+        MPI's reference camera), or a list of (camera, scribbles) per view.
+
+        ``on_stage`` is called as ``on_stage(name, done, total)`` after each stage (progress for UIs).
+        """
+        strokes = as_strokes(strokes, camera, self.mpi)
+        config, mpi = self.config, self.mpi
+        photos = nearest_photos(self.photos, [c for c, _ in strokes], config.refine_views) \
+            if self.photos and config.refine_views > 0 else []
+        timings: dict[str, float] = {}
+        cleans = config.postprocess or config.connected
+        total = 4 + int(cleans) + (1 + int(cleans)) * bool(photos)
+        stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
+
+        def stage(name: str, t0: float) -> float:
+            if mpi.device.type == "cuda":
+                torch.cuda.synchronize(mpi.device)  # stage times must include the GPU's work
+            timings[name] = time.perf_counter() - t0
+            stages.set_postfix_str(name)
+            stages.update(1)
+            if on_stage:
+                on_stage(name, len(timings), total)
+            return time.perf_counter()
+
+        t = time.perf_counter()
+        # Per view: what its photo is refined with (strokes and what they fence off, module nvos.multiview),
+        # and what is lifted (the strokes and a sample of what they fence off, as background).
+        definite, lifted_views = [], []
+        for cam, scribbles in strokes:
+            if config.fenced > 0 and scribbles.positive.any() and scribbles.negative.any():
+                drawn = int(scribbles.positive.sum() + scribbles.negative.sum())
+                fenced = scribbles.fenced_off()
+                definite.append((cam, Scribbles(scribbles.positive, scribbles.negative | fenced, scribbles.view)))
+                scribbles = scribbles.with_fenced_background(round(config.fenced * drawn), config.seed, fenced)
+            else:
+                definite.append((cam, scribbles))
+            lifted_views.append((cam, scribbles))
+        lifted = lift_views(mpi, lifted_views, config.gamma, rule=config.lift, backend=config.backend,
+                            surfaces=self.surface)
+        t = stage("lift", t)
+
+        index = torch.cat([lifted.foreground, lifted.background])
+        labels = torch.cat([torch.ones(len(lifted.foreground)), torch.zeros(len(lifted.background))]).to(mpi.device)
+        x = self.features.at(index)
+        t = stage("features", t)
+
+        warm = self._last is not None and config.update_steps > 0 and _contains(strokes, self._last[0])
+        net, report = train_classifier(x, labels, max_steps=config.update_steps if warm else config.max_steps,
+                                       lr=config.lr, seed=config.seed, cuda_graph=config.cuda_graph,
+                                       init=self._last[1] if warm else None)
+        t = stage("train", t)
+
+        occupied = self.occupied
+        probability = torch.zeros(mpi.shape, dtype=torch.float32, device=mpi.device)
+        with tqdm(total=len(occupied), desc="classify voxels", unit="vox", unit_scale=True,
+                  disable=not config.progress, leave=False) as bar:
+            probability.view(-1)[occupied] = predict(net, self.features.flat, occupied, progress=bar.update,
+                                                     precision=config.precision)
+        t = stage("inference", t)
+
+        info: dict[str, Any] = dict(
+            features=list(self.use), config=asdict(config), timings=timings, train=asdict(report),
+            scribble_voxels={"foreground": len(lifted.foreground), "background": len(lifted.background)},
+            scribble_pixels_in_empty_space=lifted.dropped, occupied_voxels=len(occupied),
+            strokes=[{"view": s.view, "foreground_pixels": int(s.positive.sum()),
+                      "background_pixels": int(s.negative.sum())} for _, s in strokes],
+            update={"warm_start": warm},
+        )
+        selection = Selection(mpi, probability, probability > 0.5, info, strokes=strokes)
+
+        def clean() -> None:  # the graph cut, then only what the foreground strokes reach
+            if config.postprocess:
+                selection.labels = refine(selection, lifted, fixed_bg=self.empty, terms=self.terms)
+            if config.connected:
+                selection.labels = connected_to_seeds(selection.labels, lifted.foreground)
+
+        if cleans:
+            clean()
+            t = stage("postprocess", t)
+        if config.postprocess:
+            info["postprocess"] = asdict(self.postprocess_config)
+        if photos:
+            vote, weight, _ = multiview_votes(mpi, selection.labels, photos, definite, band=config.refine_band,
+                                              core=config.refine_core, iterations=config.refine_iterations,
+                                              agreement=config.refine_agreement, size=config.refine_size,
+                                              seed=config.seed, backend=config.backend,
+                                              operators=[self.operator(c) for c, _ in photos])
+            seen = weight >= config.refine_min_weight
+            selection.probability = torch.where(seen & ~self.empty, vote.float(), probability)
+            selection.labels = (selection.probability > 0.5) & ~self.empty
+            info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum())}
+            t = stage("multiview", t)
+            if cleans:
+                clean()
+                t = stage("postprocess_multiview", t)
+        stages.close()
+        info["selected_voxels"] = int(selection.labels.sum())
+        self._last = (strokes, net)
+        return selection
+
+
+def _cached(cache: list, camera: Camera, make: Callable[[], Any]) -> Any:
+    """The value kept for ``camera`` in ``cache`` ((camera, value) pairs), made and kept when there is none."""
+    for c, value in cache:
+        if c.same_as(camera):
+            return value
+    value = make()
+    cache.append((camera, value))
+    return value
+
+
+def select(mpi: MPI, scribbles: Scribbles | Strokes, camera: Camera | None = None, config: SelectConfig | None = None,
+           mvs: torch.Tensor | None = None, postprocess_config: PostprocessConfig | None = None,
+           on_stage: Callable[[str, int, int], None] | None = None,
+           photos: list[tuple[Camera, np.ndarray]] | None = None) -> Selection:
+    """Select the object the strokes mark (one :meth:`Selector.select`; keep a :class:`Selector` for corrections).
+
+    Args:
+        mpi: the scene volume.
+        scribbles: strokes drawn on ``camera``'s view, or strokes on several views: a list of
+            (camera, scribbles) pairs (``camera`` then stays ``None``).
         camera: the view the scribbles were drawn on (default: the MPI's reference camera).
         config: settings (defaults: :class:`SelectConfig`).
         mvs: optional multi-view feature volume (C, D, H', W') for the ``mvs`` feature.
         postprocess_config: energy weights of the graph cut (when ``config.postprocess``).
         on_stage: called as ``on_stage(name, done, total)`` after each stage (progress for UIs).
-        photos: optional capture views as (camera, (H, W, 3) photo in [0, 1]) — the scribbled view's
+        photos: optional capture views as (camera, (H, W, 3) photo in [0, 1]) — the stroked views'
             among them — for the multi-view refinement (:mod:`nvos.multiview`); never a view held
             out for scoring.
 
     Returns:
-        A :class:`Selection`.
+        A :class:`Selection` (its ``strokes``: every view's strokes).
     """
-    config = config or SelectConfig()
-    camera = camera or mpi.camera
-    use = parse_features(config.features)
-    if "mvs" in use and mvs is None:
-        raise ValueError("features include 'mvs' but no multi-view feature volume was given")
-    photos = nearest_photos(photos, camera, config.refine_views) if photos and config.refine_views > 0 else []
-    timings: dict[str, float] = {}
-    cleans = config.postprocess or config.connected
-    total = 4 + int(cleans) + (1 + int(cleans)) * bool(photos)
-    stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
-
-    def stage(name: str, t0: float) -> float:
-        if mpi.device.type == "cuda":
-            torch.cuda.synchronize(mpi.device)  # stage times must include the GPU's work
-        timings[name] = time.perf_counter() - t0
-        stages.set_postfix_str(name)
-        stages.update(1)
-        if on_stage:
-            on_stage(name, len(timings), total)
-        return time.perf_counter()
-
-    t = time.perf_counter()
-    definite = scribbles  # what the scribbled view's photo is refined with (module nvos.multiview)
-    if config.fenced > 0:
-        drawn = int(scribbles.positive.sum() + scribbles.negative.sum())
-        fenced = scribbles.fenced_off()
-        definite = Scribbles(scribbles.positive, scribbles.negative | fenced, scribbles.view)
-        scribbles = scribbles.with_fenced_background(round(config.fenced * drawn), config.seed, fenced)
-    lifted = lift(mpi, scribbles, camera, config.gamma, rule=config.lift, backend=config.backend)
-    t = stage("lift", t)
-
-    feats = VoxelFeatures(mpi, use, mvs)
-    index = torch.cat([lifted.foreground, lifted.background])
-    labels = torch.cat([torch.ones(len(lifted.foreground)), torch.zeros(len(lifted.background))]).to(mpi.device)
-    x = feats.at(index)
-    t = stage("features", t)
-
-    net, report = train_classifier(x, labels, max_steps=config.max_steps, lr=config.lr, seed=config.seed,
-                                   cuda_graph=config.cuda_graph)
-    t = stage("train", t)
-
-    occupied = torch.nonzero(mpi.alpha.reshape(-1) >= config.min_alpha).flatten()
-    probability = torch.zeros(mpi.shape, dtype=torch.float32, device=mpi.device)
-    with tqdm(total=len(occupied), desc="classify voxels", unit="vox", unit_scale=True,
-              disable=not config.progress, leave=False) as bar:
-        probability.view(-1)[occupied] = predict(net, feats.flat, occupied, progress=bar.update,
-                                                 precision=config.precision)
-    t = stage("inference", t)
-
-    info: dict[str, Any] = dict(
-        features=list(use), config=asdict(config), timings=timings, train=asdict(report),
-        scribble_voxels={"foreground": len(lifted.foreground), "background": len(lifted.background)},
-        scribble_pixels_in_empty_space=lifted.dropped, occupied_voxels=len(occupied),
-    )
-    selection = Selection(mpi, probability, probability > 0.5, info)
-    empty = mpi.alpha < config.min_alpha  # empty voxels stay background: nothing there renders
-
-    def clean() -> None:  # the graph cut, then only what the foreground strokes reach
-        if config.postprocess:
-            selection.labels = refine(selection, lifted, postprocess_config, empty, backend=config.backend)
-        if config.connected:
-            selection.labels = connected_to_seeds(selection.labels, lifted.foreground)
-
-    if cleans:
-        clean()
-        t = stage("postprocess", t)
-    if config.postprocess:
-        info["postprocess"] = asdict(postprocess_config or PostprocessConfig())
-    if photos:
-        vote, weight, _ = multiview_votes(mpi, selection.labels, photos, (camera, definite), band=config.refine_band,
-                                          core=config.refine_core, iterations=config.refine_iterations,
-                                          agreement=config.refine_agreement, size=config.refine_size,
-                                          seed=config.seed, backend=config.backend)
-        seen = weight >= config.refine_min_weight
-        selection.probability = torch.where(seen & ~empty, vote.float(), probability)
-        selection.labels = (selection.probability > 0.5) & ~empty
-        info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum())}
-        t = stage("multiview", t)
-        if cleans:
-            clean()
-            t = stage("postprocess_multiview", t)
-    stages.close()
-    info["selected_voxels"] = int(selection.labels.sum())
-    return selection
+    selector = Selector(mpi, config, mvs=mvs, postprocess_config=postprocess_config, photos=photos)
+    return selector.select(scribbles, camera, on_stage)

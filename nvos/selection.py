@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
+from .scribbles import Scribbles
 from .volume import MPI, load_npz, mpi_from_arrays, save_npz
 
 SELECTION_FORMAT = "nvos-selection"
@@ -42,6 +43,8 @@ class Selection:
         cameras: optional cameras of the capture (e.g. the scene's views), saved with the selection
             so exports can render per-view masks in them; ``None`` when unknown.
         camera_names: optional names of ``cameras`` (file stems of per-view exports).
+        strokes: the strokes it was selected from, (camera, scribbles) per view (``Scribbles.view``: the
+            capture view's index, −1 for a novel view); ``None`` when unknown (older files).
     """
 
     mpi: MPI
@@ -50,6 +53,7 @@ class Selection:
     info: dict[str, Any] = field(default_factory=dict)
     cameras: list[Camera] | None = None
     camera_names: list[str] | None = None
+    strokes: list[tuple[Camera, Scribbles]] | None = None
 
     def render(self, camera: Camera, *, backend: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Mask and cut-out of the selection as seen from ``camera``.
@@ -77,12 +81,15 @@ class Selection:
             **self.mpi.arrays(),
         )
         if self.cameras:  # optional arrays: files without them load as before (cameras=None)
-            arrays.update(camera_K=np.stack([c.K for c in self.cameras]),
-                          camera_R=np.stack([c.R for c in self.cameras]),
-                          camera_t=np.stack([c.t for c in self.cameras]),
-                          camera_size=np.array([c.size for c in self.cameras]))
+            arrays.update(_camera_arrays("camera", self.cameras))
             if self.camera_names:
                 arrays["camera_names"] = np.array([str(n) for n in self.camera_names])
+        if self.strokes:  # optional too: every view's camera and its masks, bit-packed one after the other
+            cameras = [c for c, _ in self.strokes]
+            arrays.update(_camera_arrays("stroke", cameras),
+                          stroke_view=np.array([s.view for _, s in self.strokes], np.int64),
+                          stroke_positive=np.packbits(np.concatenate([s.positive.ravel() for _, s in self.strokes])),
+                          stroke_negative=np.packbits(np.concatenate([s.negative.ravel() for _, s in self.strokes])))
         return save_npz(path, arrays)
 
     @staticmethod
@@ -98,12 +105,34 @@ class Selection:
         labels = torch.from_numpy(bits[:n].reshape(mpi.shape).astype(bool)).to(device)
         prob = torch.from_numpy(f["probability"].astype(np.float32)).to(device)
         info = json.loads(str(f["info"])) if "info" in f else {}
-        cameras = names = None
+        cameras = names = strokes = None
         if "camera_K" in f:
-            try:
-                cameras = [Camera(K, R, t, int(w), int(h)) for K, R, t, (h, w) in
-                           zip(f["camera_K"], f["camera_R"], f["camera_t"], f["camera_size"], strict=True)]
-            except (ValueError, TypeError) as e:
-                raise ValueError(f"{path}: invalid cameras in selection file: {e}") from None
+            cameras = _cameras_from(f, "camera", path)
             names = [str(n) for n in f["camera_names"]] if "camera_names" in f else None
-        return Selection(mpi, prob, labels, info, cameras, names)
+        if "stroke_K" in f:
+            strokes = []
+            views = _cameras_from(f, "stroke", path)
+            sizes = [c.height * c.width for c in views]
+            try:
+                masks = [np.unpackbits(f[f"stroke_{kind}"])[: sum(sizes)].astype(bool) for kind in ("positive",
+                                                                                                  "negative")]
+                starts = np.cumsum([0, *sizes])
+                for i, c in enumerate(views):
+                    pos, neg = (m[starts[i] : starts[i + 1]].reshape(c.size) for m in masks)
+                    strokes.append((c, Scribbles(pos, neg, int(f["stroke_view"][i]))))
+            except (KeyError, ValueError, IndexError) as e:
+                raise ValueError(f"{path}: invalid strokes in selection file: {e}") from None
+        return Selection(mpi, prob, labels, info, cameras, names, strokes)
+
+
+def _camera_arrays(prefix: str, cameras: list[Camera]) -> dict[str, np.ndarray]:
+    return {f"{prefix}_K": np.stack([c.K for c in cameras]), f"{prefix}_R": np.stack([c.R for c in cameras]),
+            f"{prefix}_t": np.stack([c.t for c in cameras]), f"{prefix}_size": np.array([c.size for c in cameras])}
+
+
+def _cameras_from(f: dict[str, np.ndarray], prefix: str, path) -> list[Camera]:
+    try:
+        return [Camera(K, R, t, int(w), int(h)) for K, R, t, (h, w) in
+                zip(f[f"{prefix}_K"], f[f"{prefix}_R"], f[f"{prefix}_t"], f[f"{prefix}_size"], strict=True)]
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: invalid {prefix} cameras in selection file: {e}") from None

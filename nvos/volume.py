@@ -159,6 +159,43 @@ class MPI:
             (grad,) = torch.autograd.grad(image, values, grad_outputs=pixels)
         return grad
 
+    def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None) -> RenderingOperator:
+        """:meth:`render` and :meth:`splat` into ``camera`` as one sparse linear map, built once and reused
+        (a view's rendering weights do not depend on what is rendered): see :class:`RenderingOperator`.
+        Plane samples of rendering weight ``≤ min_weight`` are left out."""
+        weights = self.rendering_weights(camera, backend=backend)  # (D, H, W)
+        _, h, w = weights.shape
+        _, hp, wp = self.shape
+        plane, v, u = torch.nonzero(weights > min_weight, as_tuple=True)
+        weight, pixel = weights[plane, v, u], v * w + u
+        if self.is_reference(camera):  # the reference rays run along the plane axis: one voxel per sample
+            voxel = (plane * hp + v + self.offset) * wp + u + self.offset
+            return RenderingOperator(camera, self.shape, pixel, voxel, weight)
+        H = self.H_mpi_from_cam(camera).double()[plane]  # (N, 3, 3)
+        p = H @ torch.stack([u.double(), v.double(), torch.ones_like(u, dtype=torch.float64)], 1).unsqueeze(-1)
+        z = p[:, 2, 0]
+        x, y = p[:, 0, 0] / z, p[:, 1, 0] / z
+        # Valid samples only, as the composite samples: 0 <= x <= W'-1, 0 <= y <= H'-1, in front of the camera.
+        valid = (z > 0) & (x >= 0) & (x <= wp - 1) & (y >= 0) & (y <= hp - 1)
+        plane, pixel, weight, x, y = plane[valid], pixel[valid], weight[valid], x[valid], y[valid]
+        x0, y0 = x.floor().long(), y.floor().long()
+        fx, fy = (x - x0).to(weight.dtype), (y - y0).to(weight.dtype)
+        pixels, voxels, weights_ = [], [], []
+        for dy, dx, b in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
+            keep = (y0 + dy < hp) & (x0 + dx < wp) & (b * weight > min_weight)  # neighbours outside: zero
+            pixels.append(pixel[keep])
+            voxels.append((plane[keep] * hp + y0[keep] + dy) * wp + x0[keep] + dx)
+            weights_.append((b * weight)[keep])
+        return RenderingOperator(camera, self.shape, torch.cat(pixels), torch.cat(voxels), torch.cat(weights_))
+
+    def fog_share(self, camera: Camera, below: float = 0.1, *, backend: str | None = None) -> float:
+        """Share of ``camera``'s rendering weight carried by voxels with α < ``below``: near 0 for a
+        volume of crisp surfaces, large for a fitted "fog" that mixes many faint voxels per ray (the
+        voxels that carry a selection's label into views where it does not belong)."""
+        seen = self.splat(camera, torch.ones(1, *camera.size), backend=backend)[0]
+        total = float(seen.sum())
+        return float(seen[self.alpha < below].sum()) / total if total > 0 else 0.0
+
     def is_reference(self, camera: Camera) -> bool:
         """Whether ``camera`` is the MPI's reference camera (its rays run along the plane axis)."""
         return self.camera.same_as(camera)
@@ -192,6 +229,48 @@ class MPI:
         """Read an MPI written by :meth:`save`; a wrong or corrupt file is a clear error."""
         f = load_npz(path, FORMAT, ["alpha", "color", "depths", "K", "R", "t", "image_size", "offset"])
         return mpi_from_arrays(f, path, device)
+
+
+@dataclass
+class RenderingOperator:
+    """Rendering into one camera as a sparse linear map of the per-voxel values.
+
+    ``render(m)[p] = Σ_k weight_k · m[voxel_k]`` over the entries ``k`` of pixel ``p``, each entry a
+    plane sample's rendering weight ``T_d α_d`` times its bilinear coefficient on one of the four
+    voxels around the sample: :meth:`MPI.render` of values with the MPI's own alpha, as a matrix.
+    :meth:`splat` is its transpose (:meth:`MPI.splat`). Entries below ``min_weight`` (of
+    :meth:`MPI.operator`) are dropped, so both agree with the composite to that tolerance per plane
+    sample. Built once per camera, the pair costs two ``index_add_`` over the entries, where the
+    composite's forward and backward each march every plane of every pixel.
+
+    Attributes:
+        camera: the camera it renders into.
+        shape: (D, H', W') of the MPI.
+        pixel, voxel: (N,) int64 flat pixel index into the (H, W) image, flat voxel index into the grid.
+        weight: (N,) float rendering weight × bilinear coefficient.
+    """
+
+    camera: Camera
+    shape: tuple[int, int, int]
+    pixel: torch.Tensor
+    voxel: torch.Tensor
+    weight: torch.Tensor
+
+    def render(self, values: torch.Tensor) -> torch.Tensor:
+        """(C, H, W) image of per-voxel ``values`` (C, D, H', W')."""
+        c = values.shape[0]
+        flat = values.reshape(c, -1).to(self.weight)
+        out = self.weight.new_zeros((c, self.camera.height * self.camera.width))
+        out.index_add_(1, self.pixel, flat[:, self.voxel] * self.weight)
+        return out.view(c, *self.camera.size)
+
+    def splat(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(C, D, H', W'): per-pixel values ``pixels`` (C, H, W) spread onto the voxels (the transpose)."""
+        c = pixels.shape[0]
+        flat = pixels.reshape(c, -1).to(self.weight)
+        out = self.weight.new_zeros((c, int(np.prod(self.shape))))
+        out.index_add_(1, self.voxel, flat[:, self.pixel] * self.weight)
+        return out.view(c, *self.shape)
 
 
 def mpi_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> MPI:
