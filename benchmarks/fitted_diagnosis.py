@@ -63,8 +63,7 @@ def main() -> int:
                                                          "median_planes_behind": float(behind.median())}
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
     for name, mpi in (("exact", exact), ("fitted", fitted)):
-        seen = mpi.splat(scene.cameras[test], torch.ones(1, *scene.cameras[test].size))[0]
-        out["fog"][name] = {"weight_share_alpha_below_0.1": float(seen[mpi.alpha < 0.1].sum() / seen.sum()),
+        out["fog"][name] = {"weight_share_alpha_below_0.1": mpi.fog_share(scene.cameras[test]),
                             "non_empty_share": float((mpi.alpha >= 0.01).float().mean())}
         mask, _ = Selection(mpi, labels.float(), labels, {}).render(scene.cameras[test])
         out["oracle_iou"][name] = mask_metrics(mask, scene.object_mask(test))["iou"]

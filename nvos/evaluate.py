@@ -57,6 +57,9 @@ from .volume import MPI
 METHODS = ("ours", *BASELINES)
 #: Fit settings that do not change the fitted MPI (left out of the cache key).
 _NOT_IN_KEY = ("progress", "eval_every")
+#: Fit settings added after the key's format, left out of the key at these values (the fit they had before
+#: they existed), so fits cached before then are still found.
+_KEY_ONLY_UNLESS = {"distortion": 0.0, "sample_color": 0.0, "c2f": "image"}
 
 
 @dataclass
@@ -98,7 +101,8 @@ def fit_settings(fit_config) -> dict[str, Any]:
     def norm(v):
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v
 
-    return {k: norm(v) for k, v in asdict(fit_config).items() if k not in _NOT_IN_KEY}
+    return {k: norm(v) for k, v in asdict(fit_config).items()
+            if k not in _NOT_IN_KEY and not (k in _KEY_ONLY_UNLESS and norm(v) == _KEY_ONLY_UNLESS[k])}
 
 
 def cache_path(spec: str, scale: float, reference_name: str, fit_config, cache_dir: str | os.PathLike) -> Path:
@@ -147,7 +151,7 @@ def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None 
     t0 = time.perf_counter()
     result = fit(scene, reference, fit_config)
     report = {"fit_seconds": time.perf_counter() - t0, "heldout_psnr": result.heldout_psnr,
-              "train_psnr": result.train_psnr, "fit": fit_settings(fit_config), "fit_info": result.info}
+              "heldout_ssim": result.heldout_ssim, "heldout_fog": result.heldout_fog, "train_psnr": result.train_psnr, "fit": fit_settings(fit_config), "fit_info": result.info}
     result.mpi.save(path)
     write_json(report_path, report)
     return result.mpi.to(device), {**report, "source": "fitted", "path": str(path)}

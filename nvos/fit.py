@@ -55,7 +55,7 @@ import nvos_kernels as nk
 
 from .camera import Camera, plane_homography
 from .config import option
-from .metrics import psnr
+from .metrics import psnr, ssim
 from .scene import Scene
 from .volume import MPI, disparity_depths
 
@@ -79,7 +79,8 @@ class FitConfig:
                              "(capped at --max-margin)")
     max_margin: int = option(200, "largest automatic margin in pixels (NeX uses 200 at 1008x756)")
     holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
-                                  "'test' = the scene's test view, 'none' = fit every view")
+                                  "'test' = the scene's test view, 'every8' = every 8th view from the first (the "
+                                  "LLFF protocol; any 'everyN'), 'none' = fit every view")
     steps: int = option(3000, "most optimisation steps in total (over all levels)")
     time_limit: float = option(AUTO, "stop after this many seconds of optimisation (0: no limit; -1: by device, "
                                      f"{AUTO_TIME_LIMIT['cpu']:.0f} s on the CPU, no limit on CUDA)")
@@ -92,6 +93,12 @@ class FitConfig:
     lr_basis: float = option(0.005, "Adam learning rate of the view-dependent coefficients")
     tv: float = option(0.005, "weight of the total-variation prior on alpha and colour (per voxel, L1, in x and y)")
     sparsity: float = option(0.0, "weight of the L1 prior on alpha (mean over voxels)")
+    distortion: float = option(0.0, "weight of the distortion prior on the reference rays (mip-NeRF 360): each ray's "
+                                    "rendering weight drawn together into one short interval, against fog")
+    sample_color: float = option(0.0, "weight of the per-sample colour loss on the reference view (DVGO): every "
+                                      "voxel's colour against the photo's pixel, by its rendering weight")
+    c2f: str = option("image", "coarse to fine: 'image' (coarse levels fit down-sampled photos) or 'grid' (coarse "
+                               "planes fitted to the full-size photos, as DVGO grows its grid)")
     prune: float = option(0.01, "alpha below this is set to 0 in the saved MPI (fog no view needs)")
     basis: int = option(0, f"NeX-style view-dependent colour terms, 0-{len(BASIS_TERMS)} "
                            f"({', '.join(BASIS_TERMS)})")
@@ -127,6 +134,8 @@ class FitConfig:
             raise ValueError(f"patch must be >= 0, got {self.patch}")
         if not 0 <= self.basis <= len(BASIS_TERMS):
             raise ValueError(f"basis must be in [0, {len(BASIS_TERMS)}], got {self.basis}")
+        if self.c2f not in ("image", "grid"):
+            raise ValueError(f"c2f must be 'image' or 'grid', got {self.c2f!r}")
         if self.init not in ("sweep", "uniform"):
             raise ValueError(f"init must be 'sweep' or 'uniform', got {self.init!r}")
         if not 0 < self.init_max_alpha < 1:
@@ -136,7 +145,7 @@ class FitConfig:
                              f"{self.cost_window}")
         if not 0 <= self.prune < 1:
             raise ValueError(f"prune must be in [0, 1), got {self.prune}")
-        for name in ("lr_alpha", "lr_color", "lr_basis", "tv", "sparsity"):
+        for name in ("lr_alpha", "lr_color", "lr_basis", "tv", "sparsity", "distortion", "sample_color"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -148,6 +157,9 @@ class FitResult:
     Attributes:
         mpi: the fitted MPI (``color`` holds base RGB, then the view-dependent coefficients).
         heldout_psnr: final PSNR in dB of each held-out view at full size, by view name.
+        heldout_ssim: final SSIM of each held-out view, by view name.
+        heldout_fog: share of each held-out view's rendering weight carried by voxels with α < 0.1
+            (:meth:`MPI.fog_share`), by view name.
         train_psnr: final mean PSNR of the training views at full size.
         history: (step, level, seconds, mean held-out PSNR) at each evaluation.
         timings: seconds for loading to the device, the plane sweep, the optimisation, the final scoring.
@@ -157,6 +169,8 @@ class FitResult:
     mpi: MPI
     heldout_psnr: dict[str, float]
     train_psnr: float
+    heldout_ssim: dict[str, float] = field(default_factory=dict)
+    heldout_fog: dict[str, float] = field(default_factory=dict)
     history: list[tuple[int, int, float, float]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
@@ -200,6 +214,18 @@ def holdout_views(scene: Scene, reference: int, spec: str) -> list[int]:
         return []
     if spec == "test":
         return [] if scene.test == reference else [scene.test]
+    if spec.startswith("every"):
+        try:
+            step = int(spec[5:])
+        except ValueError:
+            step = 0
+        if step < 2:
+            raise ValueError(f"holdout {spec!r}: expected 'everyN' with N >= 2 (e.g. 'every8')")
+        views = list(range(0, len(scene), step))
+        if reference in views:
+            raise ValueError(f"holdout {spec!r} holds out the reference view {scene.names[reference]!r}: "
+                             f"choose another reference (--ref) or name the held-out views")
+        return views
     views = sorted({scene.view(s.strip()) for s in spec.split(",") if s.strip()})
     if reference in views:
         raise ValueError(f"the reference view {scene.names[reference]!r} cannot be held out")
@@ -311,25 +337,31 @@ class _Level:
     cameras: list[Camera]
     H_mpi_from_cam: torch.Tensor  # (N, D, 3, 3)
     basis: torch.Tensor  # (N, terms, h, w)
+    ref_photo: torch.Tensor  # (3, H', W') the reference photo on the planes' pixel grid (0 where it has none)
+    ref_seen: torch.Tensor  # (H', W') True where the reference photo covers the planes
 
 
-def _level(scene: Scene, plane_camera: Camera, ref_camera: Camera, depths: np.ndarray, factor: float, terms: int,
-           device: torch.device) -> _Level:
+def _level(scene: Scene, plane_camera: Camera, ref: int, depths: np.ndarray, factor: float, terms: int,
+           device: torch.device, *, full_photos: bool = False) -> _Level:
+    """One level: planes at ``factor`` of full size, photos at that size too or (``full_photos``) at full size."""
     import cv2
 
-    h, w = scene.size
-    if factor == 1:
+    pcam = plane_camera if factor == 1 else plane_camera.scaled(factor)
+    if factor == 1 or full_photos:
         cams, imgs = list(scene.cameras), scene.images
-        pcam = plane_camera
     else:
         cams = [c.scaled(factor) for c in scene.cameras]
         size = (cams[0].width, cams[0].height)
         imgs = np.stack([cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in scene.images])
-        pcam = plane_camera.scaled(factor)
     H = np.stack([np.linalg.inv(plane_homography(pcam, c, depths)) for c in cams])
-    basis = torch.stack([ray_basis(ref_camera, c, terms) for c in cams])
+    basis = torch.stack([ray_basis(scene.cameras[ref], c, terms) for c in cams])
+    # The reference rays run along the plane axis: its photo warped by any plane's homography lands on them.
+    photo = cv2.warpPerspective(np.ascontiguousarray(imgs[ref]), H[ref, 0], (pcam.width, pcam.height))
+    seen = cv2.warpPerspective(np.ones(imgs[ref].shape[:2], np.float32), H[ref, 0], (pcam.width, pcam.height)) > 0.99
     return _Level(factor, pcam, torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))).to(device),
-                  cams, torch.from_numpy(H).float().to(device), basis.to(device))
+                  cams, torch.from_numpy(H).float().to(device), basis.to(device),
+                  torch.from_numpy(np.ascontiguousarray(photo.transpose(2, 0, 1))).float().to(device),
+                  torch.from_numpy(seen).to(device))
 
 
 def _shift(H: torch.Tensor, x0: int, y0: int) -> torch.Tensor:
@@ -342,6 +374,38 @@ def _shift(H: torch.Tensor, x0: int, y0: int) -> torch.Tensor:
 def _tv(x: torch.Tensor) -> torch.Tensor:
     """Mean absolute difference of neighbours along the last two axes."""
     return (x[..., 1:, :] - x[..., :-1, :]).abs().mean() + (x[..., :, 1:] - x[..., :, :-1]).abs().mean()
+
+
+def reference_ray_weights(alpha: torch.Tensor) -> torch.Tensor:
+    """(D, H, W) rendering weight ``T_d α_d`` of every voxel along the reference rays (which run along the
+    plane axis), differentiable: ``T_d = Π_{k<d} (1 − α_k)``."""
+    T = torch.cumprod(torch.cat([torch.ones_like(alpha[:1]), 1 - alpha[:-1]]), 0)
+    return T * alpha
+
+
+def distortion_loss(weights: torch.Tensor) -> torch.Tensor:
+    """Mean over rays of mip-NeRF 360's distortion ``Σ_{i,j} w_i w_j |s_i − s_j| + ⅓ Σ_i w_i² δ`` for
+    (D, H, W) weights on D equal intervals of ``s`` in [0, 1] (plane d at ``s = (d + ½)/D``, ``δ = 1/D``;
+    the planes are uniform in disparity). Zero only for a ray whose weight sits in one voxel and is
+    small; lowest, for a given opacity, when the weight is in one short run. O(D) by prefix sums:
+    the pair term is ``2 Σ_i w_i (s_i W_{<i} − S_{<i})``.
+    """
+    d = weights.shape[0]
+    s = (torch.arange(d, device=weights.device, dtype=weights.dtype) + 0.5).view(-1, 1, 1) / d
+    ws = weights * s
+    before_w = torch.cumsum(weights, 0) - weights
+    before_ws = torch.cumsum(ws, 0) - ws
+    pairs = 2 * (ws * before_w - weights * before_ws).sum(0)
+    return (pairs + (weights**2).sum(0) / (3 * d)).mean()
+
+
+def sample_color_loss(weights: torch.Tensor, color: torch.Tensor, photo: torch.Tensor,
+                      seen: torch.Tensor) -> torch.Tensor:
+    """DVGO's per-sample colour loss on the reference rays: ``Σ_d w_d · mean_rgb (c_d − I)²`` averaged
+    over the pixels the photo covers. Mixing colours along a ray is penalised even where the mix
+    renders right; the weight moves onto the voxels that match the photo."""
+    error = ((color - photo[:, None]) ** 2).mean(0)  # (D, H, W)
+    return (weights * error).sum(0)[seen].mean()
 
 
 class _Model:
@@ -428,7 +492,8 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
     plane_camera = ref_cam.padded(margin)
     terms = config.basis
     schedule = _schedule(config)
-    levels = [_level(scene, plane_camera, ref_cam, depths, f, terms, device) for f, _, _ in schedule]
+    levels = [_level(scene, plane_camera, ref, depths, f, terms, device, full_photos=config.c2f == "grid")
+              for f, _, _ in schedule]
     timings["load"] = time.perf_counter() - t0
 
     # Start at the coarsest level.
@@ -486,6 +551,13 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
                 loss = loss + config.tv * (_tv(alpha) + _tv(values[:3]))
             if config.sparsity:
                 loss = loss + config.sparsity * alpha.mean()
+            if config.distortion or config.sample_color:
+                weights = reference_ray_weights(alpha)
+                if config.distortion:
+                    loss = loss + config.distortion * distortion_loss(weights)
+                if config.sample_color:
+                    loss = loss + config.sample_color * sample_color_loss(weights, values[:3], lv.ref_photo,
+                                                                          lv.ref_seen)
             loss.backward()
             opt.step()
             step += 1
@@ -505,7 +577,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         alpha, values = model.volumes(config.prune)
         mpi = MPI(alpha.detach().contiguous(), values.detach().contiguous(), depths, ref_cam, margin)
     full = levels[-1]
-    heldout = {scene.names[i]: _psnr_view(model, full, i, config.backend, config.prune) for i in held}
+    heldout, heldout_ssim, heldout_fog = score_views(mpi, scene, held, backend=config.backend)
     train_psnr = float(np.mean([_psnr_view(model, full, i, config.backend, config.prune) for i in train]))
     timings["score"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
@@ -515,12 +587,25 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
                                 device=str(device))
     if device.type == "cuda":
         info["peak_cuda_bytes"] = int(torch.cuda.max_memory_allocated(device))
-    return FitResult(mpi, heldout, train_psnr, history, timings, info)
+    return FitResult(mpi, heldout, train_psnr, heldout_ssim, heldout_fog, history, timings, info)
 
 
 def fit_mpi(scene: Scene, reference: int | str | None = None, config: FitConfig | None = None) -> MPI:
     """Fit an MPI in view ``reference`` to the scene's photos; see :func:`fit`."""
     return fit(scene, reference, config).mpi
+
+
+def score_views(mpi: MPI, scene: Scene, views: list[int], *, backend: str | None = None
+                ) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+    """PSNR, SSIM and fog share (:meth:`MPI.fog_share`) of a fitted MPI in each of ``views``, by view name."""
+    scores: tuple[dict[str, float], dict[str, float], dict[str, float]] = ({}, {}, {})
+    for i in views:
+        image = render_fitted(mpi, scene.cameras[i], backend=backend).cpu().numpy().transpose(1, 2, 0)
+        name = scene.names[i]
+        scores[0][name] = psnr(image, scene.images[i])
+        scores[1][name] = ssim(image, scene.images[i])
+        scores[2][name] = mpi.fog_share(scene.cameras[i], backend=backend)
+    return scores
 
 
 def _sync(device: torch.device) -> None:
@@ -584,7 +669,8 @@ def register(subparsers) -> None:
         print(budget_line(config), flush=True)
         result = fit(scene, args.ref, config)
         result.mpi.save(args.out)
-        scores = "  ".join(f"{k} {v:.2f} dB" for k, v in result.heldout_psnr.items()) or "none held out"
+        scores = "  ".join(f"{k} {v:.2f} dB (SSIM {result.heldout_ssim[k]:.3f}, fog {result.heldout_fog[k]:.2f})"
+                           for k, v in result.heldout_psnr.items()) or "none held out"
         d, hh, ww = result.mpi.shape
         print(f"fitted {d} planes x {hh}x{ww} (margin {result.info['margin']}) in {result.timings['total']:.1f} s, "
               f"{result.info['steps']} steps; held-out PSNR: {scores}; train PSNR {result.train_psnr:.2f} dB")

@@ -21,12 +21,16 @@ from nvos.fit import (
     auto_margin,
     auto_time_limit,
     budget_line,
+    distortion_loss,
     fit,
     fit_mpi,
     holdout_views,
     ray_basis,
+    reference_ray_weights,
     render_fitted,
     resolve_budget,
+    sample_color_loss,
+    score_views,
     sweep_init,
 )
 from nvos.metrics import psnr
@@ -142,6 +146,11 @@ def test_fit_with_basis_and_coarse_to_fine_runs(tiny):
         (dict(holdout="view007"), "reference view 'view007' cannot be held out"),
         (dict(holdout=",".join(f"view{i:03d}" for i in range(20) if i != 7)), "at least two training views"),
         (dict(holdout="nope"), "no view named 'nope'"),
+        (dict(holdout="every1"), "expected 'everyN' with N >= 2"),
+        (dict(holdout="everyother"), "expected 'everyN'"),
+        (dict(c2f="pyramid"), "c2f must be 'image' or 'grid'"),
+        (dict(distortion=-1), "distortion must be >= 0"),
+        (dict(sample_color=-0.1), "sample_color must be >= 0"),
     ],
 )
 def test_bad_inputs_are_clear_errors(tiny, change, message):
@@ -155,6 +164,74 @@ def test_holdout_spec(tiny):
     assert holdout_views(tiny, ref, "none") == []
     assert holdout_views(tiny, ref, "3, view001") == [1, 3]
     assert holdout_views(tiny, tiny.test, "test") == []
+    assert holdout_views(tiny, ref, "every8") == [0, 8, 16]  # the LLFF protocol (reference view007)
+    assert holdout_views(tiny, ref, "every5") == [0, 5, 10, 15]
+    with pytest.raises(ValueError, match="holds out the reference view 'view007'"):
+        holdout_views(tiny, ref, "every7")
+
+
+def test_reference_ray_weights_are_the_mpi_rendering_weights(tiny):
+    mpi = tiny.gt_mpi
+    alpha = torch.rand(mpi.shape, generator=torch.Generator().manual_seed(0)) * 0.3
+    foggy = MPI(alpha, mpi.color, mpi.depths, mpi.camera, mpi.offset)
+    o = mpi.offset
+    torch.testing.assert_close(reference_ray_weights(alpha)[:, o:-o, o:-o], foggy.rendering_weights(mpi.camera),
+                               atol=1e-6, rtol=1e-5)
+
+
+def test_distortion_loss_is_the_pairwise_formula_and_prefers_one_surface():
+    g = torch.Generator().manual_seed(1)
+    w = torch.rand(7, 3, 4, generator=g) / 7
+    d = w.shape[0]
+    s = (torch.arange(d) + 0.5) / d
+    pairs = (w[:, None] * w[None, :] * (s[:, None] - s[None, :]).abs()[..., None, None]).sum((0, 1))
+    torch.testing.assert_close(distortion_loss(w), (pairs + (w**2).sum(0) / (3 * d)).mean())
+    # The same opacity in one voxel costs less than spread over the ray, or split in two far apart.
+    one, spread, split = torch.zeros(3, 8, 1, 1)
+    one[4] = 1.0
+    spread[:] = 1.0 / 8
+    split[0] = split[7] = 0.5
+    assert distortion_loss(one) < distortion_loss(spread) < distortion_loss(split)
+    w.requires_grad_()
+    distortion_loss(w).backward()
+    assert torch.isfinite(w.grad).all()
+
+
+def test_sample_color_loss_prefers_the_voxels_matching_the_photo():
+    photo = torch.tensor([0.9, 0.1, 0.1]).view(3, 1, 1).expand(3, 2, 2)
+    color = torch.zeros(3, 2, 2, 2)
+    color[:, 0] = 0.5  # plane 0: a grey that mixes with plane 1 into the photo's colour
+    color[:, 1] = photo
+    seen = torch.ones(2, 2, dtype=torch.bool)
+    on_match, mixed = torch.zeros(2, 2, 2), torch.zeros(2, 2, 2)
+    on_match[1] = 1.0
+    mixed[:] = 0.5
+    assert sample_color_loss(on_match, color, photo, seen) == 0
+    assert sample_color_loss(mixed, color, photo, seen) > 0
+    seen[:] = False
+    seen[0, 0] = True  # only the pixels the photo covers count
+    assert sample_color_loss(mixed, color, photo, seen) == pytest.approx(float(((0.5 - photo[:, 0, 0]) ** 2).mean() / 2))
+
+
+def test_fog_share_tells_crisp_surfaces_from_fog(tiny):
+    mpi, cam = tiny.gt_mpi, tiny.cameras[tiny.test]
+    assert mpi.fog_share(cam) < 0.05
+    foggy = MPI(torch.full(mpi.shape, 0.05).index_fill(0, torch.tensor([mpi.shape[0] - 1]), 1.0), mpi.color,
+                mpi.depths, mpi.camera, mpi.offset)
+    assert foggy.fog_share(cam) > 0.5
+    psnrs, ssims, fogs = score_views(mpi, tiny, [tiny.test])
+    name = tiny.names[tiny.test]
+    assert list(psnrs) == [name] and 0 < ssims[name] <= 1 and fogs[name] == pytest.approx(mpi.fog_share(cam))
+
+
+def test_fit_scores_ssim_and_fog_and_runs_every_prior_and_schedule(tiny):
+    config = FitConfig(**{**FAST, "steps": 4, "levels": 2, "planes": 8, "distortion": 0.01, "sample_color": 0.1,
+                          "c2f": "grid"})
+    result = fit(tiny, None, config)
+    name = tiny.names[tiny.test]
+    assert set(result.heldout_ssim) == set(result.heldout_fog) == {name}
+    assert 0 <= result.heldout_fog[name] <= 1 and -1 <= result.heldout_ssim[name] <= 1
+    assert result.info["steps"] == 4 and np.isfinite(result.heldout_psnr[name])
 
 
 def test_cli_fit_runs_headless_and_writes_an_mpi(tmp_path, capsys):
