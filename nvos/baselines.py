@@ -40,10 +40,12 @@ from .camera import Camera
 from .config import option
 from .postprocess import PostprocessConfig, graph_cut_baseline, solve
 from .scribbles import Scribbles
-from .select import SelectConfig, Selection, lift
+from .select import SelectConfig, Selection, Strokes, as_strokes, lift, lift_views
 from .volume import MPI
 
 BASELINES = ("projected_scribbles", "graph_cut_2d", "grabcut", "graph_cut_3d")
+#: Baselines that run on the one scribbled photo: strokes on a second view mean nothing to them.
+SINGLE_VIEW = ("projected_scribbles", "graph_cut_2d", "grabcut")
 HARD = 1e6  # capacity of a hard constraint: far above any sum of unary and pairwise costs here
 
 
@@ -133,7 +135,7 @@ def grabcut(image: np.ndarray, scribbles: Scribbles, config: BaselineConfig | No
     return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
 
 
-def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles, camera: Camera,
+def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles | Strokes, camera: Camera | None,
                  config: BaselineConfig | None = None, *, backend: str | None = None) -> Selection:
     """One baseline by name (:data:`BASELINES`) as a :class:`Selection` of ``mpi``.
 
@@ -141,14 +143,20 @@ def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles, c
         name: which baseline.
         mpi: the scene volume.
         image: (H, W, 3) float in [0, 1], the scribbled view's photo (2D methods run on it).
-        scribbles: strokes on ``camera``'s view.
+        scribbles: strokes on ``camera``'s view, or (camera, scribbles) per view (``camera`` None); the
+            :data:`SINGLE_VIEW` methods take one view only.
         camera: the scribbled view.
 
     Returns:
         A selection; 2D methods keep their own mask on the scribbled view in ``info["mask_2d"]``.
     """
     config = config or BaselineConfig()
-    scribbles.check(camera.size)
+    strokes = as_strokes(scribbles, camera, mpi)
+    if name in SINGLE_VIEW and len(strokes) > 1:
+        raise ValueError(f"{name} runs on one photo: it cannot take strokes on {len(strokes)} views")
+    camera, scribbles = strokes[0]
+    if name != "graph_cut_3d":
+        scribbles.check(camera.size)
     t0 = time.perf_counter()
     two_d: dict[str, Callable[[], np.ndarray]] = {
         "projected_scribbles": lambda: scribbles.positive,
@@ -160,7 +168,7 @@ def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles, c
         labels = lift_mask(mpi, mask, camera, config.gamma, backend=backend)
         info = {"method": name, "mask_2d": mask}
     elif name == "graph_cut_3d":
-        lifted = lift(mpi, scribbles, camera, config.gamma, rule=config.lift, backend=backend)
+        lifted = lift_views(mpi, strokes, config.gamma, rule=config.lift, backend=backend)
         empty = mpi.alpha < SelectConfig().min_alpha  # as in ours: nothing there renders
         labels = graph_cut_baseline(mpi, lifted, PostprocessConfig(), empty, backend=backend)
         info = {"method": name}

@@ -42,7 +42,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .baselines import BASELINES, BaselineConfig, run_baseline
+from .baselines import BASELINES, SINGLE_VIEW, BaselineConfig, run_baseline
+from .corrections import run_rounds
 from .config import add_options, from_args, option
 from .demo import evaluate_view, write_view_pictures
 from .features import parse_features
@@ -51,7 +52,7 @@ from .io_utils import write_json, write_png
 from .mvs import MVSConfig, features_with_mvs
 from .scene import Scene
 from .scribbles import Scribbles, draw_scribbles, generate_scribbles, read_scribble_folder, write_scribbles
-from .select import SelectConfig, Selection, select
+from .select import SelectConfig, Selection, Selector
 from .volume import MPI
 
 METHODS = ("ours", *BASELINES)
@@ -82,6 +83,9 @@ class EvalConfig:
                                               "strokes), outline (a stroke along the object's medial axis and a "
                                               "loop around it), sparse (one short stroke of each kind)")
     methods: str = option(",".join(METHODS), "comma-separated methods to run and score")
+    rounds: int = option(0, "simulated corrections (nvos.corrections): after the selection, this many rounds of one "
+                            "corrective stroke each, on the capture view (never the test view) with the most wrong "
+                            "pixels; metrics.json records 'rounds' per method; 0: none")
     cache_dir: str | None = option(None, "where fitted MPIs are cached (default: $NVOS_CACHE_DIR, else --out)")
 
 
@@ -218,10 +222,12 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
     for name in tqdm(methods, desc="methods", disable=not select_config.progress or len(methods) < 2):
         t = time.perf_counter()
         if name == "ours":
-            selection = select(mpi, scribbles, cam_ref, select_config, mvs=mvs, photos=photos)
+            selector = Selector(mpi, select_config, mvs=mvs, photos=photos)
+            select_views = selector.select
         else:
-            selection = run_baseline(name, mpi, scene.images[ref], scribbles, cam_ref, baseline_config,
-                                     backend=backend)
+            def select_views(strokes, name=name):
+                return run_baseline(name, mpi, scene.images[ref], strokes, None, baseline_config, backend=backend)
+        selection = select_views([(cam_ref, scribbles)])
         seconds = time.perf_counter() - t
         metrics, mask, cutout = evaluate_view(selection, scene.images[test], gt_test, scene.cameras[test],
                                               backend=backend)
@@ -232,6 +238,14 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
             views = {scene.names[test]: metrics, **score(selection, scene, others, backend)}
             entry["views"] = views
             entry["all_views_mean"] = {k: float(np.mean([m[k] for m in views.values()])) for k in metrics}
+        if config.rounds > 0 and name in SINGLE_VIEW:
+            entry["rounds"] = None
+            entry["rounds_note"] = "a 2D method on the reference photo: it cannot take strokes on another view"
+        elif config.rounds > 0:
+            entry["rounds"] = [{k: r[k] for k in ("strokes", "view", "kind", "iou", "seconds")} for r in
+                               run_rounds(select_views, [(cam_ref, scribbles)], scene, test, config.rounds,
+                                          views=[v for v in scene_masks(scene) if v != test], first=selection,
+                                          backend=backend)]
         result[name] = entry
         write_view_pictures(out / name, "test", scene.images[test], gt_test, mask, cutout)
         if name == "ours":
@@ -307,6 +321,11 @@ def register(subparsers) -> None:
         print(f"{args.scene}: reference {run_info['reference_view']['name']}, test {run_info['test_view']['name']}, "
               f"MPI {run_info['mpi']['source']} {tuple(run_info['mpi']['shape'])}")
         print(format_table(result))
+        for name, entry in result.items():
+            if entry.get("rounds"):
+                print(f"{name} rounds, test IoU: " + " ".join(f"{r['iou']:.3f}" for r in entry["rounds"]))
+            elif "rounds_note" in entry:
+                print(f"{name} rounds: none ({entry['rounds_note']})")
         print(f"wrote {Path(config.out) / 'metrics.json'} and pictures")
         return 0
 

@@ -245,7 +245,7 @@ def generate_scribbles(mask: np.ndarray, seed: int = 0, *, foreground_strokes: i
     if not mask.any():
         raise ValueError("mask is empty: cannot place foreground scribbles")
     h, w = mask.shape
-    brush = brush if brush is not None else max(1, round(0.01 * np.hypot(h, w)))
+    brush = brush if brush is not None else default_brush((h, w))
     rng = np.random.default_rng(seed)
     if style == "outline":
         return _outline(mask, rng, brush, view)
@@ -293,9 +293,7 @@ def _outline(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) 
         raise _no_room()
     width = 2 * brush + 1
     margin = int(round(rng.uniform(2.0, 4.0) * width))
-    positive = np.zeros((h, w), np.uint8)
-    inner = next((m for m in (_erode(mask, brush + 1), _erode(mask, 1)) if m.any()), mask)
-    _draw(positive, _medial_stroke(_largest_component(inner)), brush)
+    positive = medial_stroke(mask, brush)
     negative = np.zeros((h, w), np.uint8)
     for pad in (margin, width, brush + 1):  # smaller margins only when the loop would leave the image
         for run in _loop_runs(_dilate(mask, pad)):
@@ -303,6 +301,23 @@ def _outline(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) 
         if (negative.astype(bool) & ~mask).any():
             break
     return _finish(positive, negative, mask, view)
+
+
+def default_brush(size: tuple[int, int]) -> int:
+    """The generator's brush radius for a view of ``size`` (H, W): about 1 % of its diagonal, at least 1."""
+    return max(1, round(0.01 * np.hypot(*size)))
+
+
+def medial_stroke(region: np.ndarray, brush: int) -> np.ndarray:
+    """(H, W) bool: one stroke of radius ``brush`` along the medial axis of ``region``'s largest component
+    (the longest skeleton path of the component eroded by the brush, so the stroke stays inside;
+    :func:`_medial_stroke`), clipped to ``region``: the ``outline`` style's foreground stroke, and a
+    corrective stroke inside a missed or false region (:mod:`nvos.corrections`)."""
+    region = np.asarray(region, dtype=bool)
+    canvas = np.zeros(region.shape, np.uint8)
+    inner = next((m for m in (_erode(region, brush + 1), _erode(region, 1)) if m.any()), region)
+    _draw(canvas, _medial_stroke(largest_component(inner)), brush)
+    return (canvas > 0) & region
 
 
 def _sparse(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) -> Scribbles:
@@ -342,7 +357,8 @@ def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel) > 0
 
 
-def _largest_component(mask: np.ndarray) -> np.ndarray:
+def largest_component(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the largest 8-connected component of ``mask`` (``mask`` itself when it has one or none)."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if n <= 2:
         return mask
