@@ -172,18 +172,25 @@ def fit_to_size(mask: np.ndarray, size: tuple[int, int], name: str = "scribble i
 
 
 def read_scribbles(positive: list[str | os.PathLike], negative: list[str | os.PathLike], view: int = 0,
-                   size: tuple[int, int] | None = None) -> Scribbles:
+                   size: tuple[int, int] | None = None, *, both: bool = True) -> Scribbles:
     """Read and unite foreground and background scribble images; check them against ``size``.
 
     With ``size``, images of another size but the view's aspect ratio are resized to it
     (:func:`fit_to_size`); another aspect ratio is a ``ValueError`` naming the file and both sizes.
+    ``both=False``: one of several views, which may carry strokes of one kind only (``size`` needed).
     """
-    if not positive:
+    if both and not positive:
         raise ValueError("no foreground scribble image given (pos_*.png)")
-    if not negative:
+    if both and not negative:
         raise ValueError("no background scribble image given (neg_*.png)")
+    if not positive and not negative:
+        raise ValueError("no scribble image given for this view (pos_*.png or neg_*.png)")
+    if not both and size is None:
+        raise ValueError("reading one kind of strokes needs the view's size")
 
     def unite(paths):
+        if not paths:
+            return np.zeros(size, bool)
         masks = [(Path(p), read_mask_image(p)) for p in paths]
         if size is not None:
             masks = [(p, fit_to_size(m, size, f"scribble image {p}")) for p, m in masks]
@@ -193,19 +200,41 @@ def read_scribbles(positive: list[str | os.PathLike], negative: list[str | os.Pa
                 raise ValueError(f"scribble image {p} is {m.shape} but {masks[0][0]} is {shape}")
         return np.logical_or.reduce([m for _, m in masks])
 
-    scribbles = Scribbles(unite(positive), unite(negative), view)
+    pos, neg = unite(positive), unite(negative)
+    if pos.shape != neg.shape:
+        raise ValueError(f"scribble images {positive[0]} ({pos.shape}) and {negative[0]} ({neg.shape}) differ in size")
+    scribbles = Scribbles(pos, neg, view)
     if size is not None:
-        scribbles.check(size)
+        scribbles.check(size, both=both)
     return scribbles
 
 
-def read_scribble_folder(folder: str | os.PathLike, view: int = 0, size: tuple[int, int] | None = None) -> Scribbles:
-    """Read the ``pos_*.png`` and ``neg_*.png`` of an NVOS scribble folder (checked against and resized to
-    ``size`` as in :func:`read_scribbles`)."""
+def scribble_files(folder: str | os.PathLike) -> tuple[list[Path], list[Path]]:
+    """The ``pos_*.png`` and ``neg_*.png`` of an NVOS scribble folder, sorted."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"scribble folder {folder} does not exist")
-    return read_scribbles(sorted(folder.glob("pos_*.png")), sorted(folder.glob("neg_*.png")), view, size)
+    return sorted(folder.glob("pos_*.png")), sorted(folder.glob("neg_*.png"))
+
+
+def read_scribble_folder(folder: str | os.PathLike, view: int = 0, size: tuple[int, int] | None = None, *,
+                         both: bool = True) -> Scribbles:
+    """Read the ``pos_*.png`` and ``neg_*.png`` of an NVOS scribble folder (checked against and resized to
+    ``size`` as in :func:`read_scribbles`)."""
+    return read_scribbles(*scribble_files(folder), view, size, both=both)
+
+
+def view_folders(folder: str | os.PathLike) -> list[tuple[str, Path]]:
+    """The views of a scribble folder of several views: (view name, its folder) per subfolder that holds
+    ``pos_*.png`` or ``neg_*.png``, sorted by name (e.g. ``strokes/image012/pos_0.png``,
+    ``strokes/image004/neg_0.png``)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"scribble folder {folder} does not exist")
+    views = [(d.name, d) for d in sorted(folder.iterdir()) if d.is_dir() and any(scribble_files(d))]
+    if not views:
+        raise ValueError(f"scribble folder {folder} has no view subfolders with pos_*.png / neg_*.png")
+    return views
 
 
 def write_scribbles(folder: str | os.PathLike, scribbles: Scribbles, name: str = "0") -> tuple[Path, Path]:

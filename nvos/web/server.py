@@ -6,12 +6,18 @@ from the network). Everything the page does goes through the JSON API that
 :data:`OPENAPI` documents (served at ``/openapi.json``), so scripts can drive it too:
 
 1. ``POST /api/sessions`` → ``{"id": …}``: a private session (random 128-bit id).
-2. ``POST /api/sessions/{id}/select`` with strokes on the reference view →
-   a background selection job; poll ``GET /api/sessions/{id}/selection`` (stage, progress,
-   error) or pass ``"wait": true``.
-3. ``GET /api/sessions/{id}/mask.png`` (reference-view mask), ``…/view.png?t=0.3`` (the
-   cut-out from a camera at ``t`` ∈ [0, 1] along the capture's camera path), and downloads
+2. ``POST /api/sessions/{id}/select`` with strokes on the reference view (``strokes``) and / or on
+   any capture view or novel view along the camera path (``views``: ``{"view": NAME}`` or
+   ``{"t": 0.3}`` with that view's ``strokes``) → a background selection job; poll
+   ``GET /api/sessions/{id}/selection`` (stage, progress, error) or pass ``"wait": true``. A
+   session keeps a :class:`~nvos.select.Selector`: strokes added since its last selection are a
+   correction, which reuses that selection's work (lift surfaces, rendering operators, the cut's
+   terms, the classifier as a warm start).
+3. ``GET /api/sessions/{id}/mask.png`` (the mask in the reference view, or ``?view=NAME`` /
+   ``?t=0.3`` in another), ``…/view.png?t=0.3`` (the cut-out from a camera at ``t`` ∈ [0, 1] along
+   the capture's camera path), and downloads
    ``…/export/{masks.zip,object.npz,removed.npz,points.ply,mesh.ply,mesh.obj,selection.npz}``.
+   ``GET /api/scene/view.png?view=NAME`` / ``?t=0.3``: the image a view's strokes are drawn on.
 
 Safety: binds 127.0.0.1 unless told otherwise (and then refuses requests whose ``Host`` is
 not a loopback name, against DNS rebinding); request bodies over :data:`MAX_BODY` bytes are
@@ -48,7 +54,7 @@ from ..camera import Camera
 from ..config import option
 from ..io_utils import to_uint8
 from ..scribbles import Scribbles, _draw
-from ..select import SELECTION_FORMAT, SelectConfig, Selection, select
+from ..select import SELECTION_FORMAT, SelectConfig, Selection, Selector, select
 from ..volume import MPI
 
 MAX_BODY = 1 << 20  #: largest request body accepted, bytes
@@ -250,7 +256,9 @@ class Session:
     """One client's strokes, selection and job state (only ever reached through its id)."""
 
     id: str
-    strokes: list[dict] = field(default_factory=list)
+    strokes: list[dict] = field(default_factory=list)  # the reference view's strokes of the last request
+    views: list[dict] = field(default_factory=list)  # every stroked view of the last request: {view | t, strokes}
+    selector: Selector | None = None  # made on the first selection; keeps what corrections reuse
     selection: Selection | None = None
     state: str = "idle"  # idle | queued | running | done | error
     stage: str = ""
@@ -270,7 +278,9 @@ class Session:
     def status(self) -> dict[str, Any]:
         s = self.selection
         return dict(id=self.id, state=self.state, stage=self.stage, done=self.done, total=self.total,
-                    error=self.error, version=self.version, seconds=self.seconds, strokes=len(self.strokes),
+                    error=self.error, version=self.version, seconds=self.seconds,
+                    strokes=sum(len(v["strokes"]) for v in self.views),
+                    warm_start=None if s is None else s.info.get("update", {}).get("warm_start"),
                     selected_voxels=None if s is None else int(s.info.get("selected_voxels", int(s.labels.sum()))),
                     timings=None if s is None else s.info.get("timings"))
 
@@ -337,25 +347,109 @@ class App:
             self.sessions.move_to_end(sid)
             return s
 
+    # -- views
+
+    @property
+    def view_names(self) -> list[str]:
+        """The capture views strokes may be drawn on, by name (a bare MPI: its reference view only)."""
+        return list(self.scene.camera_names) if self.scene.cameras and self.scene.camera_names else ["reference"]
+
+    @property
+    def reference_name(self) -> str:
+        cameras = self.scene.cameras or []
+        match = [i for i, c in enumerate(cameras) if self.scene.mpi.is_reference(c)]
+        return self.view_names[match[0]] if match and self.scene.camera_names else "reference"
+
+    def camera(self, view: dict) -> Camera:
+        """The camera of a view given as ``{"view": NAME}`` (a capture view) or ``{"t": T}`` (a novel view at
+        ``T`` ∈ [0, 1] along the camera path); ``{}``: the reference view."""
+        if "t" in view:
+            t = view["t"]
+            if isinstance(t, bool) or not isinstance(t, int | float) or not (math.isfinite(t) and 0 <= t <= 1):
+                raise ApiError(400, f"t must be a number in [0, 1], got {t!r}")
+            return ex.interpolate_cameras(self.scene.path, float(t))
+        name = view.get("view", self.reference_name)
+        if name == self.reference_name:
+            return self.scene.mpi.camera
+        if not isinstance(name, str) or name not in self.view_names:
+            raise ApiError(422, f"unknown view {str(name)[:40]!r}; views: {', '.join(self.view_names[:8])}"
+                                f"{' …' if len(self.view_names) > 8 else ''}")
+        return self.scene.cameras[self.view_names.index(name)]
+
+    def view_image(self, view: dict) -> bytes:
+        """PNG of the image a view's strokes are drawn on: its photo, else the MPI rendered into it."""
+        camera = self.camera(view)
+        for c, photo in self.scene.photos or []:
+            if c.same_as(camera):
+                return _png(photo)
+        if camera.same_as(self.scene.mpi.camera):
+            return self._reference_png
+        with self._compute:
+            image, _ = self.scene.mpi.render(camera, backend=self.select_config.backend)
+        return _png(np.clip(image.cpu().numpy().transpose(1, 2, 0), 0, 1))
+
+    def parse_views(self, req: dict) -> list[dict]:
+        """The stroked views of a select request: ``strokes`` (the reference view) and ``views`` entries
+        (``{"view": NAME, "strokes": [...]}`` or ``{"t": T, "strokes": [...]}``), validated, with their cameras."""
+        views = []
+        if "strokes" in req:
+            views.append({"view": self.reference_name, "strokes": req["strokes"]})
+        entries = req.get("views", [])
+        if not isinstance(entries, list):
+            raise ApiError(400, "'views' must be a list of {view or t, strokes} objects")
+        for i, entry in enumerate(entries):
+            if not isinstance(entry, dict) or "strokes" not in entry or not ({"view", "t"} & set(entry)):
+                raise ApiError(400, f"views[{i}] must be an object with 'strokes' and 'view' (a name) or 't'")
+            extra = set(entry) - {"view", "t", "strokes"}
+            if extra:
+                raise ApiError(400, f"views[{i}] has unknown fields {sorted(extra)}")
+            if {"view", "t"} <= set(entry):
+                raise ApiError(400, f"views[{i}]: give 'view' or 't', not both")
+            views.append(dict(entry))
+        if not views:
+            raise ApiError(400, "give 'strokes' (on the reference view) or 'views' (strokes per view)")
+        total = 0
+        for v in views:
+            v["camera"] = self.camera(v)
+            v["strokes"] = parse_strokes(v["strokes"], v["camera"].size)
+            total += len(v["strokes"])
+        if total > MAX_STROKES:
+            raise ApiError(400, f"at most {MAX_STROKES} strokes per request, got {total}")
+        if sum(len(s["points"]) for v in views for s in v["strokes"]) > MAX_POINTS:
+            raise ApiError(400, f"at most {MAX_POINTS} points over all strokes")
+        return views
+
     # -- selection
 
-    def start_selection(self, session: Session, strokes: list[dict]) -> None:
-        scribbles = rasterize(strokes, self.size)
-        if not scribbles.positive.any():
+    def start_selection(self, session: Session, views: list[dict]) -> None:
+        strokes: list[tuple[Camera, Scribbles]] = []  # one entry per camera: a view named twice is united
+        for v in views:
+            if not v["strokes"]:
+                continue
+            new = rasterize(v["strokes"], v["camera"].size)
+            i = next((i for i, (c, _) in enumerate(strokes) if c.same_as(v["camera"])), None)
+            if i is None:
+                strokes.append((v["camera"], new))
+            else:
+                old = strokes[i][1]
+                strokes[i] = (v["camera"], Scribbles(old.positive | new.positive & ~new.negative,
+                                                     old.negative & ~new.positive | new.negative))
+        if not any(s.positive.any() for _, s in strokes):
             raise ApiError(422, "draw at least one foreground (fg) stroke before selecting")
-        if not scribbles.negative.any():
+        if not any(s.negative.any() for _, s in strokes):
             raise ApiError(422, "draw at least one background (bg) stroke before selecting")
         with self._sessions_lock:
             if session.busy:
                 raise ApiError(409, "a selection is already running for this client session; wait for it to finish")
-            session.strokes = strokes
+            session.views = [{k: v[k] for k in ("view", "t", "strokes") if k in v} for v in views]
+            session.strokes = next((v["strokes"] for v in views if v.get("view") == self.reference_name), [])
             session.state, session.stage, session.done, session.total = "queued", "queued", 0, 0
             session.error = None
             session.finished.clear()
-        threading.Thread(target=self._run_selection, args=(session, scribbles), daemon=True,
+        threading.Thread(target=self._run_selection, args=(session, strokes), daemon=True,
                          name=f"select-{session.id[:6]}").start()
 
-    def _run_selection(self, session: Session, scribbles: Scribbles) -> None:
+    def _run_selection(self, session: Session, strokes: list[tuple[Camera, Scribbles]]) -> None:
         t0 = time.perf_counter()
         try:
             with self._compute:
@@ -364,8 +458,9 @@ class App:
                 def on_stage(name: str, done: int, total: int) -> None:
                     session.stage, session.done, session.total = name, done, total
 
-                selection = select(self.scene.mpi, scribbles, self.scene.mpi.camera, self.select_config,
-                                   on_stage=on_stage, photos=self.scene.photos)
+                if session.selector is None:
+                    session.selector = Selector(self.scene.mpi, self.select_config, photos=self.scene.photos)
+                selection = session.selector.select(strokes, on_stage=on_stage)
                 selection.cameras, selection.camera_names = self.scene.cameras, self.scene.camera_names
                 # Render the reference mask now, inside the job: the overlay then costs nothing.
                 mask, _ = selection.render(self.scene.mpi.camera, backend=self.select_config.backend)
@@ -385,6 +480,16 @@ class App:
         if session.selection is None:
             raise ApiError(409, "no selection yet for this client session: POST /api/sessions/{id}/select first")
         return session.selection
+
+    def render_mask(self, session: Session, view: dict) -> bytes:
+        """PNG of the selection's mask in a view (``{}``: the reference view, rendered with the selection)."""
+        selection = self._selection(session)
+        if not view:
+            return session.mask_png
+        camera = self.camera(view)
+        with self._compute:
+            mask, _ = selection.render(camera, backend=self.select_config.backend)
+        return _png(mask)
 
     def render_view(self, session: Session, t: float) -> bytes:
         selection = self._selection(session)
@@ -426,10 +531,13 @@ class App:
         if path == "/api/scene" and method == "GET":
             h, w = self.size
             return _json(200, dict(name=self.scene.name, width=w, height=h, path_views=len(self.scene.path),
+                                   views=self.view_names, reference_view=self.reference_name,
                                    labels=list(LABELS), max_radius=MAX_RADIUS, planes=self.scene.mpi.shape[0],
                                    config=asdict(self.select_config)))
         if path == "/api/scene/reference.png" and method == "GET":
             return 200, "image/png", self._reference_png, {}
+        if path == "/api/scene/view.png" and method == "GET":
+            return 200, "image/png", self.view_image(_query_view(query)), {}
         if path == "/api/sessions" and method == "POST":
             return _json(201, self.new_session().status())
         parts = path.split("/")
@@ -437,20 +545,21 @@ class App:
             raise ApiError(404, f"no such endpoint: {method} {path[:80]}")
         session, rest = self.session(parts[3]), "/".join(parts[4:])
         if rest == "" and method == "GET":
-            return _json(200, {**session.status(), "stroke_list": session.strokes})
+            return _json(200, {**session.status(), "stroke_list": session.strokes, "views": session.views})
         if rest == "" and method == "DELETE":
             with self._sessions_lock:
                 self.sessions.pop(session.id, None)
             return 204, "application/json", b"", {}
         if rest == "select" and method == "POST":
             req = _json_body(body)
-            extra = set(req) - {"strokes", "wait"}
+            extra = set(req) - {"strokes", "views", "wait"}
             if extra:
-                raise ApiError(400, f"unknown fields {sorted(extra)}; expected 'strokes' and optional 'wait'")
+                raise ApiError(400, f"unknown fields {sorted(extra)}; expected 'strokes' and / or 'views', "
+                                    f"and optional 'wait'")
             wait = req.get("wait", False)
             if not isinstance(wait, bool):
                 raise ApiError(400, "'wait' must be true or false")
-            self.start_selection(session, parse_strokes(req.get("strokes"), self.size))
+            self.start_selection(session, self.parse_views(req))
             if not wait:
                 return _json(202, session.status())
             session.finished.wait()
@@ -458,8 +567,7 @@ class App:
         if rest == "selection" and method == "GET":
             return _json(200, session.status())
         if rest == "mask.png" and method == "GET":
-            self._selection(session)
-            return 200, "image/png", session.mask_png, {}
+            return 200, "image/png", self.render_mask(session, _query_view(query)), {}
         if rest == "view.png" and method == "GET":
             return 200, "image/png", self.render_view(session, _query_t(query)), {}
         if rest.startswith("export/") and method == "GET":
@@ -470,6 +578,13 @@ class App:
             return 200, EXPORTS[name][0], data, {"Content-Disposition": f'attachment; filename="nvos-{name}"'}
         raise ApiError(405 if rest in ("", "select", "selection", "mask.png", "view.png") else 404,
                        f"no such endpoint: {method} {path[:80]}")
+
+
+def _query_view(query: dict[str, list[str]]) -> dict:
+    """``?view=NAME`` or ``?t=T`` as a view (``{}`` when neither: the reference view)."""
+    if "view" in query:
+        return {"view": query["view"][-1]}
+    return {"t": _query_t(query)} if "t" in query else {}
 
 
 def _query_t(query: dict[str, list[str]]) -> float:
@@ -641,6 +756,10 @@ _ERRORS = {str(c): _resp(d, _ERROR) for c, d in (
     (409, "no selection yet / a selection is running"), (413, "body too large"),
     (422, "strokes outside the image, missing fg/bg strokes, or the selection failed"))}
 _SID = [{"name": "id", "in": "path", "required": True, "schema": {"type": "string", "pattern": _SESSION_ID.pattern}}]
+_VIEW_QUERY = [{"name": "view", "in": "query", "required": False, "schema": {"type": "string"},
+                "description": "a capture view's name"},
+               {"name": "t", "in": "query", "required": False, "schema": {"type": "number", "minimum": 0, "maximum": 1},
+                "description": "a novel view at this position along the camera path"}]
 
 OPENAPI: dict[str, Any] = {
     "openapi": "3.1.0",
@@ -654,6 +773,12 @@ OPENAPI: dict[str, Any] = {
         "/api/scene/reference.png": {"get": {"summary": "The reference view the strokes are drawn on",
                                              "responses": {"200": _resp("PNG", {"type": "string",
                                                                                 "format": "binary"}, "image/png")}}},
+        "/api/scene/view.png": {"get": {"summary": "The image of a capture view (?view=NAME: its photo) or of a "
+                                                   "novel view along the camera path (?t=T: the volume rendered)",
+                                        "parameters": [*_VIEW_QUERY],
+                                        "responses": {"200": _resp("PNG", {"type": "string", "format": "binary"},
+                                                                   "image/png"), "400": _ERRORS["400"],
+                                                      "422": _ERRORS["422"]}}},
         "/api/sessions": {"post": {"summary": "Create a private session (random id)",
                                    "responses": {"201": _resp("new session", _STATUS), "503": _resp("full", _ERROR)}}},
         "/api/sessions/{id}": {
@@ -673,8 +798,9 @@ OPENAPI: dict[str, Any] = {
             "get": {"summary": "Selection job state: queued, running (stage, done/total), done or error",
                     "responses": {"200": _resp("status", _STATUS), "404": _ERRORS["404"]}}},
         "/api/sessions/{id}/mask.png": {
-            "parameters": _SID,
-            "get": {"summary": "Soft mask of the selection in the reference view (8-bit; selected where >= 128)",
+            "parameters": [*_SID, *_VIEW_QUERY],
+            "get": {"summary": "Soft mask of the selection (8-bit; selected where >= 128) in the reference view, "
+                               "or in ?view=NAME / ?t=T",
                     "responses": {"200": _resp("PNG", {"type": "string", "format": "binary"}, "image/png"),
                                   "404": _ERRORS["404"], "409": _ERRORS["409"]}}},
         "/api/sessions/{id}/view.png": {
@@ -704,10 +830,19 @@ OPENAPI: dict[str, Any] = {
             "points": {"type": "array", "minItems": 1, "items": {
                 "type": "array", "minItems": 2, "maxItems": 2, "items": {"type": "number"}},
                 "description": "[x, y] pixel positions inside the reference view, in drawing order"}}},
-        "SelectRequest": {"type": "object", "required": ["strokes"], "additionalProperties": False, "properties": {
+        "SelectRequest": {"type": "object", "additionalProperties": False, "properties": {
             "strokes": {"type": "array", "maxItems": MAX_STROKES, "items": {"$ref": "#/components/schemas/Stroke"},
-                        "description": f"later strokes paint over earlier ones; at most {MAX_POINTS} points"},
+                        "description": "strokes on the reference view; later strokes paint over earlier ones"},
+            "views": {"type": "array", "items": {"$ref": "#/components/schemas/ViewStrokes"},
+                      "description": f"strokes per view (any capture view, or a novel view along the path); "
+                                     f"at most {MAX_STROKES} strokes and {MAX_POINTS} points over all views. Strokes "
+                                     f"that only add to the last request's are a correction: it reuses that "
+                                     f"selection's work"},
             "wait": {"type": "boolean", "default": False, "description": "answer when the selection is done"}}},
+        "ViewStrokes": {"type": "object", "required": ["strokes"], "additionalProperties": False, "properties": {
+            "view": {"type": "string", "description": "a capture view's name (GET /api/scene: views)"},
+            "t": {"type": "number", "minimum": 0, "maximum": 1, "description": "a novel view along the path"},
+            "strokes": {"type": "array", "items": {"$ref": "#/components/schemas/Stroke"}}}},
         "Status": {"type": "object", "properties": {
             "id": {"type": "string"}, "state": {"type": "string", "enum": ["idle", "queued", "running", "done",
                                                                           "error"]},
