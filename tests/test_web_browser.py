@@ -2,12 +2,15 @@
 
 Open the app on a tiny synthetic scene, paint a foreground and a background stroke with mouse
 events, press Select, and check that the overlay appears, that the mask the page shows is the
-mask the API returns, and that the novel-view slider changes the rendered view. A screenshot
-goes to ``test-artifacts/web_select.png``.
+mask the API returns, and that the novel-view slider changes the rendered view. Then move to a
+second capture view, paint a correction there, Select again, and check the overlay against the
+API's mask in that view, the strokes listed per view, and their removal. Screenshots go to
+``test-artifacts/web_select.png`` and ``test-artifacts/web_correction.png``.
 
 Skips only when Chromium is not installed (``.ci/run`` installs it: ``apt-get install chromium``).
 """
 
+import json
 import shutil
 import urllib.request
 from pathlib import Path
@@ -121,6 +124,56 @@ def test_paint_select_overlay_and_novel_view(server, page):
     page.screenshot(path=str(ARTIFACTS / "web_select.png"), full_page=True)
     assert not errors, errors
     assert all(u.startswith(server.url) for u in requests), [u for u in requests if not u.startswith(server.url)]
+
+
+def test_correction_on_a_second_view(server, page):
+    scene = make_scene("easy", "tiny")
+    h, w = scene.size
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(server.url)
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    box = page.locator("#strokes").bounding_box()
+    ref = scene.names[scene.reference]
+    assert page.input_value("#paint-view") == f"view:{ref}"
+    ys, xs = np.nonzero(scene.object_mask(scene.reference))
+    cy, cx = int(ys.mean()), int(xs.mean())
+    page.keyboard.press("[")
+    drag(page, box, (h, w), [(cx - 3, cy), (cx + 3, cy)])
+    page.keyboard.press("b")
+    drag(page, box, (h, w), [(1, 2), (46, 2)])
+    page.click("#select")
+    page.wait_for_selector("#overlay[data-version='1']", timeout=600_000)
+
+    other = 0 if scene.reference != 0 else 1  # a corner view of the capture grid
+    name = scene.names[other]
+    page.select_option("#paint-view", f"view:{name}")
+    page.wait_for_selector(f"#image[data-view='view:{name}']", timeout=60_000)
+    page.wait_for_selector(f"#overlay[data-view='view:{name}']", timeout=60_000)
+    photo = canvas_pixels(page, "image")[..., :3]
+    assert np.abs(photo.astype(int) - np.round(scene.images[other] * 255)).mean() < 2  # that view's photo
+    ys, xs = np.nonzero(scene.object_mask(other))
+    cy, cx = int(ys.mean()), int(xs.mean())
+    page.keyboard.press("f")
+    drag(page, box, (h, w), [(cx, cy - 2), (cx, cy + 2)])  # a foreground correction on the second view
+    listed = page.locator("#stroke-views li")
+    assert listed.count() == 2 and "1 fg, 0 bg" in listed.nth(1).inner_text()
+    page.click("#select")
+    page.wait_for_selector("#overlay[data-version='2']", timeout=600_000)
+    assert page.locator("#error").is_hidden()
+    shown = canvas_pixels(page, "overlay")[..., 3] > 0
+    sid = page.evaluate("window.nvos.session")
+    with urllib.request.urlopen(f"{server.url}api/sessions/{sid}/mask.png?view={name}", timeout=60) as r:
+        api_mask = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_UNCHANGED) >= 128
+    np.testing.assert_array_equal(shown, api_mask)  # the overlay is the API's mask in the second view
+    with urllib.request.urlopen(f"{server.url}api/sessions/{sid}", timeout=60) as r:
+        status = json.loads(r.read())
+    assert [v.get("view") for v in status["views"]] == [ref, name] and status["warm_start"] is True
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "web_correction.png"), full_page=True)
+    page.click(f"#stroke-views button[data-view='view:{name}']")  # remove the second view's strokes
+    assert page.locator("#stroke-views li").count() == 1
+    assert not errors, errors
 
 
 def test_page_shows_selection_errors(server, page):

@@ -1,13 +1,18 @@
 // nvos serve: the page. Plain JavaScript, no build step, talks only to this server's JSON API
-// (see /openapi.json). Strokes are kept here (undo / clear are local) and sent with Select.
+// (see /openapi.json). Strokes are kept here per view (undo / clear / remove are local) and sent with
+// Select; the painted view is any capture view or a novel view along the camera path.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const COLORS = { fg: "rgb(40, 90, 255)", bg: "rgb(255, 50, 40)" };
 const MASK_RGBA = [40, 200, 255, 150];
 
+const NOVEL_VIEWS = 8; // novel views offered along the camera path (t = k / NOVEL_VIEWS)
+
 const state = {
   scene: null, session: null, strokes: [], current: null, label: "fg", radius: 2,
+  view: null, // the painted view: {key, label, query, spec} (spec is what /select takes)
+  views: {}, // key -> {view, strokes}: every view's strokes; state.strokes is the painted view's list
   version: 0, busy: false, clickTime: null, selectToOverlay: null, viewT: 0, viewPending: false, viewBusy: false,
   mask: null, // Uint8Array H*W of 0/1: the mask the overlay shows
 };
@@ -62,6 +67,24 @@ function toImage(e) {
   return [clamp(x, c.width - 1), clamp(y, c.height - 1)];
 }
 
+function strokeViews() { return Object.values(state.views).filter((v) => v.strokes.length); }
+
+function drawStrokeList() {
+  const list = $("stroke-views");
+  list.replaceChildren();
+  for (const v of strokeViews()) {
+    const li = document.createElement("li"), go = document.createElement("button"), rm = document.createElement("button");
+    const fg = v.strokes.filter((s) => s.label === "fg").length, bg = v.strokes.length - fg;
+    go.textContent = `${v.view.label}: ${fg} fg, ${bg} bg`; go.className = "link";
+    go.onclick = () => showView(v.view);
+    rm.textContent = "remove"; rm.dataset.view = v.view.key; rm.title = `Remove the strokes on ${v.view.label}`;
+    rm.onclick = () => { v.strokes.length = 0; drawStrokes(); };
+    li.dataset.view = v.view.key;
+    if (v.view.key === state.view.key) li.classList.add("current");
+    li.append(go, " ", rm); list.append(li);
+  }
+}
+
 function drawStrokes() {
   const c = $("strokes"), g = c.getContext("2d");
   g.clearRect(0, 0, c.width, c.height);
@@ -73,9 +96,37 @@ function drawStrokes() {
     if (s.points.length === 1) { g.arc(s.points[0][0] + 0.5, s.points[0][1] + 0.5, s.radius + 0.5, 0, 7); g.fill(); }
     else g.stroke();
   }
-  $("status").textContent = `${state.strokes.filter((s) => s.label === "fg").length} foreground, ` +
-    `${state.strokes.filter((s) => s.label === "bg").length} background strokes` +
+  const all = strokeViews().flatMap((v) => v.strokes);
+  $("status").textContent = `${all.filter((s) => s.label === "fg").length} foreground, ` +
+    `${all.filter((s) => s.label === "bg").length} background strokes on ${strokeViews().length} view(s)` +
     (state.selectToOverlay !== null ? ` · Select → overlay ${state.selectToOverlay.toFixed(2)} s` : "");
+  drawStrokeList();
+}
+
+// ------------------------------------------------------------------ views
+
+function viewOptions() {
+  const out = state.scene.views.map((name) => ({
+    key: `view:${name}`, label: name === state.scene.reference_view ? `${name} (reference)` : name,
+    query: `view=${encodeURIComponent(name)}`, spec: { view: name } }));
+  for (let k = 0; k < NOVEL_VIEWS; k++) {
+    const t = k / NOVEL_VIEWS;
+    out.push({ key: `t:${t}`, label: `novel view, path ${t.toFixed(3)}`, query: `t=${t}`, spec: { t } });
+  }
+  return out;
+}
+
+async function showView(view) {
+  state.view = view;
+  if (!state.views[view.key]) state.views[view.key] = { view, strokes: [] };
+  state.strokes = state.views[view.key].strokes;
+  $("paint-view").value = view.key;
+  const img = await loadImage(`/api/scene/view.png?${view.query}`);
+  if (state.view !== view) return; // another view was chosen meanwhile
+  $("image").getContext("2d").drawImage(img, 0, 0);
+  $("image").dataset.view = view.key;
+  drawStrokes();
+  if (state.version) await showMask(state.version); else $("overlay").getContext("2d").clearRect(0, 0, 1e4, 1e4);
 }
 
 function setLabel(label) {
@@ -104,7 +155,7 @@ function bindPainting() {
   });
   const end = () => {
     if (!state.current) return;
-    state.strokes.push(state.current); state.current = null; drawStrokes();
+    state.views[state.view.key].strokes.push(state.current); state.current = null; drawStrokes();
     if ($("auto").checked) runSelect();
   };
   c.addEventListener("pointerup", end);
@@ -122,13 +173,15 @@ function setProgress(text, fraction) {
 async function runSelect() {
   if (state.busy) return;
   showError(null);
-  if (!state.strokes.some((s) => s.label === "fg") || !state.strokes.some((s) => s.label === "bg")) {
+  const all = strokeViews().flatMap((v) => v.strokes);
+  if (!all.some((s) => s.label === "fg") || !all.some((s) => s.label === "bg")) {
     showError("Draw at least one foreground (blue) and one background (red) stroke first."); return;
   }
   state.busy = true; $("select").disabled = true; state.clickTime = performance.now();
   setProgress("starting…", null);
   try {
-    await api("POST", `/api/sessions/${state.session}/select`, { strokes: state.strokes });
+    const views = strokeViews().map((v) => ({ ...v.view.spec, strokes: v.strokes }));
+    await api("POST", `/api/sessions/${state.session}/select`, { views });
     let status;
     for (;;) {
       status = await (await api("GET", `/api/sessions/${state.session}/selection`)).json();
@@ -153,7 +206,9 @@ async function runSelect() {
 }
 
 async function showMask(version) {
-  const img = await loadImage(`/api/sessions/${state.session}/mask.png?v=${version}`);
+  const view = state.view;
+  const img = await loadImage(`/api/sessions/${state.session}/mask.png?${view.query}&v=${version}`);
+  if (state.view !== view) return; // the painted view changed meanwhile: its own mask follows
   const { width: w, height: h } = state.scene;
   const tmp = document.createElement("canvas"); tmp.width = w; tmp.height = h;
   const tg = tmp.getContext("2d"); tg.drawImage(img, 0, 0);
@@ -168,6 +223,7 @@ async function showMask(version) {
   }
   g.putImageData(out, 0, 0);
   state.version = version;
+  $("overlay").dataset.view = view.key;
   $("overlay").dataset.version = version;
   $("overlay").style.visibility = $("show-overlay").checked ? "visible" : "hidden";
 }
@@ -198,7 +254,8 @@ function bindControls() {
   $("tool-bg").onclick = () => setLabel("bg");
   $("brush").oninput = () => setRadius(+$("brush").value);
   $("undo").onclick = () => { state.strokes.pop(); drawStrokes(); };
-  $("clear").onclick = () => { state.strokes = []; drawStrokes(); };
+  $("clear").onclick = () => { for (const v of Object.values(state.views)) v.strokes.length = 0; drawStrokes(); };
+  $("paint-view").onchange = () => showView(viewOptions().find((v) => v.key === $("paint-view").value));
   $("select").onclick = runSelect;
   $("show-overlay").onchange = () => { $("overlay").style.visibility = $("show-overlay").checked ? "visible" : "hidden"; };
   $("path").oninput = requestView;
@@ -207,6 +264,7 @@ function bindControls() {
     a.setAttribute("download", `nvos-${a.dataset.export}`);
   }
   document.addEventListener("keydown", (e) => {
+    if (e.target.tagName === "SELECT") return; // the view picker's own keys
     if (e.target.tagName === "INPUT" && e.target.type !== "range" && e.target.type !== "checkbox") return;
     const k = e.key.toLowerCase();
     if ((e.ctrlKey || e.metaKey) && k === "z") { e.preventDefault(); $("undo").click(); return; }
@@ -230,9 +288,12 @@ async function start() {
     state.scene = await (await api("GET", "/api/scene")).json();
     $("scene-name").textContent = `${state.scene.name} · ${state.scene.width}×${state.scene.height}`;
     sizeCanvases();
-    const img = await loadImage("/api/scene/reference.png");
-    $("image").getContext("2d").drawImage(img, 0, 0);
+    const options = viewOptions();
+    for (const v of options) {
+      const o = document.createElement("option"); o.value = v.key; o.textContent = v.label; $("paint-view").append(o);
+    }
     state.session = (await (await api("POST", "/api/sessions")).json()).id;
+    await showView(options.find((v) => v.spec.view === state.scene.reference_view) || options[0]);
     document.body.dataset.ready = "1";
     drawStrokes();
   } catch (e) {
