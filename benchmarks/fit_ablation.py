@@ -7,6 +7,7 @@ also get the selection's test-view IoU on the fitted MPI per scribble style, bes
 on the exact MPI: a fit that renders better must not select worse.
 
     python benchmarks/fit_ablation.py --out bench-fit                                   # CPU, ~40 min on 2 cores
+    python benchmarks/fit_ablation.py --paper --device cuda --scenes fern,flower --out bench-fit-gpu
     python benchmarks/fit_ablation.py --scenes fern --variants default,distortion --holdout every8
     python benchmarks/fit_ablation.py --variant "strong=distortion:0.05,sample_color:0.1"   # a variant of your own
 
@@ -40,19 +41,19 @@ from nvos.select import SelectConfig
 #: name -> changes to the default FitConfig, each one change
 VARIANTS = {
     "default": {},
-    "distortion": {"distortion": 0.01},
-    "sample_color": {"sample_color": 0.1},
-    "distortion+sample_color": {"distortion": 0.01, "sample_color": 0.1},
+    "distortion": {"distortion": 0.001},
+    "sample_color": {"sample_color": 0.01},
     "c2f_grid": {"c2f": "grid"},
     "init_0.9": {"init_max_alpha": 0.9},
 }
-#: name -> (scene spec relative to --data, or synthetic:, scale, holdout)
+#: name -> (scene spec relative to --data, or synthetic:, CPU scale, --paper scale, holdout). LLFF on the CPU at
+#: 252×189; with --paper fern at 1008×756 (images_4), flower at 504×378 (the largest ../shared holds).
 SCENES = {
-    "easy": ("synthetic:easy", 1.0, "test"),
-    "occlusion": ("synthetic:occlusion", 1.0, "test"),
-    "camouflage": ("synthetic:camouflage", 1.0, "test"),
-    "fern": ("llff/fern", 0.25, "every8"),
-    "flower": ("llff/flower", 0.5, "every8"),
+    "easy": ("synthetic:easy", 1.0, 1.0, "test"),
+    "occlusion": ("synthetic:occlusion", 1.0, 1.0, "test"),
+    "camouflage": ("synthetic:camouflage", 1.0, 1.0, "test"),
+    "fern": ("llff/fern", 0.25, 1.0, "every8"),
+    "flower": ("llff/flower", 0.5, 1.0, "every8"),
 }
 
 
@@ -86,8 +87,12 @@ def main() -> int:
     p.add_argument("--styles", default=",".join(SCRIBBLE_STYLES), help="scribble styles of the selections")
     p.add_argument("--data", default=str(Path(ROOT).parent / "shared" / "data"), help="folder of the LLFF captures")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--planes", type=int, default=None, help="MPI planes (default: FitConfig's; 32 for LLFF on CPU)")
-    p.add_argument("--time-limit", type=float, default=120.0, help="seconds of fitting per scene and variant")
+    p.add_argument("--paper", action="store_true", help="LLFF at full size (fern 1008x756), 64 planes (GPU)")
+    p.add_argument("--planes", type=int, default=None, help="MPI planes (default: FitConfig's 64; 32 for LLFF at "
+                                                             "CPU size)")
+    p.add_argument("--steps", type=int, default=200, help="optimisation steps per fit (the same for every variant, "
+                                                          "whatever the machine's load)")
+    p.add_argument("--time-limit", type=float, default=0.0, help="seconds of fitting per fit (0: no limit)")
     p.add_argument("--holdout", default=None, help="held-out views for every scene (default: each scene's)")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/fit_ablation.json)")
     args = p.parse_args()
@@ -98,7 +103,8 @@ def main() -> int:
     for name in filter(None, args.scenes.split(",")):
         if name not in SCENES:
             raise SystemExit(f"unknown scene {name!r} (known: {', '.join(SCENES)})")
-        spec, scale, holdout = SCENES[name]
+        spec, cpu_scale, paper_scale, holdout = SCENES[name]
+        scale = paper_scale if args.paper else cpu_scale
         synthetic = spec.startswith("synthetic:")
         if not synthetic:
             spec = str(Path(args.data) / spec)
@@ -106,8 +112,9 @@ def main() -> int:
                 print(f"skipped {name}: {spec} is absent")
                 continue
         scene = open_scene(spec, scale)
-        planes = args.planes or (32 if not synthetic and args.device == "cpu" else FitConfig.planes)
-        base = FitConfig(planes=planes, time_limit=args.time_limit, holdout=args.holdout or holdout, progress=False)
+        planes = args.planes or (FitConfig.planes if synthetic or args.paper else 32)
+        base = FitConfig(planes=planes, steps=args.steps, time_limit=args.time_limit, holdout=args.holdout or holdout,
+                         progress=False)
         exact = {}
         for variant, changes in variants:
             fit_config = replace(base, **changes)
