@@ -183,9 +183,11 @@ def test_default_views_documented_rule(synth):
     ref, test = default_views(synth.cameras)
     centres = np.stack([c.center for c in synth.cameras])
     d = np.linalg.norm(centres - centres.mean(0), axis=1)
-    assert d[ref] == d.min()
+    tie = 1e-6 * d.mean()
+    assert ref == np.nonzero(d <= d.min() + tie)[0][0]  # the grid has 4 central cameras: the first by name
     others = np.linalg.norm(np.delete(centres, ref, 0) - centres[ref], axis=1)
-    assert np.linalg.norm(centres[test] - centres[ref]) == np.sort(others)[(len(others) - 1) // 2]
+    assert np.linalg.norm(centres[test] - centres[ref]) == pytest.approx(np.sort(others)[(len(others) - 1) // 2],
+                                                                         abs=tie)
     assert default_views(synth.cameras, [3, 4])[1] in (3, 4)
 
 

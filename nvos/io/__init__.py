@@ -10,7 +10,12 @@ file in the folder            layout     images, masks
                                          in ``images_k/label/`` (:mod:`nvos.io.llff`)
 ``cameras_sphere.npz``        ``idr``    ``image/`` or ``images/``, masks in ``mask/`` (:mod:`nvos.io.idr`)
 ``transforms.json``           ``nerf``   ``frames[].file_path``, optional ``mask_path`` (:mod:`nvos.io.nerf`)
+``sparse/0/cameras.bin``      ``colmap`` ``images/<name in the model>``, no masks; also ``.txt``, and
+                                         ``sparse/`` without ``0/`` (:mod:`nvos.io.colmap`)
 ============================  =========  ===========================================================
+
+A folder with both ``poses_bounds.npy`` and a COLMAP model (LLFF, Mip-NeRF 360 releases) loads as
+LLFF; the two agree on the cameras (:mod:`nvos.io.colmap`).
 
 Default reference and test views: :mod:`nvos.io.common` (reference = the view nearest the mean
 camera centre; test = the masked view at the median distance from it).
@@ -28,17 +33,18 @@ from __future__ import annotations
 import os
 
 from ..scene import Scene
+from .colmap import MODEL_FILES, load_colmap
 from .common import CaptureScene, as_path, default_views
 from .idr import CAMERAS_FILE, load_idr
 from .llff import POSES_FILE, load_llff
 from .nerf import TRANSFORMS_FILE, load_nerf
 
-LAYOUTS = {POSES_FILE: "llff", CAMERAS_FILE: "idr", TRANSFORMS_FILE: "nerf"}
+LAYOUTS = {POSES_FILE: "llff", CAMERAS_FILE: "idr", TRANSFORMS_FILE: "nerf", **dict.fromkeys(MODEL_FILES, "colmap")}
 SYNTHETIC_PREFIX = "synthetic:"
 
 
 def detect_layout(path: str | os.PathLike) -> str:
-    """``"llff"``, ``"idr"`` or ``"nerf"`` from the files in ``path``; a clear error otherwise."""
+    """``"llff"``, ``"idr"``, ``"nerf"`` or ``"colmap"`` from the files in ``path``; a clear error otherwise."""
     root = as_path(path)
     if not root.is_dir():
         raise ValueError(f"scene {root} is not a folder (expected a capture folder holding one of "
@@ -73,8 +79,10 @@ def load_scene(path: str | os.PathLike, scale: float = 1.0, *, factor: int | Non
         scene = load_llff(root, scale, factor)
     elif layout == "idr":
         scene = load_idr(root, scale)
-    else:
+    elif layout == "nerf":
         scene = load_nerf(root, scale, near, far)
+    else:
+        scene = load_colmap(root, scale, near, far)
     if near is not None or far is not None:
         scene.near = scene.near if near is None else float(near)
         scene.far = scene.far if far is None else float(far)
@@ -108,5 +116,5 @@ def scene_masks(scene: Scene) -> list[int]:
     return list(range(len(scene))) if scene.masks is not None else []
 
 
-__all__ = ["CaptureScene", "default_views", "detect_layout", "load_idr", "load_llff", "load_nerf", "load_scene",
-           "open_scene", "scene_masks"]
+__all__ = ["CaptureScene", "default_views", "detect_layout", "load_colmap", "load_idr", "load_llff", "load_nerf",
+           "load_scene", "open_scene", "scene_masks"]

@@ -12,11 +12,18 @@ Default views (documented, deterministic):
                masks), the one whose centre distance to the reference is the median of those
                distances (the lower median): a held-out view that is neither the easiest
                neighbour nor the farthest extreme.
+    Distances equal to 1e-6 of the mean centre distance are ties, won by the first view by name. On
+    object-centric captures whose cameras surround the object on a ring or a sphere every view is
+    equally central: the reference is then the first photo, and the test view about 90° around the
+    object from it (the median chord of a ring), where it sees the scribbled side obliquely and
+    parts the reference does not. Partial arcs and domes keep a true centre view (DTU: the middle of
+    its 49).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,7 +44,7 @@ class CaptureScene(Scene):
 
     Attributes (beyond :class:`Scene`):
         root: the capture folder.
-        layout: ``"llff"``, ``"idr"`` or ``"nerf"``.
+        layout: ``"llff"``, ``"idr"``, ``"nerf"`` or ``"colmap"``.
         image_paths: the file of every view.
         mask_views: indices of the views whose ground-truth mask was read (``masks`` is all
             False elsewhere); empty when the capture has no masks (then ``masks`` is None).
@@ -104,12 +111,17 @@ def check_scale(scale: float) -> None:
         raise ValueError(f"scale must be in (0, 4], got {scale}")
 
 
-def read_images(paths: list[Path], scale: float = 1.0, desc: str = "read images") -> tuple[np.ndarray, tuple[int, int]]:
+def read_images(paths: list[Path], scale: float = 1.0, desc: str = "read images",
+                prepare: Callable[[int, np.ndarray], np.ndarray] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     """Images as (N, H, W, 3) float32 RGB in [0, 1], each resized by ``scale``, and their
-    (height, width) as stored; all files must share one size."""
+    (height, width) as stored; all files must share one size.
+
+    ``prepare(i, image)``, when given, sees image ``i`` as stored (uint8 BGR, before resizing) and
+    returns the image to keep (a loader's check of its size, undistortion).
+    """
     images = []
     first = None
-    for p in tqdm(paths, desc=desc, unit="img", leave=False, disable=len(paths) < 8):
+    for i, p in enumerate(tqdm(paths, desc=desc, unit="img", leave=False, disable=len(paths) < 8)):
         image = imread(p)
         if image.ndim == 2:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
@@ -118,6 +130,8 @@ def read_images(paths: list[Path], scale: float = 1.0, desc: str = "read images"
         if image.shape[2] == 4:  # RGBA renders (NeRF-synthetic): composite over white, as NeRF does
             a = image[..., 3:4].astype(np.float32) / 255
             image = (image[..., :3] * a + 255 * (1 - a) + 0.5).astype(np.uint8)
+        if prepare is not None:
+            image = prepare(i, image)
         if first is None:
             first = (p, image.shape[:2])
         elif image.shape[:2] != first[1]:
@@ -147,15 +161,53 @@ def _resize(image: np.ndarray, scale: float, interpolation: int) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=interpolation)
 
 
+def estimate_bounds(cameras: list[Camera]) -> tuple[float, float]:
+    """Near / far around the point nearest all optical axes (least squares), at depths ``d_i`` in the
+    cameras: ``near = 0.5 min d_i``, ``far = 1.5 max d_i``; a clear error when the axes do not meet
+    in front of the cameras."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for c in cameras:
+        axis = c.R[2]  # the optical axis in world coordinates
+        M = np.eye(3) - np.outer(axis, axis)
+        A += M
+        b += M @ c.center
+    focus = np.linalg.lstsq(A, b, rcond=None)[0]
+    depth = np.array([c.to_camera(focus[None])[0, 2] for c in cameras])
+    if np.linalg.cond(A) > 1e6 or (depth <= 0).any():
+        raise ValueError("cannot estimate near / far from the cameras (their optical axes do not converge in "
+                         "front of them); pass near= and far=")
+    return 0.5 * float(depth.min()), 1.5 * float(depth.max())
+
+
+def depth_bounds(path: Path, cameras: list[Camera], near: float | None, far: float | None,
+                 known: tuple[float, float] | None = None) -> tuple[float, float]:
+    """(near, far): those given, else ``known`` (the capture's own), else :func:`estimate_bounds`;
+    a clear error naming ``path`` when they are not ``0 < near < far``."""
+    if near is None or far is None:
+        if known is None:
+            try:
+                known = estimate_bounds(cameras)
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}") from None
+        near = known[0] if near is None else near
+        far = known[1] if far is None else far
+    if not 0 < near < far:
+        raise ValueError(f"{path}: depth bounds must satisfy 0 < near < far, got {near:.4g}, {far:.4g} "
+                         "(pass near= and far=)")
+    return near, far
+
+
 def default_views(cameras: list[Camera], mask_views: list[int] | None = None) -> tuple[int, int]:
     """(reference, test) view indices by the rule in the module docstring."""
     centres = np.stack([c.center for c in cameras])
-    reference = int(np.argmin(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    spread = np.linalg.norm(centres - centres.mean(0), axis=1)
+    unit = max(float(spread.mean()), 1e-12)
+    tied = lambda d: np.round(d / unit, 6)  # noqa: E731 - equal to rounding: the first view by name wins
+    reference = int(np.argmin(tied(spread)))
     candidates = [i for i in (mask_views if mask_views else range(len(cameras))) if i != reference]
     if not candidates:
         return reference, reference
-    dist = np.linalg.norm(centres[candidates] - centres[reference], axis=1)
-    order = np.argsort(dist, kind="stable")
+    order = np.argsort(tied(np.linalg.norm(centres[candidates] - centres[reference], axis=1)), kind="stable")
     return reference, int(candidates[order[(len(order) - 1) // 2]])
 
 

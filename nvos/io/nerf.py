@@ -33,6 +33,7 @@ from .common import (
     CaptureScene,
     check_finite,
     check_scale,
+    depth_bounds,
     make_capture,
     nearest_rotation,
     read_images,
@@ -80,22 +81,6 @@ def _intrinsics(meta: dict, frame: dict, size: tuple[int, int], path: Path, view
     return K
 
 
-def estimate_bounds(cameras: list[Camera]) -> tuple[float, float]:
-    """Near / far from the point nearest all optical axes (see the module docstring)."""
-    A, b = np.zeros((3, 3)), np.zeros(3)
-    for c in cameras:
-        axis = c.R[2]  # the optical axis in world coordinates
-        M = np.eye(3) - np.outer(axis, axis)
-        A += M
-        b += M @ c.center
-    focus = np.linalg.lstsq(A, b, rcond=None)[0]
-    depth = np.array([c.to_camera(focus[None])[0, 2] for c in cameras])
-    if np.linalg.cond(A) > 1e6 or (depth <= 0).any():
-        raise ValueError("cannot estimate near / far from the cameras (their optical axes do not converge in "
-                         "front of them); pass near= and far=")
-    return 0.5 * float(depth.min()), 1.5 * float(depth.max())
-
-
 def load_nerf(root: Path, scale: float = 1.0, near: float | None = None, far: float | None = None) -> CaptureScene:
     """Read a NeRF-style capture from ``root/transforms.json``.
 
@@ -133,14 +118,6 @@ def load_nerf(root: Path, scale: float = 1.0, near: float | None = None, far: fl
         cameras.append(scaled(Camera(K, R, -R @ m[:, 3], full[1], full[0]), scale))
         if f.get("mask_path"):
             masks[i] = read_mask(_resolve(root, f["mask_path"], path, "mask"), full, 127, scale)
-    if near is None or far is None:
-        if "near" in meta and "far" in meta:
-            est = float(meta["near"]), float(meta["far"])
-        else:
-            try:
-                est = estimate_bounds(cameras)
-            except ValueError as e:
-                raise ValueError(f"{path}: {e}") from None
-        near = est[0] if near is None else near
-        far = est[1] if far is None else far
+    known = (float(meta["near"]), float(meta["far"])) if "near" in meta and "far" in meta else None
+    near, far = depth_bounds(path, cameras, near, far, known)
     return make_capture(root, "nerf", images, cameras, near, far, paths, masks, scale)
