@@ -11,6 +11,8 @@
 - :func:`peak_memory` is the torch-allocator peak during one call on CUDA (None on the CPU).
 - :func:`environment` is what every JSON records: commit (and whether the tree was dirty),
   device, library versions.
+- :func:`installed_backends` keeps the ``--backend`` list's backends that are installed here and
+  says which it skipped, so a default that names an optional backend (Warp) still times the rest.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from collections.abc import Callable
 from typing import Any
 
 # isort: off
-import nvos_kernels  # noqa: F401 - before torch where a script imports this first, as nvos does (its _openmp)
+import nvos_kernels  # before torch where a script imports this first, as nvos does (its _openmp)
 # isort: on
 import torch
 
@@ -137,6 +139,30 @@ def peak_memory(fn: Callable[[], Any], device: str) -> int | None:
     peak = torch.cuda.max_memory_allocated() - base
     del out
     return peak
+
+
+def installed_backends(requested: str) -> tuple[list[str], dict[str, str]]:
+    """The backends of the comma list ``requested`` that can run here, in order, and ``{name: why}``
+    of those skipped (each also printed); a clear ``SystemExit`` when none is left.
+
+    Example:
+        >>> installed_backends("taichi,warp")  # doctest: +SKIP
+        # skipped backend warp: not installed (pip install nvos[warp])
+        (['taichi'], {'warp': 'not installed (pip install nvos[warp])'})
+    """
+    status = nvos_kernels.available_backends()
+    names = [b.strip().lower() for b in requested.split(",") if b.strip()]
+    unknown = [b for b in names if b not in status]
+    if unknown or not names:
+        raise SystemExit(f"--backend {requested!r}: expected a comma list of {', '.join(status)}"
+                         + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
+    skipped = {b: status[b] for b in names if status[b] != "ok"}
+    for b, why in skipped.items():
+        print(f"# skipped backend {b}: {why}")
+    kept = [b for b in names if b not in skipped]
+    if not kept:
+        raise SystemExit(f"--backend {requested!r}: none of these backends can run here ({skipped})")
+    return kept, skipped
 
 
 def _git(*args: str) -> str | None:

@@ -53,6 +53,7 @@ import torch  # noqa: E402
 from _common import (  # noqa: E402
     copy_bandwidth,
     environment,
+    installed_backends,
     peak_memory,
     print_table,
     time_interleaved,
@@ -237,7 +238,7 @@ def compare(got, want, rtol: float = RTOL) -> tuple[bool, float]:
 def run_case(name, what, make, device, bandwidth, args, queued_bandwidth=None) -> dict:
     """Check each backend against the twin, then time them and the twin (and their peak memory)."""
     call, nbytes, measure_mem, *tolerance = make()
-    fast = [b for b in args.backend.split(",") if b != "torch"]
+    fast = [b for b in args.backends if b != "torch"]
     want = call("torch")
     row = {"kernel": name, "case": what, "matches_twin": True, "max_diff": 0.0, "bytes": nbytes}
     for b in fast:
@@ -264,7 +265,7 @@ def run_case(name, what, make, device, bandwidth, args, queued_bandwidth=None) -
             row[f"{b}_peak_MiB"] = None if peak is None else peak / 2**20
     for b in fast:
         row[f"{b}_speedup"] = row["torch_ms"] / row[f"{b}_ms"]
-    row["speedup"] = row[f"{fast[0]}_speedup"]  # the first --backend's
+    row["speedup"] = row[f"{fast[0]}_speedup"] if fast else None  # the first --backend's
     if queued_bandwidth:  # the device runs asynchronously: back-to-back calls hide the host's launch work
         for b in (*fast, "torch"):
             row[f"{b}_queued_ms"] = 1e3 * time_queued(lambda b=b: call(b), device, warmup=1, calls=args.repeats)
@@ -284,8 +285,10 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--only", help="comma-separated substrings of kernel names to run")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
-    p.add_argument("--backend", default="taichi,warp", help="comma list of backends timed beside the torch twin")
+    p.add_argument("--backend", default="taichi,warp",
+                   help="comma list of backends timed beside the torch twin; those not installed are skipped")
     args = p.parse_args(argv)
+    args.backends, skipped = installed_backends(args.backend)
 
     device = args.device
     env = environment(device)
@@ -316,11 +319,15 @@ def main(argv=None) -> int:
                 "size": args.size,
                 "copy_GBps": bandwidth,
                 "queued_copy_GBps": queued_bandwidth,
+                "backends": args.backends,
+                "skipped_backends": skipped,
                 **env,
             }
             write_json(args.json, {**payload, "results": rows})
     print()
     print_table(rows, COLUMNS)
+    for b, why in skipped.items():
+        print(f"# not timed: {b}: {why}")
     if failed:
         print("MISMATCH or error against the torch twin:", "; ".join(failed))
         return 1

@@ -48,6 +48,11 @@ sys.path.insert(0, os.path.dirname(_HERE))
 from nvos_kernels import maxflow_grid  # noqa: E402
 from nvos_kernels.maxflow import pymaxflow_grid  # noqa: E402
 
+sys.path.insert(0, _HERE)  # only for _common (which imports no ``maxflow``), then off the path again
+from _common import installed_backends  # noqa: E402
+
+sys.path.remove(_HERE)
+
 SIZES = {"tiny": (8, 32, 32), "1m": (20, 224, 224), "8m": (20, 578, 704), "full": (192, 1156, 1408)}
 
 
@@ -138,7 +143,8 @@ def main(argv=None):
     ap.add_argument("--size", default="1m", help=f"comma list of {list(SIZES)} or ZxYxX")
     ap.add_argument("--energy", default="smooth,random", help="comma list of smooth, random, pipeline")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--backend", default="taichi", help="comma list of taichi, warp, torch (one row each)")
+    ap.add_argument("--backend", default="taichi",
+                    help="comma list of taichi, warp, torch (one row each); those not installed are skipped")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--pymaxflow-max", type=float, default=2e7, help="skip PyMaxflow above this many voxels")
     ap.add_argument("--json", default=None, help="write results here")
@@ -147,7 +153,7 @@ def main(argv=None):
     rows = []
     print(f"device: {device_name(args.device)}  versions: {versions()}")
     # warm-up: compile kernels once (Taichi initialises for this device)
-    backends = args.backend.split(",")
+    backends, skipped = installed_backends(args.backend)
     for backend in backends:
         maxflow_grid(*make_energy("smooth", SIZES["tiny"], args.device), backend=backend)
     refs = {}
@@ -215,7 +221,8 @@ def main(argv=None):
             if args.device.startswith("cuda"):
                 torch.cuda.empty_cache()
     if args.json:
-        meta = dict(commit=commit(), device=device_name(args.device), versions=versions(), argv=sys.argv[1:])
+        meta = dict(commit=commit(), device=device_name(args.device), versions=versions(), argv=sys.argv[1:],
+                    skipped_backends=skipped)
         with open(args.json, "w") as f:
             json.dump(dict(meta=meta, rows=rows), f, indent=2)
 
