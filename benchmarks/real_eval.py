@@ -73,17 +73,20 @@ def runs(args) -> list[tuple[str, str, float, FitConfig | None, bool]]:
         fit = replace(paper_fit if args.paper else cpu_fit, **extra)
         out.append((name, str(folder), paper_scale if args.paper else cpu_scale, fit, True))
     if args.synthetic:
+        named = [n for n in args.scenes.split(",") if n.split("_")[0] in SYNTHETIC]  # e.g. easy_fitted: only those
         for preset in SYNTHETIC:
-            out.append((f"{preset}_exact", f"synthetic:{preset}", 1.0, None, False))
-            out.append((f"{preset}_fitted", f"synthetic:{preset}", 1.0, FitConfig(time_limit=args.synthetic_time_limit),
-                        True))
+            for name, fit, fitted in ((f"{preset}_exact", None, False),
+                                      (f"{preset}_fitted", FitConfig(time_limit=args.synthetic_time_limit), True)):
+                if not named or name in named:
+                    out.append((name, f"synthetic:{preset}", 1.0, fit, fitted))
     return out
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="bench-real", help="output folder (also the MPI cache unless $NVOS_CACHE_DIR)")
-    p.add_argument("--scenes", default="", help=f"comma-separated real scenes (default: {','.join(REAL_SCENES)})")
+def scene_options(p: argparse.ArgumentParser, out: str) -> None:
+    """The options that choose the scenes, their sizes and fits (:func:`runs`), shared with corrections.py."""
+    p.add_argument("--out", default=out, help="output folder (also the MPI cache unless $NVOS_CACHE_DIR)")
+    p.add_argument("--scenes", default="", help=f"comma-separated real scenes (default: {','.join(REAL_SCENES)}); "
+                                                "naming synthetic ones (easy_fitted, ...) keeps only those")
     p.add_argument("--styles", default=",".join(SCRIBBLE_STYLES), help="comma-separated scribble styles")
     p.add_argument("--synthetic", action="store_true", help="also the synthetic presets, exact and fitted")
     p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True, help="the real captures")
@@ -95,6 +98,11 @@ def main() -> int:
     p.add_argument("--paper-time-limit", type=float, default=240.0, help="seconds of fitting per capture, --paper")
     p.add_argument("--synthetic-time-limit", type=float, default=120.0, help="seconds of fitting per preset")
     p.add_argument("--seed", type=int, default=0, help="scribble seed")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    scene_options(p, "bench-real")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/real_eval.json)")
     args = p.parse_args()
     if not args.real:

@@ -7,10 +7,16 @@ segmentation literature's clicks-to-IoU, with strokes:
 - After each selection the simulated user looks at every capture view that has a ground-truth
   mask, never the test view, and picks the one with the most wrong pixels (the rendered mask
   thresholded at 0.5 against the ground truth). There it draws one corrective stroke: in the
-  largest 8-connected missed region (object not selected) a foreground stroke, or in the largest
-  false region (selected, not the object) a background stroke, whichever region is larger; the
-  stroke runs along the region's medial axis with the generator's brush and stays inside the
-  region (:func:`nvos.scribbles.medial_stroke`, :func:`nvos.scribbles.default_brush`).
+  largest missed region (object not selected) a foreground stroke, or in the largest false region
+  (selected, not the object) a background stroke, whichever region is larger; the stroke runs
+  along the region's medial axis with the generator's brush and stays inside the region
+  (:func:`nvos.scribbles.medial_stroke`, :func:`nvos.scribbles.default_brush`).
+- A region counts where a brush-wide stroke fits (its area is that of the largest 8-connected part
+  of the errors eroded by the brush radius): a person does not paint a one-pixel sliver along an
+  edge, and such slivers are mostly what the volume cannot show from that viewpoint (at a
+  disocclusion the reference-view MPI renders the occluder where the photo shows the object; on
+  the exact ``occlusion`` preset a stroke there lifted onto the occluder and cost 0.28 test IoU).
+  A view whose errors are all slivers is passed over for the next one by wrong pixels.
 - The stroke joins that view's strokes (a new view when it is the first there), and the object
   is selected again from all strokes. Each round records the corrections so far (``strokes``),
   the view the last one was drawn on and the test view's IoU.
@@ -30,7 +36,7 @@ import numpy as np
 from .camera import Camera
 from .metrics import binarize, mask_metrics
 from .scene import Scene
-from .scribbles import Scribbles, default_brush, largest_component, medial_stroke
+from .scribbles import Scribbles, default_brush, dilate, erode, largest_component, medial_stroke
 from .selection import Selection
 
 KINDS = ("foreground", "background")
@@ -57,7 +63,7 @@ class Correction:
 
 def corrective_stroke(predicted: dict[int, np.ndarray], truth: dict[int, np.ndarray],
                       brush: int | None = None) -> Correction | None:
-    """The simulated user's next stroke (module docstring), or ``None`` when no view has a wrong pixel.
+    """The simulated user's next stroke (module docstring), or ``None`` when no view has an error a stroke fits in.
 
     Args:
         predicted: view index -> (H, W) rendered mask (bool, or float thresholded at 0.5).
@@ -72,15 +78,18 @@ def corrective_stroke(predicted: dict[int, np.ndarray], truth: dict[int, np.ndar
         if pred.shape != gt.shape:
             raise ValueError(f"view {v}: rendered mask {pred.shape} and ground truth {gt.shape} differ in size")
         wrong[v] = (pred, gt, int((pred ^ gt).sum()))
-    view = max(wrong, key=lambda v: (wrong[v][2], -v))  # most wrong pixels; ties: the lowest index
-    pred, gt, n_wrong = wrong[view]
-    if n_wrong == 0:
-        return None
-    regions = {"foreground": largest_component(gt & ~pred), "background": largest_component(pred & ~gt)}
-    kind = max(KINDS, key=lambda k: int(regions[k].sum()))
-    region = regions[kind]
-    stroke = medial_stroke(region, default_brush(region.shape) if brush is None else brush)
-    return Correction(view, kind, stroke, n_wrong, int(region.sum()))
+    for view in sorted(wrong, key=lambda v: (-wrong[v][2], v)):  # most wrong pixels first; ties: the lowest index
+        pred, gt, n_wrong = wrong[view]
+        if n_wrong == 0:
+            return None
+        radius = default_brush(gt.shape) if brush is None else brush
+        errors = {"foreground": gt & ~pred, "background": pred & ~gt}
+        cores = {k: largest_component(erode(e, radius)) for k, e in errors.items()}  # where a stroke fits
+        kind = max(KINDS, key=lambda k: int(cores[k].sum()))
+        if cores[kind].any():
+            region = dilate(cores[kind], radius) & errors[kind]
+            return Correction(view, kind, medial_stroke(region, radius), n_wrong, int(region.sum()))
+    return None
 
 
 def add_stroke(strokes: list[tuple[Camera, Scribbles]], camera: Camera, correction: Correction

@@ -231,7 +231,7 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
         seconds = time.perf_counter() - t
         metrics, mask, cutout = evaluate_view(selection, scene.images[test], gt_test, scene.cameras[test],
                                               backend=backend)
-        entry: dict[str, Any] = {**metrics, "seconds": seconds}
+        entry: dict[str, Any] = {**metrics, "seconds": seconds, "timings": selection.info.get("timings")}
         if has_ref_mask:
             entry["reference_view"] = score(selection, scene, [ref], backend)[scene.names[ref]]
         if others:
@@ -242,7 +242,7 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
             entry["rounds"] = None
             entry["rounds_note"] = "a 2D method on the reference photo: it cannot take strokes on another view"
         elif config.rounds > 0:
-            entry["rounds"] = [{k: r[k] for k in ("strokes", "view", "kind", "iou", "seconds")} for r in
+            entry["rounds"] = [{k: r[k] for k in ("strokes", "view", "kind", "iou", "seconds", "timings")} for r in
                                run_rounds(select_views, [(cam_ref, scribbles)], scene, test, config.rounds,
                                           views=[v for v in scene_masks(scene) if v != test], first=selection,
                                           backend=backend)]

@@ -281,10 +281,10 @@ def generate_scribbles(mask: np.ndarray, seed: int = 0, *, foreground_strokes: i
     if style == "sparse":
         return _sparse(mask, rng, brush, view)
     keep_out = 2 * brush + 1
-    fg_region = _erode(mask, keep_out)
+    fg_region = erode(mask, keep_out)
     if not fg_region.any():  # a thin object: stay on its medial pixels
-        fg_region = _erode(mask, 1) if _erode(mask, 1).any() else mask
-    bg_region = _erode(~mask, keep_out)
+        fg_region = erode(mask, 1) if erode(mask, 1).any() else mask
+    bg_region = erode(~mask, keep_out)
     if not bg_region.any():
         raise ValueError("mask covers (nearly) the whole image: no room for background scribbles")
     distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
@@ -318,14 +318,14 @@ def _finish(positive: np.ndarray, negative: np.ndarray, mask: np.ndarray, view: 
 def _outline(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) -> Scribbles:
     """The ``outline`` style: a medial-axis stroke inside, a loop around outside (module docstring)."""
     h, w = mask.shape
-    if not _erode(~mask, brush).any():
+    if not erode(~mask, brush).any():
         raise _no_room()
     width = 2 * brush + 1
     margin = int(round(rng.uniform(2.0, 4.0) * width))
     positive = medial_stroke(mask, brush)
     negative = np.zeros((h, w), np.uint8)
     for pad in (margin, width, brush + 1):  # smaller margins only when the loop would leave the image
-        for run in _loop_runs(_dilate(mask, pad)):
+        for run in _loop_runs(dilate(mask, pad)):
             _draw(negative, run, brush)
         if (negative.astype(bool) & ~mask).any():
             break
@@ -344,7 +344,7 @@ def medial_stroke(region: np.ndarray, brush: int) -> np.ndarray:
     corrective stroke inside a missed or false region (:mod:`nvos.corrections`)."""
     region = np.asarray(region, dtype=bool)
     canvas = np.zeros(region.shape, np.uint8)
-    inner = next((m for m in (_erode(region, brush + 1), _erode(region, 1)) if m.any()), region)
+    inner = next((m for m in (erode(region, brush + 1), erode(region, 1)) if m.any()), region)
     _draw(canvas, _medial_stroke(largest_component(inner)), brush)
     return (canvas > 0) & region
 
@@ -353,12 +353,12 @@ def _sparse(mask: np.ndarray, rng: np.random.Generator, brush: int, view: int) -
     """The ``sparse`` style: one short stroke deep inside the object, one just outside it."""
     h, w = mask.shape
     keep_out = 2 * brush + 1
-    fg_region = _erode(mask, keep_out)
+    fg_region = erode(mask, keep_out)
     if not fg_region.any():
-        fg_region = _erode(mask, 1) if _erode(mask, 1).any() else mask
-    bg_region = _erode(~mask, keep_out)
+        fg_region = erode(mask, 1) if erode(mask, 1).any() else mask
+    bg_region = erode(~mask, keep_out)
     if not bg_region.any():
-        bg_region = _erode(~mask, brush)
+        bg_region = erode(~mask, brush)
         if not bg_region.any():
             raise _no_room()
     step = max(1.0, 0.025 * min(h, w))
@@ -381,7 +381,8 @@ def _longest_walk(start, region, rng, step, length, tries: int = 8) -> np.ndarra
     return max((_walk(start, region, rng, step, length) for _ in range(tries)), key=len)
 
 
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool: ``mask`` dilated by a disc of ``radius`` pixels."""
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     return cv2.dilate(mask.astype(np.uint8), kernel) > 0
 
@@ -509,7 +510,8 @@ def _loop_runs(region: np.ndarray) -> list[np.ndarray]:
     return runs
 
 
-def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
+def erode(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool: ``mask`` eroded by a disc of ``radius`` pixels (outside the image counts as outside the mask)."""
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     return cv2.erode(mask.astype(np.uint8), kernel, borderValue=0) > 0
 
