@@ -67,3 +67,20 @@ def test_inconsistent_mpi_is_a_clear_error():
         MPI(torch.zeros(2, 6, 8), torch.zeros(3, 2, 6, 8), [1.0, 2.0], cam, offset=2)
     with pytest.raises(ValueError, match="positive increasing"):
         MPI(torch.zeros(2, 6, 8), torch.zeros(3, 2, 6, 8), [2.0, 1.0], cam)
+
+
+@pytest.mark.parametrize("view", ["reference", "other"])
+def test_rendering_operator_is_render_and_its_transpose(view):
+    s = make_scene("occlusion", "tiny")
+    camera = s.cameras[s.reference if view == "reference" else 0]
+    op = s.gt_mpi.operator(camera, min_weight=0.0, backend="torch")
+    g = torch.Generator().manual_seed(0)
+    values = torch.rand((2, *s.gt_mpi.shape), generator=g)
+    want, _ = s.gt_mpi.render(camera, values, backend="torch")
+    assert torch.allclose(op.render(values), want, atol=1e-5)
+    pixels = torch.rand((2, *camera.size), generator=g)
+    assert torch.allclose(op.splat(pixels), s.gt_mpi.splat(camera, pixels, backend="torch"), atol=1e-5)
+    # Dropping plane samples of weight <= 1e-5 changes a rendered value by at most that per sample.
+    sparse = s.gt_mpi.operator(camera, backend="torch")
+    assert len(sparse.weight) < len(op.weight)
+    assert torch.allclose(sparse.render(values), want, atol=1e-5 * s.gt_mpi.shape[0] * 4)
