@@ -26,6 +26,7 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != _HERE] + [_HERE]
 
 import argparse
+import itertools
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -94,6 +95,8 @@ def main() -> int:
                                                           "whatever the machine's load)")
     p.add_argument("--time-limit", type=float, default=0.0, help="seconds of fitting per fit (0: no limit)")
     p.add_argument("--holdout", default=None, help="held-out views for every scene (default: each scene's)")
+    p.add_argument("--seeds", type=int, default=1, help="fits per scene and variant, with fit seeds 0..N-1: a "
+                                                        "selection on a fitted MPI moves with the fit's seed")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/fit_ablation.json)")
     args = p.parse_args()
     variants = [parse_variant(v) for v in args.variants.split(",") if v] + [parse_variant(v) for v in args.variant]
@@ -116,22 +119,22 @@ def main() -> int:
         base = FitConfig(planes=planes, steps=args.steps, time_limit=args.time_limit, holdout=args.holdout or holdout,
                          progress=False)
         exact = {}
-        for variant, changes in variants:
-            fit_config = replace(base, **changes)
+        for (variant, changes), seed in itertools.product(variants, range(args.seeds)):
+            fit_config = replace(base, **changes, seed=seed)
             mpi, report = obtain_mpi(scene, spec, scene.reference, fit=True, fit_config=fit_config, scale=scale,
                                      cache_dir=cache, device=args.device)
             info = report.get("fit_info", {})
             if "heldout_fog" not in report:  # cached before the fit scored them
                 held = [scene.names.index(n) for n in info.get("holdout", report.get("heldout_psnr", {}))]
                 _, report["heldout_ssim"], report["heldout_fog"] = score_views(mpi, scene, held)
-            row = dict(scene=name, variant=variant, psnr=mean(report.get("heldout_psnr", {})),
+            row = dict(scene=name, variant=variant, seed=seed, psnr=mean(report.get("heldout_psnr", {})),
                        ssim=mean(report["heldout_ssim"]), fog=mean(report["heldout_fog"]),
                        seconds=report.get("fit_seconds"), steps=info.get("steps"),
                        peak_gb=info["peak_cuda_bytes"] / 1e9 if "peak_cuda_bytes" in info else None,
                        heldout=len(report.get("heldout_psnr", {})))
             if synthetic:
                 for style in filter(None, args.styles.split(",")):
-                    row[f"iou_{style}"] = selection_iou(spec, style, variant, args, cache, fit_config)
+                    row[f"iou_{style}"] = selection_iou(spec, style, f"{variant}/{seed}", args, cache, fit_config)
                     if style not in exact:
                         exact[style] = selection_iou(spec, style, "exact", args, cache, None)
                     row[f"exact_{style}"] = exact[style]
@@ -140,7 +143,19 @@ def main() -> int:
             write_json(path, {"rows": rows, **environment(args.device)})
     columns = [(k, k) for k in dict.fromkeys(k for r in rows for k in r)]
     print_table(rows, columns)
+    if args.seeds > 1:
+        print(f"\nmeans over the {args.seeds} fit seeds:")
+        print_table(seed_means(rows), [c for c in columns if c[0] != "seed"])
     return 0
+
+
+def seed_means(rows: list[dict]) -> list[dict]:
+    """One row per scene and variant: the mean of every number over the fit seeds."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["scene"], r["variant"]), []).append(r)
+    return [{k: (float(np.mean([g[k] for g in group])) if isinstance(v, float) else v)
+             for k, v in group[0].items() if k != "seed"} for group in groups.values()]
 
 
 def selection_iou(spec: str, style: str, variant: str, args, cache: str, fit_config: FitConfig | None) -> float:

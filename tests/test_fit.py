@@ -272,3 +272,30 @@ def test_budget_is_chosen_by_the_device():
 
 def test_fit_resolves_the_automatic_budget(fitted):
     assert fitted.info["time_limit"] == 300.0
+
+
+@pytest.fixture(scope="module")
+def prior_fits(tiny, fitted):
+    """The module's fit, and the same fit with each prior or schedule added (measured on the dev CPU, held-out
+    PSNR / fog share: none 29.9 dB / 0.128; distortion 0.003 28.4 / 0.094; per-sample colour 0.1 30.0 / 0.113;
+    two levels coarse to fine by grid 31.7 / 0.130)."""
+    changes = {"distortion": dict(distortion=0.003), "sample_color": dict(sample_color=0.1),
+               "grid": dict(levels=2, c2f="grid")}
+    out = {name: fit(tiny, None, FitConfig(**{**FAST, **change})) for name, change in changes.items()}
+    name = tiny.names[tiny.test]
+    return {k: (r.heldout_psnr[name], r.heldout_fog[name]) for k, r in {"none": fitted, **out}.items()}
+
+
+def test_distortion_prior_thins_the_fog(prior_fits):
+    (psnr_none, fog_none), (psnr_d, fog_d) = prior_fits["none"], prior_fits["distortion"]
+    assert fog_d < fog_none - 0.02, prior_fits
+    assert psnr_d > MIN_HELDOUT_PSNR, prior_fits  # at a price in PSNR (1.5 dB here), still a good fit
+
+
+def test_sample_color_loss_thins_the_fog_without_costing_psnr(prior_fits):
+    (psnr_none, fog_none), (psnr_c, fog_c) = prior_fits["none"], prior_fits["sample_color"]
+    assert fog_c < fog_none and psnr_c > psnr_none - 0.5, prior_fits
+
+
+def test_coarse_to_fine_by_grid_beats_one_level(prior_fits):
+    assert prior_fits["grid"][0] > prior_fits["none"][0] + 1.0, prior_fits
