@@ -133,6 +133,14 @@ def hard_gap(diff: torch.Tensor, wsum: torch.Tensor) -> float:
     return float(diff.abs().max()) + 2 * float(wsum.max()) + 1
 
 
+#: The cut runs on the bounding box of the undecided voxels unless that box holds more than this many voxels
+#: per undecided one; then each 6-connected group of undecided voxels is cut in its own box, the boxes packed
+#: side by side into a few grids (a fitted volume's fog leaves thousands of small groups spread over the
+#: whole grid: measured on the fitted ``camouflage`` preset, 10,110 undecided voxels in 1,782 groups, the
+#: largest 602, and a bounding box of all 1.87M voxels).
+PACK_RATIO = 8
+
+
 def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fixed_bg: torch.Tensor | None = None,
           *, backend: str | None = None):
     """Exact minimiser of ``Σ cost(y_p) + Σ edges [y_p ≠ y_q]`` (optionally with ``fixed_bg`` voxels forced
@@ -140,10 +148,14 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
 
     Exact reduction first: a voxel whose unary prefers one label by more than the sum of its
     incident pairwise weights takes that label in every minimiser (flipping it to the other label
-    costs more than any pairwise term can save). Those voxels, and ``fixed_bg``, are decided; the
-    cut runs on the bounding box of the undecided ones, with each decided neighbour's pairwise
-    term folded into the unary of the undecided voxel next to it. The result is the exact
-    minimiser of the whole energy, usually from a much smaller graph.
+    costs more than any pairwise term can save). Those voxels, and ``fixed_bg``, are decided; each
+    pairwise term between an undecided voxel and a decided one is folded into the undecided
+    voxel's unary, and the cut runs on the bounding box of the undecided voxels. The result is the
+    exact minimiser of the whole energy, usually from a much smaller graph. When the undecided
+    voxels are scattered (:data:`PACK_RATIO`), each 6-connected group of them is a problem of its
+    own (no edge joins two groups once the decided voxels are folded in): a single voxel takes its
+    cheaper folded label, larger groups are cut in their own boxes, packed along x into one grid
+    per class of extent (a few grids) with no edges between them.
     """
     diff = cost_fg - cost_bg
     wsum = incident_weight(edges)
@@ -154,47 +166,97 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
         decided_fg &= ~fixed_bg
     undecided = ~(decided_bg | decided_fg)
     labels = decided_fg.clone()
-    stats = {"voxels": int(undecided.numel()), "undecided": int(undecided.sum())}
-    if not undecided.any():
+    n_undecided = int(undecided.sum())
+    stats = {"voxels": int(undecided.numel()), "undecided": n_undecided}
+    if not n_undecided:
         return labels, None, stats
-    nz = [torch.nonzero(undecided.any(dim=dims)).flatten() for dims in ((1, 2), (0, 2), (0, 1))]
-    box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in nz)
-    stats["box"] = [(b.start, b.stop) for b in box]
-    fg = cost_fg[box].clone()
-    bg = cost_bg[box].clone()
-    inner_edges = edges[(slice(None), *box)].contiguous()
-    # Decided voxels inside the box: make their label hard by a unary gap larger than any cut.
     hard = hard_gap(diff, wsum)
-    fg[decided_bg[box]] += hard
-    bg[decided_fg[box]] += hard
-    # Decided neighbours just outside the box: fold their pairwise terms into the unaries.
-    for axis in range(3):
-        lo, hi = box[axis].start, box[axis].stop
-        n = cost_fg.shape[axis]
-        side = [b for b in box]
-        if lo > 0:  # neighbour at lo - 1, edge stored at lo - 1
-            side[axis] = slice(lo - 1, lo)
-            w_ = edges[axis][tuple(side)]
-            _fold(fg, bg, axis, 0, w_, decided_fg[tuple(side)])
-        if hi < n:  # neighbour at hi, edge stored at hi - 1
-            side[axis] = slice(hi - 1, hi)
-            w_ = edges[axis][tuple(side)]
-            side[axis] = slice(hi, hi + 1)
-            _fold(fg, bg, axis, hi - lo - 1, w_, decided_fg[tuple(side)])
-        # (The edge from the box's last slice to outside sits in inner_edges' last slice, which
-        # maxflow_grid ignores.)
-    # A voxel on the sink side pays its source capacity, so source = cost of background.
-    result = nk.maxflow_grid(bg.float().contiguous(), fg.float().contiguous(), inner_edges, backend=backend)
-    labels[box] = ~result.sink_side
-    return labels, result, stats
+    fg, bg, inner = _folded(cost_fg, cost_bg, edges, decided_fg, undecided)
+    box = _bounding_box(undecided)
+    stats["box"] = [(b.start, b.stop) for b in box]
+    if int(np.prod([b.stop - b.start for b in box])) <= PACK_RATIO * n_undecided:
+        # Decided voxels inside the box: isolated (their edges are folded), their label made hard.
+        box_fg = torch.where(decided_bg[box], fg[box] + hard, fg[box])
+        box_bg = torch.where(decided_fg[box], bg[box] + hard, bg[box])
+        # A voxel on the sink side pays its source capacity, so source = cost of background.
+        result = nk.maxflow_grid(box_bg.float().contiguous(), box_fg.float().contiguous(),
+                                 inner[(slice(None), *box)].contiguous(), backend=backend)
+        labels[box] = ~result.sink_side
+        return labels, result, stats
+    from scipy import ndimage
+
+    groups_np, n = ndimage.label(undecided.cpu().numpy())  # 6-connected
+    sizes = np.bincount(groups_np.ravel())
+    voxels = torch.nonzero(undecided)  # (N, 3), every undecided voxel
+    group = torch.from_numpy(groups_np[tuple(voxels.T.cpu().numpy())].astype(np.int64)).to(voxels.device)
+    single = torch.from_numpy(sizes == 1).to(voxels.device)[group]
+    lone = tuple(voxels[single].T)
+    labels[lone] = fg[lone] < bg[lone]  # a lone undecided voxel: every term it has is folded into its unary
+    # Each larger group's box in a pack of its class ((depth, height) rounded up to powers of 4), side by side
+    # along x. Only the groups' own voxels are moved there: their edges lead only to each other (the rest
+    # are folded), so the pack's other cells are padding, background with no edges.
+    origin = np.zeros((n + 1, 3), np.int64)
+    offset = np.zeros(n + 1, np.int64)
+    pack_of = np.full(n + 1, -1, np.int64)
+    packs: dict[tuple[int, int], list[int]] = {}  # class -> [index, width so far]
+    for label, group_box in enumerate(ndimage.find_objects(groups_np), start=1):
+        if sizes[label] > 1:
+            extent = [b.stop - b.start for b in group_box]
+            key = tuple(4 ** max(1, (int(e) - 1).bit_length() + 1 >> 1) for e in extent[:2])  # 4^k >= e
+            entry = packs.setdefault(key, [len(packs), 0])
+            origin[label] = [b.start for b in group_box]
+            offset[label], pack_of[label] = entry[1], entry[0]
+            entry[1] += extent[2]
+    moved = voxels[~single]
+    g = group[~single]
+    dest = moved - torch.from_numpy(origin).to(moved.device)[g]
+    dest[:, 2] += torch.from_numpy(offset).to(moved.device)[g]
+    which = torch.from_numpy(pack_of).to(moved.device)[g]
+    results = []
+    for (d, h), (index, width) in packs.items():
+        mine = which == index
+        src, dst = tuple(moved[mine].T), tuple(dest[mine].T)
+        packed_fg = torch.full((d, h, width), hard, dtype=fg.dtype, device=fg.device)  # padding: background
+        packed_bg = torch.zeros_like(packed_fg)
+        packed_edges = torch.zeros((3, d, h, width), dtype=inner.dtype, device=inner.device)
+        packed_fg[dst], packed_bg[dst] = fg[src], bg[src]
+        packed_edges[(slice(None), *dst)] = inner[(slice(None), *src)]
+        result = nk.maxflow_grid(packed_bg.float().contiguous(), packed_fg.float().contiguous(), packed_edges,
+                                 backend=backend)
+        labels[src] = ~result.sink_side[dst]
+        results.append(result)
+    stats.update(groups=n, packs=len(results), packed_voxels=sum(r.sink_side.numel() for r in results))
+    # The packs' flows and rounds summed; ``sink_side`` the background of the whole grid.
+    combined = nk.MaxflowResult(sum(r.flow for r in results), ~labels, sum(r.push_rounds for r in results),
+                                sum(r.global_relabels for r in results))
+    return labels, combined, stats
 
 
-def _fold(fg: torch.Tensor, bg: torch.Tensor, axis: int, index: int, weight: torch.Tensor, neighbour_fg: torch.Tensor):
-    """Add the pairwise weight to a decided neighbour into the unary of the box's face voxels."""
-    face_fg = fg.narrow(axis, index, 1)
-    face_bg = bg.narrow(axis, index, 1)
-    face_fg += torch.where(neighbour_fg, 0, weight)  # neighbour bg: labelling p fg cuts the edge
-    face_bg += torch.where(neighbour_fg, weight, 0)  # neighbour fg: labelling p bg cuts the edge
+def _bounding_box(mask: torch.Tensor) -> tuple[slice, slice, slice]:
+    nz = [torch.nonzero(mask.any(dim=dims)).flatten() for dims in ((1, 2), (0, 2), (0, 1))]
+    return tuple(slice(int(i[0]), int(i[-1]) + 1) for i in nz)  # type: ignore[return-value]
+
+
+def _folded(cost_fg, cost_bg, edges, decided_fg, undecided):
+    """Unaries with every pairwise term between an undecided voxel and a decided one folded into the undecided
+    voxel's (the cost of the label that cuts the edge), and the edges between undecided voxels only:
+    ``(fg, bg, edges)`` of the undecided voxels' problem, exact given the decided labels."""
+    fg, bg = cost_fg.clone(), cost_bg.clone()
+    inner = torch.zeros_like(edges)
+    for axis, n in enumerate(cost_fg.shape):
+        if n < 2:
+            continue
+        w = edges[axis].narrow(axis, 0, n - 1)  # edge p -> q = p + e_axis, stored at p
+        ends = []
+        for first in (True, False):  # the undecided end p (q decided), then the undecided end q (p decided)
+            mine, other = (0, 1) if first else (1, 0)
+            here = undecided.narrow(axis, mine, n - 1) & ~undecided.narrow(axis, other, n - 1)
+            other_fg = decided_fg.narrow(axis, other, n - 1)
+            fg.narrow(axis, mine, n - 1).add_(torch.where(here & ~other_fg, w, 0))  # neighbour bg: fg cuts it
+            bg.narrow(axis, mine, n - 1).add_(torch.where(here & other_fg, w, 0))  # neighbour fg: bg cuts it
+            ends.append(undecided.narrow(axis, mine, n - 1))
+        inner[axis].narrow(axis, 0, n - 1).copy_(torch.where(ends[0] & ends[1], w, 0))
+    return fg, bg, inner
 
 
 class EnergyTerms:

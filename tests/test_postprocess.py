@@ -56,6 +56,26 @@ def test_reduced_solve_is_exact_on_random_energies(seed):
     assert energy(hard, cost_bg, edges, labels) == pytest.approx(full.flow, rel=1e-5)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_scattered_undecided_voxels_are_cut_in_packed_groups_exactly(seed):
+    g = torch.Generator().manual_seed(seed)
+    shape = (9, 23, 31)
+    edges = torch.rand((3, *shape), generator=g) * 0.3
+    margin = (torch.rand(shape, generator=g) - 0.5) * 4  # mostly decided by dominance ...
+    islands = torch.rand(shape, generator=g) < 0.04  # ... but for scattered islands of undecided voxels
+    islands[2:5, 4:9, 6:8] = True  # and one larger group
+    margin = torch.where(islands, margin * 0.05, margin + margin.sign() * 2)
+    cost_fg, cost_bg = margin.clamp(min=0), (-margin).clamp(min=0)
+    fixed = torch.zeros(shape, dtype=torch.bool)
+    fixed[0, :3] = True
+    labels, result, stats = pp.solve(cost_fg, cost_bg, edges, fixed)
+    assert stats["groups"] > 10 and stats["packed_voxels"] < stats["voxels"] / 2, stats
+    hard = cost_fg + fixed * 1e4
+    full = nk.maxflow_grid(cost_bg.contiguous(), hard.contiguous(), edges)
+    assert not labels[fixed].any()
+    assert energy(hard, cost_bg, edges, labels) == pytest.approx(full.flow, rel=1e-5)
+
+
 def test_reduced_solve_is_exact_on_a_pipeline_energy(pipeline):
     scene, sel, lifted = pipeline
     p = sel.probability
