@@ -76,6 +76,7 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=10, help="corrective strokes after round 0")
     p.add_argument("--methods", default="ours,graph_cut_3d", help="methods to correct (ours and the 3D graph cut "
                                                                    "take strokes on several views)")
+    p.add_argument("--json", default=None, help="where to write the rows (default: <out>/corrections.json)")
     args = p.parse_args()
     if not args.real:
         args.scenes = "-"
@@ -91,8 +92,8 @@ def main() -> int:
                 if not method.startswith("_") and entry.get("rounds"):
                     rows.append(summarise(name, style, method, entry, args.rounds))
                     print_table(rows[-1:], COLUMNS)
-            write_json(Path(args.out) / "corrections.json", {"rows": rows, "args": vars(args),
-                                                              **environment(args.device)})
+            write_json(args.json or Path(args.out) / "corrections.json", {"rows": rows, "args": vars(args),
+                                                                           **environment(args.device)})
     print_table(rows, COLUMNS)
     for method in sorted({r["method"] for r in rows}):
         mine = [r for r in rows if r["method"] == method]
