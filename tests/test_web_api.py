@@ -95,6 +95,48 @@ def test_select_round_trip_and_downloads(server, scene):
     assert status == 200 and info["stroke_list"] == json.loads(json.dumps(strokes_for(scene)))
 
 
+def test_strokes_on_several_views_and_a_correction(server, scene):
+    sid = new_session(server)
+    ref, other = scene.names[scene.reference], scene.names[0]
+    status, info = request(server, "GET", "/api/scene")
+    assert info["views"] == scene.names and info["reference_view"] == ref
+    status, png = request(server, "GET", f"/api/scene/view.png?view={other}")
+    photo = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert status == 200 and np.abs(photo / 255.0 - scene.images[0]).max() < 0.01  # that view's photo
+    assert request(server, "GET", "/api/scene/view.png?t=0.25")[0] == 200  # a novel view: the volume rendered
+    first = {"views": [{"view": ref, "strokes": strokes_for(scene)}], "wait": True}
+    status, s = request(server, "POST", f"/api/sessions/{sid}/select", first)
+    assert status == 200 and s["warm_start"] is False, s
+    ys, xs = np.nonzero(scene.object_mask(0))
+    fg = [{"label": "fg", "radius": 1, "points": [[int(xs.mean()), int(ys.min()) + 2], [int(xs.mean()), int(ys.max()) - 2]]}]
+    bg = [{"label": "bg", "radius": 1, "points": [[1, 1], [5, 1]]}]
+    more = {"views": [*first["views"], {"view": other, "strokes": fg}, {"t": 0.53, "strokes": bg}], "wait": True}
+    status, s = request(server, "POST", f"/api/sessions/{sid}/select", more)
+    assert status == 200 and s["state"] == "done" and s["warm_start"] is True and s["strokes"] == 4, s
+    status, png = request(server, "GET", f"/api/sessions/{sid}/mask.png?view={other}")
+    mask = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert status == 200 and mask.shape == scene.size and (mask >= 128)[scene.object_mask(0)].mean() > 0.5
+    assert request(server, "GET", f"/api/sessions/{sid}/mask.png?t=0.53")[0] == 200
+    status, info = request(server, "GET", f"/api/sessions/{sid}")
+    assert [v.get("view", v.get("t")) for v in info["views"]] == [ref, other, 0.53]
+    status, data = request(server, "GET", f"/api/sessions/{sid}/export/selection.npz")
+    import io
+
+    with np.load(io.BytesIO(data)) as z:
+        assert list(z["stroke_view"]) == [scene.reference, 0, -1]  # a novel view (between cameras) has no capture index
+    for body, code, message in (
+            ({"views": [{"view": "nope", "strokes": fg}]}, 422, "unknown view 'nope'"),
+            ({"views": [{"view": other, "t": 0.5, "strokes": fg}]}, 400, "not both"),
+            ({"views": [{"t": 2, "strokes": fg}]}, 400, "t must be a number in [0, 1]"),
+            ({"views": [{"view": other}]}, 400, "must be an object with 'strokes'"),
+            ({"views": [{"view": other, "strokes": fg, "x": 1}]}, 400, "unknown fields ['x']"),
+            ({"views": [{"view": other, "strokes": fg}]}, 422, "at least one background"),
+            ({}, 400, "give 'strokes'")):
+        status, err = request(server, "POST", f"/api/sessions/{sid}/select", body)
+        assert status == code and message in err["error"]["message"], (body, err)
+    assert request(server, "GET", f"/api/sessions/{sid}/mask.png?view=nope")[0] == 422
+
+
 @pytest.mark.parametrize("raw, message", [
     (b"{not json", "not valid JSON"),
     (b"[1, 2]", "must be a JSON object"),

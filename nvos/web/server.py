@@ -234,9 +234,9 @@ def parse_strokes(data: Any, size: tuple[int, int]) -> list[dict]:
     return out
 
 
-def rasterize(strokes: list[dict], size: tuple[int, int]) -> Scribbles:
-    """Scribble masks from strokes (polylines of width 2·radius + 1); a later stroke paints over
-    an earlier one of the other label."""
+def rasterize(strokes: list[dict], size: tuple[int, int], view: int = 0) -> Scribbles:
+    """Scribble masks from strokes (polylines of width 2·radius + 1) on view index ``view``; a later stroke
+    paints over an earlier one of the other label."""
     fg, bg = np.zeros(size, bool), np.zeros(size, bool)
     for s in strokes:
         canvas = np.zeros(size, np.uint8)
@@ -245,7 +245,7 @@ def rasterize(strokes: list[dict], size: tuple[int, int]) -> Scribbles:
         mine, other = (fg, bg) if s["label"] == "fg" else (bg, fg)
         mine |= paint
         other &= ~paint
-    return Scribbles(fg, bg)
+    return Scribbles(fg, bg, view)
 
 
 # ---------------------------------------------------------------- sessions
@@ -426,14 +426,15 @@ class App:
         for v in views:
             if not v["strokes"]:
                 continue
-            new = rasterize(v["strokes"], v["camera"].size)
+            index = next((i for i, c in enumerate(self.scene.cameras or []) if c.same_as(v["camera"])), -1)
+            new = rasterize(v["strokes"], v["camera"].size, index)  # view index: -1 off the capture's views
             i = next((i for i, (c, _) in enumerate(strokes) if c.same_as(v["camera"])), None)
             if i is None:
                 strokes.append((v["camera"], new))
             else:
                 old = strokes[i][1]
                 strokes[i] = (v["camera"], Scribbles(old.positive | new.positive & ~new.negative,
-                                                     old.negative & ~new.positive | new.negative))
+                                                     old.negative & ~new.positive | new.negative, index))
         if not any(s.positive.any() for _, s in strokes):
             raise ApiError(422, "draw at least one foreground (fg) stroke before selecting")
         if not any(s.negative.any() for _, s in strokes):
