@@ -43,8 +43,8 @@ import torch
 from tqdm.auto import tqdm
 
 from .baselines import BASELINES, SINGLE_VIEW, BaselineConfig, run_baseline
-from .corrections import run_rounds
 from .config import add_options, from_args, option
+from .corrections import run_rounds
 from .demo import evaluate_view, write_view_pictures
 from .features import parse_features
 from .io import SYNTHETIC_PREFIX, open_scene, scene_masks

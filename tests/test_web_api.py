@@ -108,7 +108,8 @@ def test_strokes_on_several_views_and_a_correction(server, scene):
     status, s = request(server, "POST", f"/api/sessions/{sid}/select", first)
     assert status == 200 and s["warm_start"] is False, s
     ys, xs = np.nonzero(scene.object_mask(0))
-    fg = [{"label": "fg", "radius": 1, "points": [[int(xs.mean()), int(ys.min()) + 2], [int(xs.mean()), int(ys.max()) - 2]]}]
+    cx = int(xs.mean())
+    fg = [{"label": "fg", "radius": 1, "points": [[cx, int(ys.min()) + 2], [cx, int(ys.max()) - 2]]}]
     bg = [{"label": "bg", "radius": 1, "points": [[1, 1], [5, 1]]}]
     more = {"views": [*first["views"], {"view": other, "strokes": fg}, {"t": 0.53, "strokes": bg}], "wait": True}
     status, s = request(server, "POST", f"/api/sessions/{sid}/select", more)
