@@ -1,4 +1,4 @@
-"""nvos: select objects in neural volumetric scenes from scribbles on one view.
+"""nvos: select objects in neural volumetric scenes from scribbles on any of its views.
 
 The public API: scenes and cameras, MPIs, scribbles, selection, metrics.
 """
@@ -15,7 +15,7 @@ from .metrics import cutout_metrics, mask_metrics
 from .postprocess import PostprocessConfig
 from .scene import Scene
 from .scribbles import Scribbles, generate_scribbles, read_scribble_folder, read_scribbles, write_scribbles
-from .select import SelectConfig, Selection, lift, select
+from .select import SelectConfig, Selection, Selector, lift, lift_views, select
 from .volume import MPI, disparity_depths
 
 __all__ = [
@@ -27,12 +27,14 @@ __all__ = [
     "Scribbles",
     "SelectConfig",
     "Selection",
+    "Selector",
     "cutout_metrics",
     "disparity_depths",
     "export_selection",
     "fit_mpi",
     "generate_scribbles",
     "lift",
+    "lift_views",
     "load_scene",
     "mask_metrics",
     "open_scene",
