@@ -96,19 +96,18 @@ def add_stroke(strokes: list[tuple[Camera, Scribbles]], camera: Camera, correcti
                ) -> list[tuple[Camera, Scribbles]]:
     """``strokes`` with the correction added to the strokes of ``camera``'s view (a new view if it has none);
     the stroke wins over an earlier stroke of the other kind on the same pixels."""
-    fg = correction.stroke if correction.kind == "foreground" else None
-    out, found = [], False
-    for c, s in strokes:
-        if not found and c.same_as(camera):
-            found = True
-            s = (Scribbles(s.positive | fg, s.negative & ~fg, s.view) if fg is not None
-                 else Scribbles(s.positive & ~correction.stroke, s.negative | correction.stroke, s.view))
-        out.append((c, s))
-    if not found:
-        empty = np.zeros_like(correction.stroke)
-        out.append((camera, Scribbles(correction.stroke if fg is not None else empty,
-                                      empty if fg is not None else correction.stroke, correction.view)))
-    return out
+    stroke, foreground = correction.stroke, correction.kind == "foreground"
+
+    def added(s: Scribbles) -> Scribbles:
+        if foreground:
+            return Scribbles(s.positive | stroke, s.negative & ~stroke, s.view)
+        return Scribbles(s.positive & ~stroke, s.negative | stroke, s.view)
+
+    at = next((i for i, (c, _) in enumerate(strokes) if c.same_as(camera)), None)
+    if at is None:
+        empty = np.zeros_like(stroke)
+        return [*strokes, (camera, added(Scribbles(empty, empty, correction.view)))]
+    return [(c, added(s) if i == at else s) for i, (c, s) in enumerate(strokes)]
 
 
 def run_rounds(select: Callable[[list[tuple[Camera, Scribbles]]], Selection], strokes: list[tuple[Camera, Scribbles]],
