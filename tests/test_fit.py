@@ -1,11 +1,12 @@
 """MPI fitting (`nvos.fit`): recovers a tiny synthetic capture, keeps its selection, clear errors, CLI.
 
 Bounds measured on the 2-core dev CPU (Taichi CPU), easy/tiny scene (36×48, 20 views), the fit
-below (24 planes, 60 steps of 2 views, ~2 s): held-out PSNR 29.9 dB (the ground-truth MPI itself
-renders the held-out view at only 24.9 dB: it is a 24-plane discretisation of the true surfaces);
-test-view selection IoU 0.74 with the fitted MPI vs 0.97 with the ground-truth one (recall 0.99,
-precision 0.74: the selection spills into low-alpha voxels around the object that the ground
-truth leaves empty). The bounds leave ~3 dB and ~0.06 IoU of slack.
+below (24 planes, 60 steps of 2 views, ~2 s, the default priors and start): held-out PSNR 32.4 dB,
+fog share 0.11 (the ground-truth MPI itself renders the held-out view at only 24.9 dB: it is a
+24-plane discretisation of the true surfaces); test-view selection IoU 0.91 with the fitted MPI vs
+0.97 with the ground-truth one (0.74 before the distortion prior and the softer start: the
+selection spilled into low-alpha voxels around the object that the ground truth leaves empty).
+The bounds leave ~5 dB and ~0.24 IoU of slack.
 """
 
 import numpy as np
@@ -275,21 +276,24 @@ def test_fit_resolves_the_automatic_budget(fitted):
 
 
 @pytest.fixture(scope="module")
-def prior_fits(tiny, fitted):
-    """The module's fit, and the same fit with each prior or schedule added (measured on the dev CPU, held-out
-    PSNR / fog share: none 29.9 dB / 0.128; distortion 0.003 28.4 / 0.094; per-sample colour 0.1 30.0 / 0.113;
-    two levels coarse to fine by grid 31.7 / 0.130)."""
-    changes = {"distortion": dict(distortion=0.003), "sample_color": dict(sample_color=0.1),
+def prior_fits(tiny):
+    """The module's fit without any prior on the reference rays, and with each prior or schedule added: held-out
+    (PSNR, fog share) by name (dev CPU: none 33.3 dB / 0.127; distortion 0.003 30.6 / 0.099; per-sample colour 0.1
+    33.5 / 0.120; two levels by grid 33.3 / 0.120)."""
+    changes = {"none": {}, "distortion": dict(distortion=0.003), "sample_color": dict(sample_color=0.1),
                "grid": dict(levels=2, c2f="grid")}
-    out = {name: fit(tiny, None, FitConfig(**{**FAST, **change})) for name, change in changes.items()}
     name = tiny.names[tiny.test]
-    return {k: (r.heldout_psnr[name], r.heldout_fog[name]) for k, r in {"none": fitted, **out}.items()}
+    out = {}
+    for key, change in changes.items():
+        r = fit(tiny, None, FitConfig(**{**FAST, "distortion": 0.0, **change}))
+        out[key] = (r.heldout_psnr[name], r.heldout_fog[name])
+    return out
 
 
 def test_distortion_prior_thins_the_fog(prior_fits):
     (psnr_none, fog_none), (psnr_d, fog_d) = prior_fits["none"], prior_fits["distortion"]
     assert fog_d < fog_none - 0.02, prior_fits
-    assert psnr_d > MIN_HELDOUT_PSNR, prior_fits  # at a price in PSNR (1.5 dB here), still a good fit
+    assert psnr_d > MIN_HELDOUT_PSNR, prior_fits  # at a price in PSNR (2.7 dB at this weight), still a good fit
 
 
 def test_sample_color_loss_thins_the_fog_without_costing_psnr(prior_fits):
@@ -297,5 +301,8 @@ def test_sample_color_loss_thins_the_fog_without_costing_psnr(prior_fits):
     assert fog_c < fog_none and psnr_c > psnr_none - 0.5, prior_fits
 
 
-def test_coarse_to_fine_by_grid_beats_one_level(prior_fits):
-    assert prior_fits["grid"][0] > prior_fits["none"][0] + 1.0, prior_fits
+def test_coarse_to_fine_by_grid_is_no_worse_than_one_level(prior_fits):
+    # From the softer start (alpha <= 0.9) a coarse level adds nothing at this size (33.3 dB either way; from the
+    # crisp 0.999 start it added 1.9 dB): the grid schedule must not cost PSNR or add fog.
+    (psnr_none, fog_none), (psnr_g, fog_g) = prior_fits["none"], prior_fits["grid"]
+    assert psnr_g > psnr_none - 0.5 and fog_g < fog_none + 0.01, prior_fits
