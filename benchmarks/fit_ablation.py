@@ -8,7 +8,7 @@ on the exact MPI: a fit that renders better must not select worse.
 
     python benchmarks/fit_ablation.py --out bench-fit                                   # CPU, ~40 min on 2 cores
     python benchmarks/fit_ablation.py --paper --device cuda --scenes fern,flower --out bench-fit-gpu
-    python benchmarks/fit_ablation.py --scenes fern --variants default,distortion --holdout every8
+    python benchmarks/fit_ablation.py --scenes fern --variants default,earlier --holdout every8
     python benchmarks/fit_ablation.py --variant "strong=distortion:0.05,sample_color:0.1"   # a variant of your own
 
 Scenes: ``easy``, ``occlusion``, ``camouflage`` (synthetic, test view held out), ``fern`` and ``flower``
@@ -39,13 +39,15 @@ from nvos.io import open_scene
 from nvos.scribbles import SCRIBBLE_STYLES
 from nvos.select import SelectConfig
 
-#: name -> changes to the default FitConfig, each one change
+#: name -> changes to the default FitConfig, each one change (``earlier``: the default before the distortion prior
+#: and the softer start, both at once)
 VARIANTS = {
     "default": {},
-    "distortion": {"distortion": 0.001},
+    "earlier": {"distortion": 0.0, "init_max_alpha": 0.999},
+    "no_distortion": {"distortion": 0.0},
+    "init_0.999": {"init_max_alpha": 0.999},
     "sample_color": {"sample_color": 0.01},
     "c2f_grid": {"c2f": "grid"},
-    "init_0.9": {"init_max_alpha": 0.9},
 }
 #: name -> (scene spec relative to --data, or synthetic:, CPU scale, --paper scale, holdout). LLFF on the CPU at
 #: 252×189; with --paper fern at 1008×756 (images_4), flower at 504×378 (the largest ../shared holds).
