@@ -383,9 +383,8 @@ def _tv(x: torch.Tensor) -> torch.Tensor:
 
 def reference_ray_weights(alpha: torch.Tensor) -> torch.Tensor:
     """(D, H, W) rendering weight ``T_d α_d`` of every voxel along the reference rays (which run along the
-    plane axis), differentiable: ``T_d = Π_{k<d} (1 − α_k)``."""
-    T = torch.cumprod(torch.cat([torch.ones_like(alpha[:1]), 1 - alpha[:-1]]), 0)
-    return T * alpha
+    plane axis), differentiable: the torch twin of :func:`nvos_kernels.transmittance` is plain torch ops."""
+    return nk.transmittance(alpha, backend="torch") * alpha
 
 
 def distortion_loss(weights: torch.Tensor) -> torch.Tensor:

@@ -90,8 +90,7 @@ def test_sweep_start_puts_the_weight_at_the_surface(tiny):
     H = torch.from_numpy(np.stack([plane_homography(mpi.plane_camera, c, mpi.depths) for c in tiny.cameras])).float()
     alpha, color = sweep_init(images, H, hw, temperature=0.002, window=3, backend="torch")
     assert alpha.shape == mpi.alpha.shape and color.shape == mpi.color.shape
-    t = torch.cumprod(torch.cat([torch.ones_like(alpha[:1]), 1 - alpha[:-1]]), 0)
-    weights = t * alpha
+    weights = reference_ray_weights(alpha)
     assert torch.allclose(weights.sum(0), torch.ones(hw), atol=2e-3)
     o = mpi.offset
     best = mpi.depths[weights.argmax(0)[o:-o, o:-o].numpy()]
@@ -211,7 +210,8 @@ def test_sample_color_loss_prefers_the_voxels_matching_the_photo():
     assert sample_color_loss(mixed, color, photo, seen) > 0
     seen[:] = False
     seen[0, 0] = True  # only the pixels the photo covers count
-    assert sample_color_loss(mixed, color, photo, seen) == pytest.approx(float(((0.5 - photo[:, 0, 0]) ** 2).mean() / 2))
+    one_pixel = float(((0.5 - photo[:, 0, 0]) ** 2).mean() / 2)
+    assert sample_color_loss(mixed, color, photo, seen) == pytest.approx(one_pixel)
 
 
 def test_fog_share_tells_crisp_surfaces_from_fog(tiny):
@@ -291,7 +291,7 @@ def prior_fits(tiny):
 
 
 def test_distortion_prior_thins_the_fog(prior_fits):
-    (psnr_none, fog_none), (psnr_d, fog_d) = prior_fits["none"], prior_fits["distortion"]
+    (_, fog_none), (psnr_d, fog_d) = prior_fits["none"], prior_fits["distortion"]
     assert fog_d < fog_none - 0.02, prior_fits
     assert psnr_d > MIN_HELDOUT_PSNR, prior_fits  # at a price in PSNR (2.7 dB at this weight), still a good fit
 
