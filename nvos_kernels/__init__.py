@@ -14,17 +14,23 @@ from . import _openmp  # noqa: F401 - first: it sets torch's OpenMP idle policy 
 from ._backend import BackendError, available_backends
 from .composite import composite
 from .distance import distance_to_seeds
+from .grid import GridMarch, GridOccupancy, grid_composite, grid_march, grid_occupancy
 from .homography import warp_mean_var, warp_planes
 from .march import first_surface, transmittance
 from .maxflow import MaxflowResult, maxflow_grid
 
 __all__ = [
     "BackendError",
+    "GridMarch",
+    "GridOccupancy",
     "MaxflowResult",
     "available_backends",
     "composite",
     "distance_to_seeds",
     "first_surface",
+    "grid_composite",
+    "grid_march",
+    "grid_occupancy",
     "maxflow_grid",
     "transmittance",
     "warp_mean_var",

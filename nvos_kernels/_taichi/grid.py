@@ -1,0 +1,346 @@
+"""Taichi grid family: ray marching through a dense world-space voxel grid (CPU and CUDA).
+
+Same signatures and results as :mod:`nvos_kernels._torch.grid` (conventions:
+:mod:`nvos_kernels.grid`), within ``T_STOP · max|values|``: a ray stops once its transmittance
+falls below :data:`.common.T_STOP` (``grid_march``: and below ``gamma``). One thread per ray
+(and, in the composite's forward, per block of ``CB`` channels) clips the ray to the box, then
+walks its samples front to back; a sample in an empty block of the occupancy grid reads nothing.
+
+Backward of the composite (behind the module-level :class:`GridCompositeFunction`): with
+``gv_k = g_opacity + Σ_c g_image[c] v_c(x_k)``, ``T_{k+1} = T_k (1 − α_k)``,
+
+    ∂L/∂σ_k = step · (T_{k+1} gv_k − R_k),   R_k = Σ_{m>k} w_m gv_m,   ∂L/∂v_c(x_k) = w_k g_image[c],
+
+scattered to the sample's eight trilinear taps with atomic adds. One thread per ray walks its
+samples twice: once for the total ``Σ_k w_k gv_k``, then again subtracting the running prefix,
+``R_k = total − Σ_{m<=k} w_m gv_m`` (no per-sample scratch, no division by ``1 − α``; the two
+walks add the same terms in the same order, so ``R`` ends at 0). Both walks stop where the
+forward does: what lies behind contributes ``< T_STOP`` to any gradient (in density form an
+opaque sample's gradient carries its own ``T_{k+1}``).
+"""
+
+import taichi as ti
+import torch
+
+from .. import _autograd
+from .._torch.grid import COMPOSITE_ARGS, MAX_SAMPLES, cell_scale
+from . import common
+from .common import T_STOP
+
+#: Channels per thread in the composite's forward pass (accumulators held in registers).
+CB = 4
+
+
+@common.cached_per_dtype
+def _kernels(dt):
+    vec3 = ti.types.vector(3, dt)
+    inf = ti.math.inf
+
+    @ti.func
+    def ray_box(o, d, lo, hi):
+        """``(t_in, t_out)`` of the ray against the box (a miss: ``t_in > t_out``), as the twin's slab test."""
+        t_in = ti.cast(-inf, dt)
+        t_out = ti.cast(inf, dt)
+        for a in ti.static(range(3)):
+            if d[a] == 0:
+                if o[a] < lo[a] or o[a] > hi[a]:
+                    t_in = ti.cast(inf, dt)
+            else:
+                ta = (lo[a] - o[a]) / d[a]
+                tb = (hi[a] - o[a]) / d[a]
+                t_in = ti.max(t_in, ti.min(ta, tb))
+                t_out = ti.min(t_out, ti.max(ta, tb))
+        return t_in, t_out
+
+    @ti.func
+    def sample_range(o, d, lo, hi, near, far, step):
+        """First sample and count covering the box (:func:`nvos_kernels._torch.grid.sample_range`)."""
+        t_in, t_out = ray_box(o, d, lo, hi)
+        start = ti.max(t_in, near)
+        end = ti.min(far, t_out + step)
+        k0 = 0
+        count = 0
+        if t_out >= start and far > near:
+            a = ti.min((start - near) / step - 0.5, MAX_SAMPLES)
+            b = ti.min((end - near) / step - 0.5, MAX_SAMPLES)
+            k0 = ti.max(ti.cast(ti.floor(a), ti.i32), 1) - 1
+            count = ti.max(ti.cast(ti.ceil(b), ti.i32) + 1 - k0, 0)
+        return k0, count
+
+    @ti.func
+    def taps(x, lo, hi, scale, shape):
+        """Taps of point ``x`` as the twin's ``taps``: voxel indices and weights per axis (3 × 2, low then
+        high), and ``inside``."""
+        inside = True
+        index = ti.Matrix.zero(ti.i32, 3, 2)
+        weight = ti.Matrix.zero(dt, 3, 2)
+        for a in ti.static(range(3)):
+            inside = inside and x[a] >= lo[a] and x[a] <= hi[a]
+            f = ti.min(ti.max((x[a] - lo[a]) * scale[a] - 0.5, 0), shape[a] - 1)
+            fl = ti.floor(f)
+            index[a, 0] = ti.cast(fl, ti.i32)
+            index[a, 1] = ti.min(index[a, 0] + 1, shape[a] - 1)
+            weight[a, 0] = 1 - (f - fl)
+            weight[a, 1] = f - fl
+        return index, weight, inside
+
+    @ti.func
+    def trilerp(grid: ti.template(), c, index, weight):
+        """``grid[c]`` of a (C, X, Y, Z) array at the taps, in the twin's tap order."""
+        s = ti.cast(0, dt)
+        for dx in ti.static(range(2)):
+            for dy in ti.static(range(2)):
+                for dz in ti.static(range(2)):
+                    w = weight[0, dx] * weight[1, dy] * weight[2, dz]
+                    s += w * grid[c, index[0, dx], index[1, dy], index[2, dz]]
+        return s
+
+    @ti.func
+    def splat(grid: ti.template(), c, index, weight, g):
+        """Adjoint of :func:`trilerp`: atomically add each tap's weight times ``g`` to ``grid[c]``."""
+        for dx in ti.static(range(2)):
+            for dy in ti.static(range(2)):
+                for dz in ti.static(range(2)):
+                    w = weight[0, dx] * weight[1, dy] * weight[2, dz]
+                    if w != 0:
+                        grid[c, index[0, dx], index[1, dy], index[2, dz]] += w * g
+
+    @ti.func
+    def occupied(occ: ti.template(), use_occ: ti.template(), block, index):
+        """Whether the block of the lower taps may hold density (always, without occupancy)."""
+        ok = True
+        if ti.static(use_occ):
+            ok = occ[index[0, 0] // block, index[1, 0] // block, index[2, 0] // block] != 0
+        return ok
+
+    @ti.func
+    def ray(origins: ti.template(), directions: ti.template(), n):
+        return vec3(origins[n, 0], origins[n, 1], origins[n, 2]), vec3(
+            directions[n, 0], directions[n, 1], directions[n, 2]
+        )
+
+    @ti.kernel
+    def march(
+        density: ti.types.ndarray(dtype=dt, ndim=4),
+        lo: vec3,
+        hi: vec3,
+        scale: vec3,
+        origins: ti.types.ndarray(dtype=dt, ndim=2),
+        directions: ti.types.ndarray(dtype=dt, ndim=2),
+        near: ti.types.ndarray(dtype=dt, ndim=1),
+        far: ti.types.ndarray(dtype=dt, ndim=1),
+        step: dt,
+        gamma: dt,
+        occ: ti.types.ndarray(dtype=ti.u8, ndim=3),
+        block: ti.i32,
+        use_occ: ti.template(),
+        out: ti.types.ndarray(dtype=dt, ndim=2),
+    ):
+        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
+        stop = ti.min(ti.cast(T_STOP, dt), gamma)
+        for n in range(origins.shape[0]):
+            o, d = ray(origins, directions, n)
+            k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
+            t_left = ti.cast(1, dt)
+            opacity = ti.cast(0, dt)
+            best = ti.cast(0, dt)
+            best_t = ti.cast(inf, dt)
+            first_t = ti.cast(inf, dt)
+            for i in range(count):
+                t = near[n] + (ti.cast(k0 + i, dt) + 0.5) * step
+                if t >= far[n]:
+                    break
+                index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
+                if inside and occupied(occ, use_occ, block, index):
+                    sigma = trilerp(density, 0, index, weight)
+                    alpha = 1 - ti.exp(-sigma * step)
+                    w = t_left * alpha
+                    opacity += w
+                    if w > best:
+                        best = w
+                        best_t = t
+                    t_left *= 1 - alpha
+                    if t_left < gamma and first_t == inf:
+                        first_t = t
+                    if t_left < stop:
+                        break
+            out[0, n] = t_left
+            out[1, n] = opacity
+            out[2, n] = best_t
+            out[3, n] = best
+            out[4, n] = first_t
+
+    @ti.kernel
+    def forward(
+        density: ti.types.ndarray(dtype=dt, ndim=4),
+        values: ti.types.ndarray(dtype=dt, ndim=4),
+        channels: ti.i32,
+        lo: vec3,
+        hi: vec3,
+        scale: vec3,
+        origins: ti.types.ndarray(dtype=dt, ndim=2),
+        directions: ti.types.ndarray(dtype=dt, ndim=2),
+        near: ti.types.ndarray(dtype=dt, ndim=1),
+        far: ti.types.ndarray(dtype=dt, ndim=1),
+        step: dt,
+        occ: ti.types.ndarray(dtype=ti.u8, ndim=3),
+        block: ti.i32,
+        use_occ: ti.template(),
+        image: ti.types.ndarray(dtype=dt, ndim=2),
+        opacity: ti.types.ndarray(dtype=dt, ndim=1),
+    ):
+        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
+        blocks = ti.max((channels + CB - 1) // CB, 1)
+        for b, n in ti.ndrange(blocks, origins.shape[0]):
+            o, d = ray(origins, directions, n)
+            k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
+            t_left = ti.cast(1, dt)
+            op = ti.cast(0, dt)
+            acc = ti.Vector.zero(dt, CB)
+            for i in range(count):
+                t = near[n] + (ti.cast(k0 + i, dt) + 0.5) * step
+                if t >= far[n]:
+                    break
+                index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
+                if inside and occupied(occ, use_occ, block, index):
+                    alpha = 1 - ti.exp(-trilerp(density, 0, index, weight) * step)
+                    w = t_left * alpha
+                    for q in ti.static(range(CB)):
+                        if b * CB + q < channels:
+                            acc[q] += w * trilerp(values, b * CB + q, index, weight)
+                    op += w
+                    t_left *= 1 - alpha
+                    if t_left < T_STOP:
+                        break
+            for q in ti.static(range(CB)):
+                if b * CB + q < channels:
+                    image[b * CB + q, n] = acc[q]
+            if b == 0:
+                opacity[n] = op
+
+    @ti.func
+    def walk(density: ti.template(), values: ti.template(), channels, lo, hi, scale, origins: ti.template(),
+             directions: ti.template(), near: ti.template(), far: ti.template(), step, occ: ti.template(), block,
+             use_occ: ti.template(), g_image: ti.template(), g_opacity: ti.template(), total,
+             g_density: ti.template(), g_values: ti.template(), scatter: ti.template(), n):
+        """One ray's samples front to back: ``Σ_k w_k gv_k``, and with ``scatter`` the gradients given ``total``."""
+        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
+        o, d = ray(origins, directions, n)
+        k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
+        t_left = ti.cast(1, dt)
+        prefix = ti.cast(0, dt)
+        for i in range(count):
+            t = near[n] + (ti.cast(k0 + i, dt) + 0.5) * step
+            if t >= far[n]:
+                break
+            index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
+            if inside and occupied(occ, use_occ, block, index):
+                alpha = 1 - ti.exp(-trilerp(density, 0, index, weight) * step)
+                w = t_left * alpha
+                gv = g_opacity[n]
+                for c in range(channels):
+                    gv += g_image[c, n] * trilerp(values, c, index, weight)
+                prefix += w * gv
+                t_next = t_left * (1 - alpha)
+                if ti.static(scatter):
+                    splat(g_density, 0, index, weight, step * (t_next * gv - (total - prefix)))
+                    for c in range(channels):
+                        splat(g_values, c, index, weight, w * g_image[c, n])
+                t_left = t_next
+                if t_left < T_STOP:
+                    break
+        return prefix
+
+    @ti.kernel
+    def backward(
+        density: ti.types.ndarray(dtype=dt, ndim=4),
+        values: ti.types.ndarray(dtype=dt, ndim=4),
+        channels: ti.i32,
+        lo: vec3,
+        hi: vec3,
+        scale: vec3,
+        origins: ti.types.ndarray(dtype=dt, ndim=2),
+        directions: ti.types.ndarray(dtype=dt, ndim=2),
+        near: ti.types.ndarray(dtype=dt, ndim=1),
+        far: ti.types.ndarray(dtype=dt, ndim=1),
+        step: dt,
+        occ: ti.types.ndarray(dtype=ti.u8, ndim=3),
+        block: ti.i32,
+        use_occ: ti.template(),
+        g_image: ti.types.ndarray(dtype=dt, ndim=2),
+        g_opacity: ti.types.ndarray(dtype=dt, ndim=1),
+        g_density: ti.types.ndarray(dtype=dt, ndim=4),
+        g_values: ti.types.ndarray(dtype=dt, ndim=4),
+    ):
+        for n in range(origins.shape[0]):
+            total = walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block,
+                         use_occ, g_image, g_opacity, 0.0, g_density, g_values, False, n)
+            walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block,
+                 use_occ, g_image, g_opacity, total, g_density, g_values, True, n)
+
+    return march, forward, backward
+
+
+def _box(dt, lo, hi, shape):
+    """The kernels' ``lo``, ``hi``, ``scale`` vectors (scale rounded once from float64, as the twin's)."""
+    vec3 = ti.types.vector(3, dt)
+    return vec3(*lo), vec3(*hi), vec3(*cell_scale(shape, lo, hi))
+
+
+def _occupancy(occupancy, like):
+    """``(occ, block, use_occ)`` kernel arguments; a 1-voxel stand-in (never read) without occupancy."""
+    if occupancy is None:
+        return _no_occupancy(like.device), 1, False
+    return occupancy.occupied.view(torch.uint8), occupancy.block, True
+
+
+def _no_occupancy(device):
+    return torch.ones((1, 1, 1), dtype=torch.uint8, device=device)
+
+
+def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occupancy):
+    common.init(density.device)
+    dt = common.ti_dtype(density)
+    out = density.new_empty((5, origins.shape[0]))  # the kernel writes every ray: no fill pass
+    occ, block, use_occ = _occupancy(occupancy, density)
+    _kernels(dt)[0](
+        density.unsqueeze(0), *_box(dt, lo, hi, density.shape), origins, directions, near, far, step, gamma,
+        occ, block, use_occ, out,
+    )
+    return tuple(out)
+
+
+def _args(density, values, lo, hi, origins, directions, near, far, step, occupancy):
+    """The arguments the forward and backward kernels share."""
+    dt = common.ti_dtype(density)
+    c = values.shape[0]
+    values_k = values if c > 0 else density.new_zeros((1, 1, 1, 1))  # no channels: never read
+    occ, block, use_occ = _occupancy(occupancy, density)
+    box = _box(dt, lo, hi, density.shape)
+    return dt, [density.unsqueeze(0), values_k, c, *box, origins, directions, near, far, step, occ, block, use_occ]
+
+
+def _forward(density, values, lo, hi, origins, directions, near, far, step, occupancy):
+    dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
+    c, n = values.shape[0], origins.shape[0]
+    image = density.new_empty((c, n))  # the kernel writes every ray: no fill pass
+    opacity = density.new_empty(n)
+    image_k = image if c > 0 else density.new_zeros((1, 1))
+    _kernels(dt)[1](*args, image_k, opacity)
+    return image, opacity
+
+
+def _backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity):
+    dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
+    c = values.shape[0]
+    g_density = torch.zeros_like(density)  # atomic scatter-adds
+    g_values = torch.zeros_like(values)
+    g_image_k = g_image if c > 0 else density.new_zeros((1, 1))
+    g_values_k = g_values if c > 0 else density.new_zeros((1, 1, 1, 1))
+    _kernels(dt)[2](*args, g_image_k, g_opacity, g_density.unsqueeze(0), g_values_k)
+    return g_density, g_values
+
+
+GridCompositeFunction, grid_composite = _autograd.differentiable(
+    "Taichi", "grid_composite", COMPOSITE_ARGS, common.init, _forward, _backward
+)
