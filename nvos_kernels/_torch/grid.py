@@ -99,7 +99,7 @@ def cell_scale(shape, lo, hi) -> tuple[float, float, float]:
 
 def trilinear(grid: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``grid`` (C, X, Y, Z) sampled at the taps: (C, ...)."""
-    flat = grid.reshape(grid.shape[0], -1)
+    flat = grid.flatten(1)
     return (flat[:, index] * weight).sum(dim=-1)
 
 
@@ -149,14 +149,15 @@ def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occ
         T = exclusive_transmittance(alpha.T).T  # T_0 .. T_{K-1}
         after = T * (1 - alpha)  # T_1 .. T_K
         w = T * alpha
-        inf = torch.full_like(t[:, :1], math.inf)
-        t = torch.cat([t, inf], dim=1)  # index K: no such sample
-        k = w.argmax(dim=1, keepdim=True) if w.shape[1] else torch.zeros_like(inf, dtype=torch.long)
-        best = torch.cat([w, torch.zeros_like(inf)], dim=1).gather(1, k)
-        k = torch.where(best > 0, k, w.shape[1])
-        below = torch.cat([after < gamma, torch.ones_like(inf, dtype=torch.bool)], dim=1)
-        first = below.long().argmax(dim=1, keepdim=True)  # the first True
-        final = torch.cat([torch.ones_like(inf), after], dim=1)[:, -1]
+        # A column K past the last sample: "no such sample" (depth inf, weight 0), and the T left at the end.
+        none = t.new_full((t.shape[0], 1), math.inf)
+        t = torch.cat([t, none], dim=1)
+        w = torch.cat([w, torch.zeros_like(none)], dim=1)
+        k = w.argmax(dim=1, keepdim=True)  # the first largest weight
+        best = w.gather(1, k)
+        k = torch.where(best > 0, k, w.shape[1] - 1)
+        first = torch.cat([after < gamma, torch.ones_like(none, dtype=torch.bool)], dim=1).long().argmax(1, True)
+        final = torch.cat([torch.ones_like(none), after], dim=1)[:, -1]
         out.append((final, w.sum(dim=1), t.gather(1, k)[:, 0], best[:, 0], t.gather(1, first)[:, 0]))
     return [torch.cat(parts) for parts in zip(*out, strict=True)] if out else [density.new_zeros(0)] * 5
 
@@ -169,7 +170,7 @@ def grid_composite(density, values, lo, hi, origins, directions, near, far, step
             density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy
         )
         w = exclusive_transmittance(alpha.T).T * alpha  # (R, K)
-        v = trilinear(values, index, weight) if c and values.numel() else values.new_zeros((c, *w.shape))
+        v = trilinear(values, index, weight) if density.numel() else values.new_zeros((c, *w.shape))
         images.append((w * v).sum(dim=2))
         opacities.append(w.sum(dim=1))
     if not images:
