@@ -119,6 +119,20 @@ def _kernels(dt):
             directions[n, 0], directions[n, 1], directions[n, 2]
         )
 
+    @ti.func
+    def sample(density: ti.template(), lo, hi, scale, o, d, near, far, step, occ: ti.template(), block,
+               use_occ: ti.template(), k):
+        """Sample ``k`` of a ray: its depth, its taps, its alpha and whether it was read (before ``far``,
+        inside the box, in an occupied block; else alpha is 0)."""
+        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
+        t = near + (ti.cast(k, dt) + 0.5) * step
+        index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
+        seen = t < far and inside and occupied(occ, use_occ, block, index)
+        alpha = ti.cast(0, dt)
+        if seen:
+            alpha = 1 - ti.exp(-trilerp(density, 0, index, weight) * step)
+        return t, index, weight, alpha, seen
+
     @ti.kernel
     def march(
         density: ti.types.ndarray(dtype=dt, ndim=4),
@@ -136,7 +150,6 @@ def _kernels(dt):
         use_occ: ti.template(),
         out: ti.types.ndarray(dtype=dt, ndim=2),
     ):
-        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
         stop = ti.min(ti.cast(T_STOP, dt), gamma)
         for n in range(origins.shape[0]):
             o, d = ray(origins, directions, n)
@@ -147,13 +160,11 @@ def _kernels(dt):
             best_t = ti.cast(inf, dt)
             first_t = ti.cast(inf, dt)
             for i in range(count):
-                t = near[n] + (ti.cast(k0 + i, dt) + 0.5) * step
+                t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ,
+                                                       block, use_occ, k0 + i)
                 if t >= far[n]:
                     break
-                index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
-                if inside and occupied(occ, use_occ, block, index):
-                    sigma = trilerp(density, 0, index, weight)
-                    alpha = 1 - ti.exp(-sigma * step)
+                if seen:
                     w = t_left * alpha
                     opacity += w
                     if w > best:
@@ -189,7 +200,6 @@ def _kernels(dt):
         image: ti.types.ndarray(dtype=dt, ndim=2),
         opacity: ti.types.ndarray(dtype=dt, ndim=1),
     ):
-        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
         blocks = ti.max((channels + CB - 1) // CB, 1)
         for b, n in ti.ndrange(blocks, origins.shape[0]):
             o, d = ray(origins, directions, n)
@@ -198,12 +208,11 @@ def _kernels(dt):
             op = ti.cast(0, dt)
             acc = ti.Vector.zero(dt, CB)
             for i in range(count):
-                t = near[n] + (ti.cast(k0 + i, dt) + 0.5) * step
+                t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ,
+                                                       block, use_occ, k0 + i)
                 if t >= far[n]:
                     break
-                index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
-                if inside and occupied(occ, use_occ, block, index):
-                    alpha = 1 - ti.exp(-trilerp(density, 0, index, weight) * step)
+                if seen:
                     w = t_left * alpha
                     for q in ti.static(range(CB)):
                         if b * CB + q < channels:
@@ -224,18 +233,16 @@ def _kernels(dt):
              use_occ: ti.template(), g_image: ti.template(), g_opacity: ti.template(), total,
              g_density: ti.template(), g_values: ti.template(), scatter: ti.template(), n):
         """One ray's samples front to back: ``Σ_k w_k gv_k``, and with ``scatter`` the gradients given ``total``."""
-        shape = ti.Vector([density.shape[1], density.shape[2], density.shape[3]])
         o, d = ray(origins, directions, n)
         k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
         t_left = ti.cast(1, dt)
         prefix = ti.cast(0, dt)
         for i in range(count):
-            t = near[n] + (ti.cast(k0 + i, dt) + 0.5) * step
+            t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ, block,
+                                                   use_occ, k0 + i)
             if t >= far[n]:
                 break
-            index, weight, inside = taps(o + t * d, lo, hi, scale, shape)
-            if inside and occupied(occ, use_occ, block, index):
-                alpha = 1 - ti.exp(-trilerp(density, 0, index, weight) * step)
+            if seen:
                 w = t_left * alpha
                 gv = g_opacity[n]
                 for c in range(channels):

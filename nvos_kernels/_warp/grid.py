@@ -126,6 +126,21 @@ def occupied(occ: wp.array3d(dtype=wp.uint8), use_occ: int, block: int, i0: wp.v
     return ok
 
 
+@wp.func
+def sample(density: wp.array4d(dtype=Any), lo: Any, hi: Any, scale: Any, origins: wp.array2d(dtype=Any),
+           directions: wp.array2d(dtype=Any), near: wp.array(dtype=Any), far: wp.array(dtype=Any), step: Any,
+           occ: wp.array3d(dtype=wp.uint8), block: int, use_occ: int, n: int, k: int):
+    """Sample ``k`` of ray ``n``: its depth, its taps, its alpha and whether it was read (before ``far``, inside
+    the box, in an occupied block; else alpha is 0)."""
+    t = near[n] + (density.dtype(k) + density.dtype(0.5)) * step
+    i0, i1, frac, inside = taps(density, origins, directions, n, t, lo, hi, scale)
+    seen = t < far[n] and inside and occupied(occ, use_occ, block, i0)
+    alpha = density.dtype(0.0)
+    if seen:
+        alpha = density.dtype(1.0) - wp.exp(-trilerp(density, 0, i0, i1, frac) * step)
+    return t, i0, i1, frac, alpha, seen
+
+
 @wp.kernel
 def _march(
     density: wp.array4d(dtype=Any),
@@ -154,12 +169,11 @@ def _march(
     best_t = inf
     first_t = inf
     for i in range(count):
-        t = near[n] + (density.dtype(k0 + i) + density.dtype(0.5)) * step
+        t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
+                                              block, use_occ, n, k0 + i)
         if t >= far[n]:
             break
-        i0, i1, frac, inside = taps(density, origins, directions, n, t, lo, hi, scale)
-        if inside and occupied(occ, use_occ, block, i0):
-            alpha = one - wp.exp(-trilerp(density, 0, i0, i1, frac) * step)
+        if seen:
             w = t_left * alpha
             opacity += w
             if w > best:
@@ -203,12 +217,11 @@ def _forward(
     op = density.dtype(0.0)
     acc = wp.vector(length=CB, dtype=density.dtype)
     for i in range(count):
-        t = near[n] + (density.dtype(k0 + i) + density.dtype(0.5)) * step
+        t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
+                                              block, use_occ, n, k0 + i)
         if t >= far[n]:
             break
-        i0, i1, frac, inside = taps(density, origins, directions, n, t, lo, hi, scale)
-        if inside and occupied(occ, use_occ, block, i0):
-            alpha = one - wp.exp(-trilerp(density, 0, i0, i1, frac) * step)
+        if seen:
             w = t_left * alpha
             for q in range(CB):
                 c = b * CB + q
@@ -238,12 +251,11 @@ def walk(density: wp.array4d(dtype=Any), values: wp.array4d(dtype=Any), channels
     t_left = one
     prefix = density.dtype(0.0)
     for i in range(count):
-        t = near[n] + (density.dtype(k0 + i) + density.dtype(0.5)) * step
+        t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
+                                              block, use_occ, n, k0 + i)
         if t >= far[n]:
             break
-        i0, i1, frac, inside = taps(density, origins, directions, n, t, lo, hi, scale)
-        if inside and occupied(occ, use_occ, block, i0):
-            alpha = one - wp.exp(-trilerp(density, 0, i0, i1, frac) * step)
+        if seen:
             w = t_left * alpha
             gv = g_opacity[n]
             for c in range(channels):
