@@ -1,4 +1,4 @@
-"""Benchmark: Taichi and Warp kernels vs their torch twins (homography, march, composite).
+"""Benchmark: Taichi and Warp kernels vs their torch twins (homography, march, composite, grid).
 
 Standalone script over the public API (``nvos_kernels``). For each kernel and size it builds
 seeded inputs on the device, checks each ``--backend`` (Taichi, Warp) against the torch twin,
@@ -23,16 +23,28 @@ camera count one voxel read per sample (perfect reuse of the bilinear taps). Alp
 [0, 0.02] so that no ray becomes opaque: every ray crosses every plane (the worst case; early
 termination and first_surface's early exit do not help).
 
+Grid rows march a camera's rays (3 units from a box [-1, 1]³ that fills most of the view) through an
+n³ grid, one sample per voxel length, σ·step drawn in [0, 0.02] for the same reason; bytes count
+one voxel read per sample inside the box (perfect reuse of the trilinear taps) for the density and
+each channel, the rays and the outputs. grid_march's depths are compared as sample indices (a
+near-tie between two weights may flip a handful of rays). The sparse rows keep the density of a
+ball of radius 0.4 only (3 % of the box) and march it without and with empty-space skipping
+(``grid_occupancy``, blocks of 8³); they report times, not bandwidth.
+
 Sizes:
     small  CPU-sized: 96×128 images, 32 planes, 16-px margin (MPI 128×160×32); cost volume
            3 views × 32 / 80 channels × 32 planes at 48×64.
     paper  1008×756 images, 192 planes, 200-px margin (MPI 1156×1408×192); cost volume
            3 views × 32 / 80 channels × 192 planes at 1/4 resolution (252×189).
+    Grid rows: a 128³ grid (small) or the paper's 512³ (paper), rays of the image; the forward +
+    backward rows use a camera of 1/4 the image's side at paper size (the twin's autograd keeps
+    every sample's taps: estimated 10–15 GB there, not measured).
 
 Usage:
     python benchmarks/kernels.py --size small --device cpu
     python benchmarks/kernels.py --size paper --device cuda --json out/kernels.json
     python benchmarks/kernels.py --backend warp --only composite
+    python benchmarks/kernels.py --size small --device cpu --only grid
 """
 
 from __future__ import annotations
@@ -63,8 +75,9 @@ from _common import (  # noqa: E402
 
 SIZES = {
     # image (H, W), planes, margin, cost-volume (H, W), cost-volume planes
-    "small": dict(image=(96, 128), planes=32, margin=16, cv=(48, 64), cv_planes=32),
-    "paper": dict(image=(756, 1008), planes=192, margin=200, cv=(189, 252), cv_planes=192),
+    "small": dict(image=(96, 128), planes=32, margin=16, cv=(48, 64), cv_planes=32, grid=128, grid_grad_scale=1),
+    "paper": dict(image=(756, 1008), planes=192, margin=200, cv=(189, 252), cv_planes=192, grid=512,
+                  grid_grad_scale=4),
 }
 F32 = 4
 
@@ -107,6 +120,29 @@ def sweep_h(m: int, d: int, hw, device) -> torch.Tensor:
         for k, z in enumerate(depths):
             out[i, k] = Kc @ (R + torch.outer(t, n) / z) @ Ki
     return out.float().to(device)
+
+
+def grid_rays(image_hw, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 3) origins and unit directions of a pinhole camera 3 units from the box [-1, 1]³, looking at it."""
+    h, w = image_hw
+    eye = torch.tensor([0.6, -0.5, -3.0], dtype=torch.float64)
+    forward = -eye / eye.norm()
+    right = torch.linalg.cross(forward, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    right = right / right.norm()
+    down = torch.linalg.cross(forward, right)
+    f = 1.1 * max(h, w)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    d = forward + ((u - (w - 1) / 2) / f)[..., None] * right + ((v - (h - 1) / 2) / f)[..., None] * down
+    d = (d / d.norm(dim=-1, keepdim=True)).reshape(-1, 3)
+    return eye.expand_as(d).float().contiguous().to(device), d.float().to(device)
+
+
+def box_samples(origins: torch.Tensor, directions: torch.Tensor, step: float) -> int:
+    """Samples inside the box [-1, 1]³ over all rays (slab test; no direction component is 0 here)."""
+    ta, tb = (-1 - origins) / directions, (1 - origins) / directions
+    t_in = torch.minimum(ta, tb).amax(dim=1).clamp(min=0)
+    t_out = torch.maximum(ta, tb).amin(dim=1)
+    return int(((t_out - t_in).clamp(min=0) / step).sum())
 
 
 def cases(size: str, device: str):
@@ -174,8 +210,62 @@ def cases(size: str, device: str):
 
         return make
 
+    n = cfg["grid"]
+    lo, hi, step = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), 2.0 / n
+
+    def grid_density(sparse):
+        density = torch.rand((n, n, n), generator=g, device=device) * (0.02 / step)
+        if sparse:  # a ball of radius 0.4 off the centre
+            c = (torch.arange(n, device=device) + 0.5) * step - 1
+            r2 = (c - 0.1)[:, None, None] ** 2 + (c + 0.05)[None, :, None] ** 2 + c[None, None, :] ** 2
+            density = density * (r2 < 0.4**2)
+        return density
+
+    def sample_index(depth):
+        """Depths as sample indices (-1: none), for the check."""
+        return torch.where(torch.isinf(depth), -1, torch.round(depth / step - 0.5)).long()
+
+    def grid(kind, c=3, grad=False, sparse=False, skip=False):
+        def make():
+            density = grid_density(sparse)
+            values = None if kind == "march" else torch.rand((c, n, n, n), generator=g, device=device)
+            occupancy = K.grid_occupancy(density, 0.0, 8) if skip else None
+            scale = cfg["grid_grad_scale"] if grad else 1
+            origins, directions = grid_rays((ih // scale, iw // scale), device)
+            rays = origins.shape[0]
+            channels = 1 if kind == "march" else 1 + c
+            outputs = 5 if kind == "march" else 1 + c
+            samples = box_samples(origins, directions, step)
+            nbytes = None if sparse else (channels * samples + rays * (8 + outputs)) * F32
+            args = (lo, hi, origins, directions, 0.0, 10.0, step)
+            if kind == "march":
+                def call(b):
+                    r = K.grid_march(density, *args, occupancy=occupancy, backend=b)
+                    return (r.transmittance, r.opacity, r.max_weight, sample_index(r.max_weight_depth),
+                            sample_index(r.first_depth))
+
+                return call, nbytes, False
+            if not grad:
+                def render(b):
+                    return K.grid_composite(density, values, *args, occupancy=occupancy, backend=b)
+
+                return render, nbytes, False
+            dr, vr = density.requires_grad_(), values.requires_grad_()
+
+            def fwd_bwd(b):
+                dr.grad = vr.grad = None
+                image, opacity = K.grid_composite(dr, vr, *args, occupancy=occupancy, backend=b)
+                (image.sum() + opacity.sum()).backward()
+                return dr.grad, vr.grad
+
+            # gradients are atomic sums in any order, gathered through trilinear taps (see scattered_rtol)
+            return fwd_bwd, None, False, scattered_rtol(n)
+
+        return make
+
     mpi = f"{d}×{mh}×{mw}"
     cam = f"{d}×{ih}×{iw}"
+    gh, gw = ih // cfg["grid_grad_scale"], iw // cfg["grid_grad_scale"]
     cv = f"{cd}×{ch}×{cw}"
     return [
         ("transmittance", f"ref rays, MPI {mpi}", march("transmittance", False)),
@@ -189,6 +279,12 @@ def cases(size: str, device: str):
         ("warp_planes", f"C=32, {cv}", warp(32)),
         ("warp_mean_var", f"M=3, C=32, {cv}", mean_var(32)),
         ("warp_mean_var", f"M=3, C=80, {cv}", mean_var(80)),
+        ("grid_march", f"camera {ih}×{iw}, grid {n}³", grid("march")),
+        ("grid_composite", f"camera {ih}×{iw}, C=3, grid {n}³", grid("composite")),
+        ("grid_composite fwd+bwd", f"camera {gh}×{gw}, C=3, grid {n}³", grid("composite", grad=True)),
+        ("grid_composite", f"sparse ball, camera {ih}×{iw}, C=3, grid {n}³", grid("composite", sparse=True)),
+        ("grid_composite", f"sparse ball, occupancy 8³, camera {ih}×{iw}, C=3, grid {n}³",
+         grid("composite", sparse=True, skip=True)),
     ]
 
 

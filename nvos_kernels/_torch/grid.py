@@ -15,8 +15,9 @@ import torch
 
 from .march import exclusive_transmittance
 
-#: Rays × samples per chunk: ~100 bytes per sample and channel in flight (more under autograd).
-SAMPLES_PER_CHUNK = 1 << 21
+#: Rays × samples (× channels) per chunk, by device type: ~100 bytes each in flight (more under autograd),
+#: so ~0.2 GB on the CPU; on a GPU larger chunks keep the launches few (a 512³ grid's 1008×756 rays in ~160).
+SAMPLES_PER_CHUNK = {"cpu": 1 << 21, "cuda": 1 << 24}
 
 #: The arguments of every backend's ``grid_composite`` (and ``_autograd.differentiable``'s names for them).
 COMPOSITE_ARGS = ("density", "values", "lo", "hi", "origins", "directions", "near", "far", "step", "occupancy")
@@ -130,9 +131,10 @@ def march_samples(density, lo, hi, origins, directions, near, far, step, occupan
     return t, alpha, index, weight, valid
 
 
-def chunks(n: int, samples_per_ray: int):
+def chunks(n: int, samples_per_ray: int, device: torch.device):
     """Slices of at most ``SAMPLES_PER_CHUNK`` rays × samples."""
-    size = max(1, SAMPLES_PER_CHUNK // max(samples_per_ray, 1))
+    budget = SAMPLES_PER_CHUNK.get(device.type, SAMPLES_PER_CHUNK["cpu"])
+    size = max(1, budget // max(samples_per_ray, 1))
     return [slice(i, min(i + size, n)) for i in range(0, n, size)]
 
 
@@ -144,7 +146,7 @@ def longest(lo, hi, origins, directions, near, far, step) -> int:
 
 def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occupancy):
     out = []
-    for s in chunks(origins.shape[0], longest(lo, hi, origins, directions, near, far, step)):
+    for s in chunks(origins.shape[0], longest(lo, hi, origins, directions, near, far, step), origins.device):
         t, alpha, *_ = march_samples(density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy)
         T = exclusive_transmittance(alpha.T).T  # T_0 .. T_{K-1}
         after = T * (1 - alpha)  # T_1 .. T_K
@@ -165,7 +167,8 @@ def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occ
 def grid_composite(density, values, lo, hi, origins, directions, near, far, step, occupancy):
     images, opacities = [], []
     c = values.shape[0]
-    for s in chunks(origins.shape[0], (1 + c) * longest(lo, hi, origins, directions, near, far, step)):
+    samples = (1 + c) * longest(lo, hi, origins, directions, near, far, step)
+    for s in chunks(origins.shape[0], samples, origins.device):
         t, alpha, index, weight, valid = march_samples(
             density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy
         )
