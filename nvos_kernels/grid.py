@@ -30,7 +30,9 @@ empty when no voxel its samples can read (its own and the next voxel along each 
 density above ``threshold``, so with ``threshold = 0`` skipping changes nothing, and otherwise a
 ray's skipped optical depth is at most ``τ = threshold · step · (samples skipped)``: its
 transmittance rises by at most ``1 − e^{−τ}`` and the composite moves by at most
-``2 max|values| (1 − e^{−τ})``. Sample positions never change.
+``2 max|values| (1 − e^{−τ})``. Sample positions never change. Skipped samples are not part of
+the computation: they add nothing to the gradients (with ``threshold = 0`` the density
+gradients of an empty block's voxels are then zero where the unskipped composite's are not).
 """
 
 from __future__ import annotations
@@ -249,10 +251,11 @@ def grid_march(
     """
     if not 0 < float(gamma) <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
-    args = _rays(density, lo, hi, origins, directions, near, far, step, occupancy)
-    fn = dispatch("grid", "grid_march", backend, empty=_no_samples(args[0], args[3]))
-    out = fn(*args[:8], float(gamma), args[8])
-    return GridMarch(*out)
+    density, lo, hi, origins, directions, near, far, step, occupancy = _rays(
+        density, lo, hi, origins, directions, near, far, step, occupancy
+    )
+    fn = dispatch("grid", "grid_march", backend, empty=_no_samples(density, origins))
+    return GridMarch(*fn(density, lo, hi, origins, directions, near, far, step, float(gamma), occupancy))
 
 
 def grid_composite(
