@@ -1,7 +1,7 @@
 """The fit's ablation: each change to `nvos fit`, one at a time, by what it renders and what it selects.
 
 For every scene × fit variant: held-out PSNR and SSIM (mean over the held-out views), the fog share
-(the held-out views' rendering weight carried by voxels with α < 0.1, :meth:`nvos.volume.MPI.fog_share`),
+(the held-out views' rendering weight carried by voxels with α < 0.1, :meth:`nvos.volumes.MPI.fog_share`),
 the fit's seconds and steps and, on CUDA, its peak memory. Scenes with masks (the synthetic presets)
 also get the selection's test-view IoU on the fitted MPI per scribble style, beside the same selection
 on the exact MPI: a fit that renders better must not select worse.

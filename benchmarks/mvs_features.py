@@ -28,7 +28,7 @@ from _common import ROOT, environment, peak_memory, print_table, time_fn, write_
 from nvos.mvs import cost_volume, mvs_grid, mvs_volume, source_views
 from nvos.networks import load_mvs_network, resolve_weights
 from nvos.synthetic import camera_grid
-from nvos.volume import MPI, disparity_depths
+from nvos.volumes import MPI, disparity_depths
 
 
 def main() -> int:

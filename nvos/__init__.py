@@ -16,7 +16,7 @@ from .postprocess import PostprocessConfig
 from .scene import Scene
 from .scribbles import Scribbles, generate_scribbles, read_scribble_folder, read_scribbles, write_scribbles
 from .select import SelectConfig, Selection, Selector, lift, lift_views, select
-from .volume import MPI, disparity_depths
+from .volumes import MPI, Volume, disparity_depths
 
 __all__ = [
     "MPI",
@@ -28,6 +28,7 @@ __all__ = [
     "SelectConfig",
     "Selection",
     "Selector",
+    "Volume",
     "cutout_metrics",
     "disparity_depths",
     "export_selection",

@@ -18,9 +18,9 @@
   with the nearest-scribble ``v_IBR`` distance as unary) on the lifted scribbles.
 
 Carrying a 2D mask into other views (``projected_scribbles``, ``graph_cut_2d``, ``grabcut``):
-the mask on the scribbled view is lifted through the MPI — every mask pixel labels the voxel
-where its ray first gets opaque (``first_surface``, T < γ, as scribbles are lifted) and every
-voxel in front of it on the same MPI ray (they hold the rest of that pixel's opacity) — and
+the mask on the scribbled view is lifted through the volume — every mask pixel labels the voxel
+where its ray first gets opaque (the ``first-surface`` rule, T < γ) and every voxel in front of
+it on the same ray (:meth:`~nvos.volumes.Volume.in_front`: they hold the rest of that pixel's opacity) — and
 the labelled voxels are rendered like any selection. What the scribbled view does not see
 (the object's back, what hides behind an occluder) is never selected: the weakness of 2D
 methods that the 3D ones do not have.
@@ -41,7 +41,7 @@ from .config import option
 from .postprocess import PostprocessConfig, graph_cut_baseline, solve
 from .scribbles import Scribbles
 from .select import SelectConfig, Selection, Strokes, as_strokes, lift, lift_views
-from .volume import MPI
+from .volumes import Volume
 
 BASELINES = ("projected_scribbles", "graph_cut_2d", "grabcut", "graph_cut_3d")
 #: Baselines that run on the one scribbled photo: strokes on a second view mean nothing to them.
@@ -62,28 +62,27 @@ class BaselineConfig:
     seed: int = option(0, "seed of K-means")
 
 
-def lift_mask(mpi: MPI, mask: np.ndarray, camera: Camera, gamma: float = 0.01, *,
+def lift_mask(volume: Volume, mask: np.ndarray, camera: Camera, gamma: float = 0.01, *,
               backend: str | None = None) -> torch.Tensor:
-    """(D, H', W') bool voxels of a 2D mask on ``camera``'s view (see the module docstring)."""
+    """(*shape) bool voxels of a 2D mask on ``camera``'s view (see the module docstring)."""
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != camera.size:
         raise ValueError(f"mask is {mask.shape} but the view is {camera.size}")
-    labels = torch.zeros(mpi.shape, dtype=torch.bool, device=mpi.device)
+    labels = torch.zeros(volume.shape, dtype=torch.bool, device=volume.device)
     if not mask.any():
         return labels
     background = ~mask
     if not background.any():  # lift wants both kinds: spare one corner pixel of a full-frame mask
         mask, background = mask.copy(), np.zeros_like(mask)
         mask[0, 0], background[0, 0] = False, True
-    lifted = lift(mpi, Scribbles(mask, background), camera, gamma, rule="first-surface", backend=backend)
-    hit = torch.zeros(mpi.shape, dtype=torch.int32, device=mpi.device)
-    hit[tuple(lifted.foreground.T)] = 1
-    # Every voxel in front of a hit voxel on its MPI ray: reversed cumulative sum along the planes.
-    return hit.flip(0).cumsum(0).flip(0) > 0
+    lifted = lift(volume, Scribbles(mask, background), camera, gamma, rule="first-surface", backend=backend)
+    hit = torch.zeros(volume.shape, dtype=torch.bool, device=volume.device)
+    hit[tuple(lifted.foreground.T)] = True
+    return volume.in_front(camera, hit)
 
 
-def as_selection(mpi: MPI, labels: torch.Tensor, info: dict) -> Selection:
-    return Selection(mpi, labels.float(), labels, info)
+def as_selection(volume: Volume, labels: torch.Tensor, info: dict) -> Selection:
+    return Selection(volume, labels.float(), labels, info)
 
 
 def colour_distance_to_clusters(pixels: np.ndarray, samples: np.ndarray, clusters: int, seed: int) -> np.ndarray:
@@ -135,13 +134,13 @@ def grabcut(image: np.ndarray, scribbles: Scribbles, config: BaselineConfig | No
     return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
 
 
-def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles | Strokes, camera: Camera | None,
+def run_baseline(name: str, volume: Volume, image: np.ndarray, scribbles: Scribbles | Strokes, camera: Camera | None,
                  config: BaselineConfig | None = None, *, backend: str | None = None) -> Selection:
-    """One baseline by name (:data:`BASELINES`) as a :class:`Selection` of ``mpi``.
+    """One baseline by name (:data:`BASELINES`) as a :class:`Selection` of ``volume``.
 
     Args:
         name: which baseline.
-        mpi: the scene volume.
+        volume: the scene volume.
         image: (H, W, 3) float in [0, 1], the scribbled view's photo (2D methods run on it).
         scribbles: strokes on ``camera``'s view, or (camera, scribbles) per view (``camera`` None); the
             :data:`SINGLE_VIEW` methods take one view only.
@@ -151,7 +150,7 @@ def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles | 
         A selection; 2D methods keep their own mask on the scribbled view in ``info["mask_2d"]``.
     """
     config = config or BaselineConfig()
-    strokes = as_strokes(scribbles, camera, mpi)
+    strokes = as_strokes(scribbles, camera, volume)
     if name in SINGLE_VIEW and len(strokes) > 1:
         raise ValueError(f"{name} runs on one photo: it cannot take strokes on {len(strokes)} views")
     camera, scribbles = strokes[0]
@@ -165,14 +164,14 @@ def run_baseline(name: str, mpi: MPI, image: np.ndarray, scribbles: Scribbles | 
     }
     if name in two_d:
         mask = two_d[name]()
-        labels = lift_mask(mpi, mask, camera, config.gamma, backend=backend)
+        labels = lift_mask(volume, mask, camera, config.gamma, backend=backend)
         info = {"method": name, "mask_2d": mask}
     elif name == "graph_cut_3d":
-        lifted = lift_views(mpi, strokes, config.gamma, rule=config.lift, backend=backend)
-        empty = mpi.alpha < SelectConfig().min_alpha  # as in ours: nothing there renders
-        labels = graph_cut_baseline(mpi, lifted, PostprocessConfig(), empty, backend=backend)
+        lifted = lift_views(volume, strokes, config.gamma, rule=config.lift, backend=backend)
+        empty = volume.alpha < SelectConfig().min_alpha  # as in ours: nothing there renders
+        labels = graph_cut_baseline(volume, lifted, PostprocessConfig(), empty, backend=backend)
         info = {"method": name}
     else:
         raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)}")
     info["timings"] = {"total": time.perf_counter() - t0}
-    return as_selection(mpi, labels, info)
+    return as_selection(volume, labels, info)

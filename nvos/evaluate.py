@@ -53,7 +53,7 @@ from .mvs import MVSConfig, features_with_mvs
 from .scene import Scene
 from .scribbles import Scribbles, draw_scribbles, generate_scribbles, read_scribble_folder, write_scribbles
 from .select import SelectConfig, Selection, Selector
-from .volume import MPI
+from .volumes import MPI
 
 METHODS = ("ours", *BASELINES)
 #: Fit settings that do not change the fitted MPI (left out of the cache key).

@@ -5,25 +5,19 @@ Everything here takes a :class:`~nvos.select.Selection` (what ``Selection.save``
 
 - **per-view masks**: one 8-bit PNG per camera, the rendered soft mask ``Σ T_d α_d m_d``
   (exactly :meth:`Selection.render`, quantised to 1/255). Cameras: the ones the selection file
-  records (``Selection.cameras``, e.g. the capture's views), else the MPI's reference camera
-  followed by :func:`camera_path` (a documented circle of novel views);
-- **masked MPI**: the same MPI with ``α · m`` (object only) or ``α · (1 − m)`` (object removed),
-  colours unchanged, as an ``nvos-mpi`` ``.npz`` (:meth:`MPI.save`);
+  records (``Selection.cameras``, e.g. the capture's views), else the volume's reference camera
+  followed by its :meth:`~nvos.volumes.Volume.camera_path` (documented novel views);
+- **masked volume**: the same volume with ``α · m`` (object only) or ``α · (1 − m)`` (object removed),
+  colours unchanged, as its own ``.npz`` (:meth:`~nvos.volumes.Volume.save`);
 - **point cloud** ``.ply``: one point per selected voxel (voxel centre in world coordinates,
   base colour as 8-bit RGB, the voxel's alpha as an extra ``alpha`` property);
 - **mesh** ``.ply`` / ``.obj``: marching cubes (scikit-image, an optional dependency: the
-  ``web`` / ``dev`` extras) on the selected density ``α · m`` at ``level`` (default 0.5), in MPI
-  grid coordinates padded with one empty voxel on every side, then mapped to world
-  coordinates through the MPI's plane depths (depth interpolated linearly in disparity
-  between planes). The padding closes the surface: the mesh is watertight (every edge shared
+  ``web`` / ``dev`` extras) on the selected density ``α · m`` at ``level`` (default 0.5), in grid
+  coordinates padded with one empty voxel on every side, then mapped to world coordinates by
+  :meth:`~nvos.volumes.Volume.world_points` (an MPI: through its plane depths, depth interpolated
+  linearly in disparity between planes). The padding closes the surface: the mesh is watertight (every edge shared
   by exactly two triangles; checked by the tests on synthetic scenes), faces are oriented
   outward (positive signed volume), vertices carry the colour of their nearest voxel.
-
-Convention:
-    Voxel ``(d, y, x)`` of the MPI grid is MPI pixel ``(u', v') = (x, y)`` of
-    ``mpi.plane_camera`` at depth ``mpi.depths[d]``; fractional ``d`` (mesh vertices)
-    interpolates disparity ``1 / depth`` linearly between planes, extrapolating half a plane
-    past the first and last plane.
 """
 
 from __future__ import annotations
@@ -39,44 +33,15 @@ import cv2
 import numpy as np
 import torch
 
-from .camera import Camera, look_at
+from .camera import Camera
 from .io_utils import atomic_write, to_uint8
 from .select import Selection
-from .volume import MPI
+from .volumes import Volume
 
 MESH_SUFFIXES = (".ply", ".obj")
 
 
 # ---------------------------------------------------------------- cameras
-
-
-def camera_path(mpi: MPI, n: int = 12, radius: float | None = None) -> list[Camera]:
-    """A closed path of ``n`` novel cameras around the MPI's reference camera.
-
-    Camera centres lie on a circle in the reference camera's image plane (z = 0 in its frame),
-    all looking at the point on the reference optical axis at the MPI's middle disparity
-    (depth ``2 / (1/z_0 + 1/z_{D−1})``), with the reference's intrinsics and image size. The
-    default radius makes the nearest plane shift by at most the MPI's margin (at least 5 % of
-    the image width when the margin is smaller): ``radius = max(offset, 0.05 W) · z_0 / f_x``,
-    so the novel views stay (mostly) inside what the MPI holds.
-
-    Returns:
-        ``n`` cameras, starting on the reference's +x side and turning towards +y.
-    """
-    if n < 1:
-        raise ValueError(f"camera path needs n >= 1 cameras, got {n}")
-    ref = mpi.camera
-    if radius is None:
-        radius = max(mpi.offset, 0.05 * ref.width) * float(mpi.depths[0]) / ref.K[0, 0]
-    focus = 2.0 / (1.0 / mpi.depths[0] + 1.0 / mpi.depths[-1])
-    cams = []
-    for k in range(n):
-        a = 2 * np.pi * k / n
-        centre = np.array([radius * np.cos(a), radius * np.sin(a), 0.0])  # in the reference frame
-        R_local, t_local = look_at(centre, np.array([0.0, 0.0, focus]))
-        # compose with the reference pose: x_cam = R_local (R_ref x + t_ref) + t_local
-        cams.append(Camera(ref.K, R_local @ ref.R, R_local @ ref.t + t_local, ref.width, ref.height))
-    return cams
 
 
 def order_cameras(cameras: list[Camera], reference: Camera | None = None) -> list[int]:
@@ -116,12 +81,12 @@ def interpolate_cameras(path: list[Camera], t: float) -> Camera:
 
 def selection_cameras(selection: Selection, path_views: int = 12) -> tuple[list[Camera], list[str]]:
     """Cameras (and file stems) for per-view masks: the ones the selection records, else the
-    MPI's reference camera plus :func:`camera_path` (named ``reference``, ``path00`` …)."""
+    volume's reference camera plus its :meth:`~nvos.volumes.Volume.camera_path` (named ``reference``, ``path00`` …)."""
     if selection.cameras:
         names = selection.camera_names or [f"view{i:03d}" for i in range(len(selection.cameras))]
         return list(selection.cameras), [_safe_stem(n, i) for i, n in enumerate(names)]
-    path = camera_path(selection.mpi, path_views)
-    return [selection.mpi.camera, *path], ["reference"] + [f"path{i:02d}" for i in range(len(path))]
+    path = selection.volume.camera_path(path_views)
+    return [selection.volume.camera, *path], ["reference"] + [f"path{i:02d}" for i in range(len(path))]
 
 
 def _safe_stem(name: str, index: int) -> str:
@@ -171,46 +136,21 @@ def masks_zip(selection: Selection, cameras: list[Camera] | None = None, names: 
     return buf.getvalue()
 
 
-def masked_mpi(selection: Selection, remove: bool = False) -> MPI:
-    """The MPI with only the selected object (``α · m``), or with it removed (``α · (1 − m)``)."""
-    m = selection.labels.to(selection.mpi.alpha.dtype)
-    alpha = selection.mpi.alpha * ((1 - m) if remove else m)
-    mpi = selection.mpi
-    return MPI(alpha.contiguous(), mpi.color, mpi.depths, mpi.camera, mpi.offset)
+def masked_volume(selection: Selection, remove: bool = False) -> Volume:
+    """The volume with only the selected object (``α · m``), or with it removed (``α · (1 − m)``)."""
+    m = selection.labels.to(selection.volume.alpha.dtype)
+    return selection.volume.with_alpha(selection.volume.alpha * ((1 - m) if remove else m))
 
 
-def npz_bytes(mpi: MPI) -> bytes:
-    """An MPI file's bytes (what :meth:`MPI.save` writes), for downloads."""
+def npz_bytes(volume: Volume) -> bytes:
+    """A volume file's bytes (what :meth:`~nvos.volumes.Volume.save` writes), for downloads."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        return mpi.save(Path(tmp) / "mpi.npz").read_bytes()
+        return volume.save(Path(tmp) / f"{volume.kind}.npz").read_bytes()
 
 
 # ---------------------------------------------------------------- geometry
-
-
-def voxel_to_world(mpi: MPI, index: np.ndarray) -> np.ndarray:
-    """World coordinates of (possibly fractional) MPI grid positions.
-
-    Args:
-        index: (N, 3) float or int (d, y, x).
-
-    Returns:
-        (N, 3) float64 world points (see the module's Convention).
-    """
-    index = np.asarray(index, dtype=np.float64).reshape(-1, 3)
-    disp = 1.0 / mpi.depths
-    d = index[:, 0]
-    if len(disp) == 1:
-        z = np.full(len(d), mpi.depths[0])
-    else:
-        inner = np.interp(d, np.arange(len(disp)), disp)
-        lo = disp[0] + d * (disp[1] - disp[0])
-        hi = disp[-1] + (d - (len(disp) - 1)) * (disp[-1] - disp[-2])
-        disparity = np.where(d < 0, lo, np.where(d > len(disp) - 1, hi, inner))
-        z = 1.0 / np.maximum(disparity, 1e-12)
-    return mpi.plane_camera.unproject(index[:, [2, 1]], z)
 
 
 @dataclass
@@ -227,13 +167,13 @@ def point_cloud(selection: Selection, min_alpha: float | None = None) -> PointCl
     ``min_alpha`` setting, else 1e-3)."""
     if min_alpha is None:
         min_alpha = float(selection.info.get("config", {}).get("min_alpha", 1e-3))
-    mpi = selection.mpi
-    keep = selection.labels & (mpi.alpha >= min_alpha)
+    volume = selection.volume
+    keep = selection.labels & (volume.alpha >= min_alpha)
     index = torch.nonzero(keep).cpu().numpy()
     d, y, x = index.T if len(index) else (np.zeros(0, int),) * 3
-    colors = mpi.color[:3].detach().cpu().numpy()[:, d, y, x].T
-    alpha = mpi.alpha.detach().cpu().numpy()[d, y, x].astype(np.float32)
-    return PointCloud(voxel_to_world(mpi, index), to_uint8(np.ascontiguousarray(colors)), alpha)
+    colors = volume.color[:3].detach().cpu().numpy()[:, d, y, x].T
+    alpha = volume.alpha.detach().cpu().numpy()[d, y, x].astype(np.float32)
+    return PointCloud(volume.world_points(index), to_uint8(np.ascontiguousarray(colors)), alpha)
 
 
 @dataclass
@@ -256,24 +196,24 @@ def mesh(selection: Selection, level: float = 0.5) -> Mesh:
         from skimage.measure import marching_cubes
     except ImportError as e:  # optional dependency
         raise ImportError("mesh export needs scikit-image: pip install 'nvos[web]' (or scikit-image)") from e
-    mpi = selection.mpi
-    density = (mpi.alpha * selection.labels.to(mpi.alpha.dtype)).detach().cpu().numpy().astype(np.float32)
+    volume = selection.volume
+    density = (volume.alpha * selection.labels.to(volume.alpha.dtype)).detach().cpu().numpy().astype(np.float32)
     if not (density >= level).any():
         raise ValueError(f"the selected density never reaches level {level}: nothing to mesh "
                          f"({int(selection.labels.sum())} voxels selected)")
     padded = np.pad(density, 1)  # empty border: the surface closes
     verts, faces, _, _ = marching_cubes(padded, level=level, allow_degenerate=False)
     verts = verts - 1.0
-    world = voxel_to_world(mpi, verts)
+    world = volume.world_points(verts)
     faces = faces.astype(np.int64)
     # Orient faces outward: the grid-to-world map may flip handedness.
     a, b, c = (world[faces[:, k]] for k in range(3))
     if np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0:
         faces = faces[:, ::-1].copy()
     near = np.rint(verts).astype(int)
-    for k, n in enumerate(mpi.shape):
+    for k, n in enumerate(volume.shape):
         near[:, k] = near[:, k].clip(0, n - 1)
-    colors = mpi.color[:3].detach().cpu().numpy()[:, near[:, 0], near[:, 1], near[:, 2]].T
+    colors = volume.color[:3].detach().cpu().numpy()[:, near[:, 0], near[:, 1], near[:, 2]].T
     return Mesh(world, faces, to_uint8(np.ascontiguousarray(colors)))
 
 
@@ -389,7 +329,7 @@ def export_selection(selection: Selection, *, ply: str | os.PathLike | None = No
     if masks is not None:
         out["masks"] = [str(p) for p in export_masks(selection, masks, backend=backend)]
     if masked_mpi_path is not None:
-        out["masked_mpi"] = [str(masked_mpi(selection, remove).save(masked_mpi_path))]
+        out["masked_mpi"] = [str(masked_volume(selection, remove).save(masked_mpi_path))]
     return out
 
 

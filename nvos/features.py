@@ -1,9 +1,10 @@
 """Per-voxel features for the classifier: ``v = [v_MVS; v_IBR; v_XYZ]``.
 
 - ``v_IBR``: the volume's own values ``[α, colour coefficients]`` (4 for an RGB MPI).
-- ``v_XYZ``: positional encoding of the voxel's normalised grid position, 40 dims for
+- ``v_XYZ``: positional encoding of the voxel's normalised grid position
+  (:meth:`~nvos.volumes.Volume.normalised_positions`: grid axes 0, 1, 2 as z, y, x), 40 dims for
   (x, y) (10 frequencies, sin and cos) and 16 for z (8 frequencies), as in the paper:
-  ``γ(p) = (sin(2⁰πp), cos(2⁰πp), …, sin(2^{L−1}πp), cos(2^{L−1}πp))`` with
+  ``γ(p) = (sin(2⁰πp), cos(2⁰πp), …, sin(2^{L−1}πp), cos(2^{L−1}πp))``; for an MPI
   ``x = u'/(W'−1)``, ``y = v'/(H'−1)``, ``z = d/(D−1)`` (plane index: uniform in disparity).
 - ``v_MVS``: multi-view image features (a separate module; absent here means not used).
 
@@ -18,7 +19,7 @@ from typing import Any
 
 import torch
 
-from .volume import MPI
+from .volumes import Volume
 
 FEATURE_NAMES = ("mvs", "ibr", "xyz")
 XY_FREQUENCIES = 10
@@ -44,25 +45,23 @@ def positional_encoding(p: torch.Tensor, frequencies: int) -> torch.Tensor:
 
 
 class VoxelFeatures:
-    """Assembles the chosen features for voxels of one MPI, given by flat or (d, y, x) indices.
+    """Assembles the chosen features for voxels of one volume, given by flat or (N, 3) grid indices.
 
     Args:
-        mpi: the volume.
+        volume: the volume.
         use: feature names from :data:`FEATURE_NAMES`.
         mvs: the multi-view features (required when ``"mvs"`` is used): a (C_mvs, D, H', W')
-            volume on the MPI grid, or a sampler (e.g. :class:`nvos.mvs.MVSVolume`): a callable
+            volume on its grid, or a sampler (e.g. :class:`nvos.mvs.MVSVolume`): a callable
             taking (N, 3) indices (d, y, x) to (N, C_mvs) features, with attribute ``channels``.
     """
 
-    def __init__(self, mpi: MPI, use: Sequence[str] = ("ibr", "xyz"), mvs: torch.Tensor | Any | None = None):
+    def __init__(self, volume: Volume, use: Sequence[str] = ("ibr", "xyz"), mvs: torch.Tensor | Any | None = None):
         self.use = parse_features(use)
         if "mvs" in self.use and mvs is None:
             raise ValueError("feature 'mvs' needs the multi-view feature volume (MVSNeRF weights)")
-        self.mpi = mpi
+        self.volume = volume
         self.mvs = mvs
-        d, h, w = mpi.shape
-        self.shape = (d, h, w)
-        self._norm = torch.tensor([max(d - 1, 1), max(h - 1, 1), max(w - 1, 1)], dtype=torch.float32, device=mpi.device)
+        self.shape = volume.shape
 
     @property
     def dim(self) -> int:
@@ -71,14 +70,14 @@ class VoxelFeatures:
         if "mvs" in self.use:
             n += self.mvs.channels if callable(self.mvs) else self.mvs.shape[0]  # type: ignore[union-attr]
         if "ibr" in self.use:
-            n += 1 + self.mpi.color.shape[0]
+            n += 1 + self.volume.color.shape[0]
         if "xyz" in self.use:
             n += 4 * XY_FREQUENCIES + 2 * Z_FREQUENCIES
         return n
 
     def at(self, index: torch.Tensor) -> torch.Tensor:
         """Features of voxels at (N, 3) integer indices (d, y, x): (N, dim) float32."""
-        index = index.to(self.mpi.device).long()
+        index = index.to(self.volume.device).long()
         d, y, x = index.unbind(-1)
         parts = []
         if "mvs" in self.use:
@@ -87,10 +86,10 @@ class VoxelFeatures:
             else:
                 parts.append(self.mvs[:, d, y, x].T.float())  # type: ignore[index]
         if "ibr" in self.use:
-            parts.append(self.mpi.alpha[d, y, x].unsqueeze(1).float())
-            parts.append(self.mpi.color[:, d, y, x].T.float())
+            parts.append(self.volume.alpha[d, y, x].unsqueeze(1).float())
+            parts.append(self.volume.color[:, d, y, x].T.float())
         if "xyz" in self.use:
-            p = index.float() / self._norm  # (N, 3) as (z, y, x) in [0, 1]
+            p = self.volume.normalised_positions(index)  # (N, 3) in [0, 1] per grid axis
             parts.append(positional_encoding(p[:, [2, 1]], XY_FREQUENCIES))
             parts.append(positional_encoding(p[:, :1], Z_FREQUENCIES))
         return torch.cat(parts, dim=1)

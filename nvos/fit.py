@@ -61,7 +61,7 @@ from .camera import Camera, plane_homography
 from .config import option
 from .metrics import psnr, ssim
 from .scene import Scene
-from .volume import MPI, disparity_depths
+from .volumes import MPI, disparity_depths
 
 #: The view-dependent basis, in this order (``basis`` takes the first N).
 BASIS_TERMS = ("x", "y", "xy", "x2-y2", "x2", "y2")

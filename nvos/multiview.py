@@ -11,9 +11,9 @@ one and those nearest to it; never a view held out for scoring):
    foreground where the mask is ≥ 0.5, probable background elsewhere, definite background
    beyond a band around the mask (``band`` × the image's short side); on the scribbled view the
    strokes are definite;
-3. splat the refined mask back onto the voxels with the rendering weights (:meth:`MPI.splat`).
+3. splat the refined mask back onto the voxels with the rendering weights (:meth:`Volume.splat`).
 
-Steps 1 and 3 go through each view's :class:`~nvos.volume.RenderingOperator` (the view's rendering as a
+Steps 1 and 3 go through each view's :class:`~nvos.volumes.RenderingOperator` (the view's rendering as a
 sparse matrix and its transpose), which a :class:`~nvos.select.Selector` keeps between corrections.
 Several views may carry strokes: each is refined with its own strokes definite.
 
@@ -36,7 +36,7 @@ import torch
 
 from .camera import Camera, by_distance
 from .scribbles import Scribbles
-from .volume import MPI, RenderingOperator
+from .volumes import RenderingOperator, Volume
 
 
 def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None, band: float, core: float,
@@ -90,7 +90,7 @@ def nearest_photos(views: list[tuple[Camera, np.ndarray]], cameras: Camera | lis
     return [views[i] for i in (stroked + others)[:max(k, len(stroked))]]
 
 
-def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
+def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
                     scribbled: list[tuple[Camera, Scribbles]] | None, *, band: float = 0.15, core: float = 0.03,
                     iterations: int = 5, agreement: float = 0.0, size: int = 0, seed: int = 0,
                     backend: str | None = None, operators: list[RenderingOperator] | None = None,
@@ -106,17 +106,17 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
         size: refine views larger than this (longer side, pixels) at this size, the refined mask
             resized back (GrabCut costs ~2.5 s for a 1008×756 view on one CPU core, ~0.06 s at 160×120);
             0: at full size.
-        operators: each view's :meth:`MPI.operator` (renders and splats), when the caller keeps them
+        operators: each view's :meth:`Volume.operator` (renders and splats), when the caller keeps them
             between selections; built here otherwise.
 
     Returns:
         vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
         refined 2D masks in the order of ``views``.
     """
-    m = labels.to(mpi.alpha.dtype).unsqueeze(0)
-    votes = torch.zeros(mpi.shape, dtype=mpi.alpha.dtype, device=mpi.device)
+    m = labels.to(volume.alpha.dtype).unsqueeze(0)
+    votes = torch.zeros(volume.shape, dtype=volume.alpha.dtype, device=volume.device)
     weight = torch.zeros_like(votes)
-    operators = operators or [mpi.operator(camera, backend=backend) for camera, _ in views]
+    operators = operators or [volume.operator(camera, backend=backend) for camera, _ in views]
     rendered = [op.render(m)[0].cpu().numpy() for op in operators]
 
     def refine(i: int) -> np.ndarray:
@@ -133,7 +133,7 @@ def multiview_votes(mpi: MPI, labels: torch.Tensor, views: list[tuple[Camera, np
         refined = list(pool.map(refine, range(len(views))))
     for op, mask in zip(operators, refined, strict=True):
         pixels = torch.stack([torch.from_numpy(mask), torch.ones(mask.shape, dtype=torch.bool)])
-        splat = op.splat(pixels.to(mpi.device))
+        splat = op.splat(pixels.to(volume.device))
         votes += splat[0]
         weight += splat[1]
     vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)

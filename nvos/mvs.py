@@ -43,7 +43,7 @@ from .camera import Camera, nearest_views, plane_homography
 from .config import option
 from .features import parse_features
 from .networks import FEATURE_STRIDE, MVS_CHANNELS, VOLUME_MULTIPLE, MVSNetwork, load_mvs_network, resolve_weights
-from .volume import MPI, disparity_depths
+from .volumes import MPI, disparity_depths
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,8 @@
 - ``φ^d``: the scribbles as soft seeds that fade with the metric distance to them:
   ``φ^d_p(bg) = exp(−d_fg(p) / λ)``, ``φ^d_p(fg) = exp(−d_bg(p) / λ)``, with ``d_fg`` / ``d_bg``
   the exact Euclidean distance to the nearest lifted fg / bg scribble voxel
-  (``nvos_kernels.distance_to_seeds``) and ``λ`` = ``falloff`` × the MPI's width (default 4 %;
+  (``nvos_kernels.distance_to_seeds``) and ``λ`` = ``falloff`` × the grid's width (its last axis, in
+  voxels; default 4 %;
   measured on the synthetic presets: 0.952 / 0.547 test IoU on easy / camouflage against 0.935 /
   0.539 with a 3-voxel λ and 0.934 / 0.540 without post-processing). A voxel on
   a scribble pays ``w2`` to take the other label; far from every scribble the classifier decides.
@@ -39,7 +40,7 @@ import nvos_kernels as nk
 
 from .config import option
 from .selection import Lifted, Selection
-from .volume import MPI
+from .volumes import Volume
 
 
 @dataclass
@@ -50,67 +51,44 @@ class PostprocessConfig:
     w2: float = option(10.0, "weight of the scribble-distance unary")
     smoothness: float = option(0.1, "alpha: weight of the pairwise term")
     sigma: float = option(1.0, "sigma of the pairwise feature contrast")
-    falloff: float = option(0.04, "lambda: scribble-distance falloff, as a fraction of the MPI's width")
+    falloff: float = option(0.04, "lambda: scribble-distance falloff, as a fraction of the grid's width")
     far: float = option(0.0, "far-field prior: cost of foreground at distance far_range or more from every "
                              "foreground scribble voxel (rising linearly from 0 on them); 0: off")
-    far_range: float = option(0.25, "far-field prior: its range, as a fraction of the MPI's width")
+    far_range: float = option(0.25, "far-field prior: its range, as a fraction of the grid's width")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 
 
-def voxel_spacing(mpi: MPI) -> tuple[np.ndarray, float]:
-    """Per-plane lateral pixel size ``z_d / f`` (D,) and the middle plane's, the unit of ``Dist``."""
-    f = float(np.sqrt(mpi.camera.K[0, 0] * mpi.camera.K[1, 1]))
-    lateral = mpi.depths / f
-    return lateral, float(np.median(lateral))
+def ibr_features(volume: Volume) -> torch.Tensor:
+    """(4, *shape) ``[α, R, G, B]``: the voxel values the pairwise term compares."""
+    return torch.cat([volume.alpha.unsqueeze(0), volume.color[:3]], dim=0)
 
 
-def ibr_features(mpi: MPI) -> torch.Tensor:
-    """(4, D, H', W') ``[α, R, G, B]``: the voxel values the pairwise term compares."""
-    return torch.cat([mpi.alpha.unsqueeze(0), mpi.color[:3]], dim=0)
-
-
-def pairwise_edges(mpi: MPI, features: torch.Tensor, smoothness: float, sigma: float) -> torch.Tensor:
-    """(3, D, H', W') capacities ``α Dist⁻¹ exp(−‖v_p − v_q‖² / σ)`` to the +z, +y, +x neighbour."""
-    lateral, unit = voxel_spacing(mpi)
-    d = mpi.shape[0]
-    dev = mpi.device
-    edges = torch.zeros((3, *mpi.shape), dtype=torch.float32, device=dev)
-    dz = np.diff(mpi.depths) if d > 1 else np.zeros(0)
-    # +z neighbours: the voxel centres lie on one ray from the reference camera; their distance is
-    # the depth step scaled by the ray's length per unit depth (≈ 1 near the axis).
-    for axis in range(3):
+def pairwise_edges(volume: Volume, features: torch.Tensor, smoothness: float, sigma: float) -> torch.Tensor:
+    """(3, *shape) capacities ``α Dist⁻¹ exp(−‖v_p − v_q‖² / σ)`` to the + neighbour along each grid axis, ``Dist``
+    the volume's :meth:`~nvos.volumes.Volume.edge_lengths`."""
+    edges = torch.zeros((3, *volume.shape), dtype=torch.float32, device=volume.device)
+    for axis, dist in enumerate(volume.edge_lengths()):
         a = features.narrow(axis + 1, 0, features.shape[axis + 1] - 1)
         b = features.narrow(axis + 1, 1, features.shape[axis + 1] - 1)
         contrast = torch.exp(-((a - b) ** 2).sum(0) / sigma)
-        if axis == 0:
-            dist = torch.from_numpy(dz / unit).float().to(dev).view(-1, 1, 1)
-        else:
-            dist = torch.from_numpy(lateral / unit).float().to(dev).view(-1, 1, 1)
         edges[axis].narrow(axis, 0, contrast.shape[axis]).copy_(smoothness * contrast / dist)
     return edges
 
 
-def seed_distance(mpi: MPI, seeds_index: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
-    """(D, H', W') metric distance (in lateral voxel units) of every voxel to the nearest of the seed voxels
-    ``seeds_index`` (N, 3) (d, y, x)."""
-    _, unit = voxel_spacing(mpi)
-    d, h, w = mpi.shape
-    dev = mpi.device
-    coords = (
-        torch.from_numpy(mpi.depths / unit).float().to(dev),
-        torch.arange(h, dtype=torch.float32, device=dev),
-        torch.arange(w, dtype=torch.float32, device=dev),
-    )
-    seeds = torch.zeros(mpi.shape, dtype=torch.bool, device=dev)
+def seed_distance(volume: Volume, seeds_index: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
+    """(*shape) metric distance (in the units of :meth:`~nvos.volumes.Volume.axis_coordinates`) of every voxel to
+    the nearest of the seed voxels ``seeds_index`` (N, 3)."""
+    seeds = torch.zeros(volume.shape, dtype=torch.bool, device=volume.device)
     seeds[tuple(seeds_index.T)] = True
-    return nk.distance_to_seeds(seeds, *coords, backend=backend)
+    return nk.distance_to_seeds(seeds, *volume.axis_coordinates(), backend=backend)
 
 
-def scribble_distances(mpi: MPI, lifted: Lifted, *, backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def scribble_distances(volume: Volume, lifted: Lifted, *,
+                        backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Metric distance (in lateral voxel units) of every voxel to the nearest fg and bg scribble voxel."""
-    return (seed_distance(mpi, lifted.foreground, backend=backend),
-            seed_distance(mpi, lifted.background, backend=backend))
+    return (seed_distance(volume, lifted.foreground, backend=backend),
+            seed_distance(volume, lifted.background, backend=backend))
 
 
 def incident_weight(edges: torch.Tensor) -> torch.Tensor:
@@ -260,21 +238,22 @@ def _folded(cost_fg, cost_bg, edges, decided_fg, undecided):
 
 
 class EnergyTerms:
-    """The parts of the energy that the classifier does not change, kept between cuts of one MPI: the
+    """The parts of the energy that the classifier does not change, kept between cuts of one volume: the
     pairwise edges (fixed by the volume and the settings) and each kind's scribble distances
     (recomputed only when that kind's lifted voxels change). A selection cuts twice (before and after
     the multi-view refinement) on the same strokes, and a correction adds strokes of one kind only.
     """
 
-    def __init__(self, mpi: MPI, config: PostprocessConfig | None = None, *, backend: str | None = None):
-        self.mpi, self.config, self.backend = mpi, config or PostprocessConfig(), backend
+    def __init__(self, volume: Volume, config: PostprocessConfig | None = None, *, backend: str | None = None):
+        self.volume, self.config, self.backend = volume, config or PostprocessConfig(), backend
         self._edges: torch.Tensor | None = None
         self._distances: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}  # kind -> (seeds, distance)
 
     @property
     def edges(self) -> torch.Tensor:
         if self._edges is None:
-            self._edges = pairwise_edges(self.mpi, ibr_features(self.mpi), self.config.smoothness, self.config.sigma)
+            self._edges = pairwise_edges(self.volume, ibr_features(self.volume), self.config.smoothness,
+                                         self.config.sigma)
         return self._edges
 
     def distances(self, lifted: Lifted) -> tuple[torch.Tensor, torch.Tensor]:
@@ -283,14 +262,14 @@ class EnergyTerms:
         for kind, seeds in (("foreground", lifted.foreground), ("background", lifted.background)):
             known = self._distances.get(kind)
             if known is None or not torch.equal(known[0], seeds):
-                known = (seeds, seed_distance(self.mpi, seeds, backend=self.backend))
+                known = (seeds, seed_distance(self.volume, seeds, backend=self.backend))
                 self._distances[kind] = known
             out.append(known[1])
         return out[0], out[1]
 
     def costs(self, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor):
         """``(cost_fg, cost_bg, edges)`` of the energy in the module docstring."""
-        config, width = self.config, self.mpi.shape[2]
+        config, width = self.config, self.volume.shape[2]
         d_fg, d_bg = self.distances(lifted)
         lam = config.falloff * width  # in lateral voxel units, like the distances
         cost_fg = config.w1 * unary_fg + config.w2 * torch.exp(-d_bg / lam)
@@ -300,9 +279,9 @@ class EnergyTerms:
         return cost_fg, cost_bg, self.edges
 
 
-def _energy_terms(mpi: MPI, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor,
+def _energy_terms(volume: Volume, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor,
                   config: PostprocessConfig, backend: str | None):
-    return EnergyTerms(mpi, config, backend=backend).costs(lifted, unary_fg, unary_bg)
+    return EnergyTerms(volume, config, backend=backend).costs(lifted, unary_fg, unary_bg)
 
 
 def _solve_reduced(cost_fg, cost_bg, edges_fn, probability, config: PostprocessConfig, backend):
@@ -333,10 +312,10 @@ def refine(selection: Selection, lifted: Lifted, config: PostprocessConfig | Non
     """Post-process a classifier selection: (D, H', W') bool labels minimising the energy.
 
     ``fixed_bg``: voxels that must be background (e.g. empty space), a hard constraint.
-    ``terms``: the energy's stroke-only parts kept from earlier cuts of this MPI (their config wins).
+    ``terms``: the energy's stroke-only parts kept from earlier cuts of this volume (their config wins).
     """
     p = selection.probability
-    terms = terms or EnergyTerms(selection.mpi, config, backend=backend)
+    terms = terms or EnergyTerms(selection.volume, config, backend=backend)
     return _minimise(terms, lifted, 1 - p, p, p, fixed_bg, selection.info)
 
 
@@ -361,12 +340,12 @@ def connected_to_seeds(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tenso
     return out
 
 
-def graph_cut_baseline(mpi: MPI, lifted: Lifted, config: PostprocessConfig | None = None,
+def graph_cut_baseline(volume: Volume, lifted: Lifted, config: PostprocessConfig | None = None,
                        fixed_bg: torch.Tensor | None = None, *, backend: str | None = None,
                        chunk: int = 1 << 16) -> torch.Tensor:
     """The 3D graph-cut baseline: nearest-scribble ``v_IBR`` distance as the unary."""
-    v = ibr_features(mpi).reshape(4, -1).T  # (N, 4)
-    _, h, w = mpi.shape
+    v = ibr_features(volume).reshape(4, -1).T  # (N, 4)
+    _, h, w = volume.shape
 
     def flat(index):
         return (index[:, 0] * h + index[:, 1]) * w + index[:, 2]
@@ -383,8 +362,8 @@ def graph_cut_baseline(mpi: MPI, lifted: Lifted, config: PostprocessConfig | Non
         total = (e_fg + e_bg).clamp_min(1e-12)
         unary_fg[idx] = e_fg / total
         unary_bg[idx] = e_bg / total
-    unary_fg, unary_bg = unary_fg.view(mpi.shape), unary_bg.view(mpi.shape)
-    return _minimise(EnergyTerms(mpi, config, backend=backend), lifted, unary_fg, unary_bg, unary_bg, fixed_bg, {})
+    unary_fg, unary_bg = unary_fg.view(volume.shape), unary_bg.view(volume.shape)
+    return _minimise(EnergyTerms(volume, config, backend=backend), lifted, unary_fg, unary_bg, unary_bg, fixed_bg, {})
 
 
 def _minimise(terms: EnergyTerms, lifted, unary_fg, unary_bg, probability, fixed_bg, info):

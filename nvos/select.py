@@ -1,4 +1,4 @@
-"""The selection pipeline: strokes on one or several views -> a per-voxel selection of the MPI.
+"""The selection pipeline: strokes on one or several views -> a per-voxel selection of the volume.
 
 1. Lift: each view's stroke pixels go to the voxel of largest rendering weight ``T·α`` along
    their rays in that view's camera (or, the paper's rule, the first voxel after which the
@@ -13,7 +13,7 @@
    rendered into every stroked capture view and the views nearest them, refined against each
    photo (strokes definite), voted back into the voxels, and cut again.
 
-Corrections: a :class:`Selector` keeps what the next selection of its MPI can reuse — each
+Corrections: a :class:`Selector` keeps what the next selection of its volume can reuse — each
 stroked view's lift surface, each refined view's rendering operator, the cut's pairwise edges
 and per-kind scribble distances — and, when the new strokes contain the previous ones (strokes
 were added, as a correction does), starts the classifier from the previous one
@@ -42,7 +42,7 @@ from .multiview import multiview_votes, nearest_photos
 from .postprocess import EnergyTerms, PostprocessConfig, connected_to_seeds, refine
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
-from .volume import MPI, RenderingOperator
+from .volumes import LIFT_RULES, RenderingOperator, Volume
 
 __all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "Selector", "Strokes", "lift",
            "lift_views", "select"]
@@ -87,28 +87,13 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
 
-#: How a stroke pixel finds its voxel (``SelectConfig.lift``).
-LIFT_RULES = ("weight", "first-surface")
-
 #: Strokes on several views: (the camera they were drawn in, its scribbles) per view.
 Strokes = Sequence[tuple[Camera, Scribbles]]
 
 
-def surface_planes(mpi: MPI, camera: Camera, gamma: float = 0.01, *, rule: str = "weight", min_opacity: float = 0.5,
-                   backend: str | None = None) -> torch.Tensor:
-    """(H, W) int64 (CPU): the plane each pixel of ``camera`` lifts to by ``rule`` (:func:`lift`), −1 for a ray
-    through empty space."""
-    if rule == "weight":
-        weights = mpi.rendering_weights(camera, backend=backend)
-        return torch.where(weights.sum(0) >= min_opacity, weights.argmax(dim=0), -1).cpu()
-    if rule == "first-surface":
-        return mpi.first_surface(camera, gamma, backend=backend).long().cpu()
-    raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
-
-
-def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, rule: str = "weight",
+def lift(volume: Volume, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, rule: str = "weight",
          min_opacity: float = 0.5, backend: str | None = None) -> Lifted:
-    """Lift scribble pixels of ``camera``'s view to MPI voxels, one voxel per pixel.
+    """Lift scribble pixels of ``camera``'s view to the volume's voxels, one voxel per pixel.
 
     Rules:
         ``weight``: the voxel of largest rendering weight ``T_d α_d`` along the pixel's ray —
@@ -122,10 +107,10 @@ def lift(mpi: MPI, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *,
         ValueError: wrong scribble size, empty scribbles, unknown rule, or every scribble of a kind
         in empty space.
     """
-    return lift_views(mpi, [(camera, scribbles)], gamma, rule=rule, min_opacity=min_opacity, backend=backend)
+    return lift_views(volume, [(camera, scribbles)], gamma, rule=rule, min_opacity=min_opacity, backend=backend)
 
 
-def lift_views(mpi: MPI, strokes: Strokes, gamma: float = 0.01, *, rule: str = "weight", min_opacity: float = 0.5,
+def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: str = "weight", min_opacity: float = 0.5,
                backend: str | None = None, surfaces: Callable[[Camera], torch.Tensor] | None = None) -> Lifted:
     """:func:`lift` of every view's strokes, united: a voxel reached by both kinds (from any views) is dropped.
 
@@ -134,13 +119,13 @@ def lift_views(mpi: MPI, strokes: Strokes, gamma: float = 0.01, *, rule: str = "
 
     Args:
         strokes: (camera, scribbles drawn in it) per view.
-        surfaces: ``camera -> (H, W)`` :func:`surface_planes` (a cache of them); default: computed.
+        surfaces: ``camera -> (H, W, 3)`` :meth:`Volume.surface_voxels` (a cache of them); default: computed.
 
     Raises:
         ValueError: no views, a scribble image of the wrong size, a view without strokes, no stroke of a
         kind over all views, an unknown rule, or every stroke pixel of a kind in empty space.
     """
-    if rule not in LIFT_RULES:
+    if rule not in LIFT_RULES:  # before any work: the volume would say so only after the first view
         raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
     if not strokes:
         raise ValueError("no strokes: give at least one (camera, scribbles) view")
@@ -148,29 +133,20 @@ def lift_views(mpi: MPI, strokes: Strokes, gamma: float = 0.01, *, rule: str = "
         scribbles.check(camera.size, both=len(strokes) == 1)
     empty_rule = (f"rays with opacity < {min_opacity}" if rule == "weight"
                   else f"no voxel along their rays reaches transmittance < {gamma}")
-    d_planes, h, w = mpi.shape
+    _, h, w = volume.shape
     keys: dict[str, list[torch.Tensor]] = {"foreground": [], "background": []}
     drawn, dropped = {"foreground": 0, "background": 0}, {"foreground": 0, "background": 0}
     for camera, scribbles in strokes:
-        first = surfaces(camera) if surfaces else surface_planes(mpi, camera, gamma, rule=rule,
-                                                                  min_opacity=min_opacity, backend=backend)
-        reference = mpi.is_reference(camera)
-        H = None if reference else mpi.H_mpi_from_cam(camera).double().cpu()
+        surface = surfaces(camera) if surfaces else volume.surface_voxels(camera, rule, gamma, min_opacity,
+                                                                        backend=backend)
         for kind, mask in (("foreground", scribbles.positive), ("background", scribbles.negative)):
             v, u = np.nonzero(mask)
-            d = first[v, u]
-            hit = d >= 0
+            voxel = surface[v, u]
+            hit = voxel[:, 0] >= 0
             drawn[kind] += len(v)
             dropped[kind] += int((~hit).sum())
-            d, u, v = d[hit], torch.from_numpy(u)[hit], torch.from_numpy(v)[hit]
-            if reference:
-                x, y = u + mpi.offset, v + mpi.offset
-            else:
-                p = H[d] @ torch.stack([u.double(), v.double(), torch.ones_like(u, dtype=torch.float64)],
-                                       1).unsqueeze(-1)
-                x, y = (p[:, 0, 0] / p[:, 2, 0]).round().long(), (p[:, 1, 0] / p[:, 2, 0]).round().long()
-                x, y = x.clamp(0, w - 1), y.clamp(0, h - 1)
-            keys[kind].append((d.long() * h + y.long()) * w + x.long())
+            d, y, x = voxel[hit].unbind(-1)
+            keys[kind].append((d * h + y) * w + x)
     for kind, name in (("foreground", "pos"), ("background", "neg")):
         if drawn[kind] == 0:
             raise ValueError(f"the {kind} scribbles are empty on every view: draw at least one {kind} ({name}) stroke")
@@ -188,14 +164,14 @@ def lift_views(mpi: MPI, strokes: Strokes, gamma: float = 0.01, *, rule: str = "
     def voxels(k: torch.Tensor) -> torch.Tensor:
         return torch.stack([k // (h * w), k // w % h, k % w], 1)
 
-    return Lifted(voxels(fg_keys).to(mpi.device), voxels(bg_keys).to(mpi.device), dropped)
+    return Lifted(voxels(fg_keys).to(volume.device), voxels(bg_keys).to(volume.device), dropped)
 
 
-def as_strokes(scribbles: Scribbles | Strokes, camera: Camera | None, mpi: MPI) -> list[tuple[Camera, Scribbles]]:
+def as_strokes(scribbles: Scribbles | Strokes, camera: Camera | None, volume: Volume) -> list[tuple[Camera, Scribbles]]:
     """Strokes on several views from either form :func:`select` takes (one view's scribbles with its
-    camera, default the MPI's reference camera; or a list of (camera, scribbles))."""
+    camera, default the volume's reference camera; or a list of (camera, scribbles))."""
     if isinstance(scribbles, Scribbles):
-        return [(camera or mpi.camera, scribbles)]
+        return [(camera or volume.camera, scribbles)]
     if camera is not None:
         raise ValueError("camera is for one view's scribbles; strokes on several views carry their own cameras")
     views = list(scribbles)
@@ -216,11 +192,11 @@ def _contains(strokes: Strokes, earlier: Strokes) -> bool:
 
 
 class Selector:
-    """Selections of one MPI from strokes on any number of views; each :meth:`select` reuses the work of
+    """Selections of one volume from strokes on any number of views; each :meth:`select` reuses the work of
     the ones before (module docstring, "Corrections").
 
     Args:
-        mpi: the scene volume.
+        volume: the scene volume.
         config: settings (defaults: :class:`SelectConfig`).
         mvs: optional multi-view feature volume (C, D, H', W') or sampler, for the ``mvs`` feature.
         postprocess_config: energy weights of the graph cut (when ``config.postprocess``).
@@ -228,43 +204,43 @@ class Selector:
             refinement (:mod:`nvos.multiview`); never a view held out for scoring.
     """
 
-    def __init__(self, mpi: MPI, config: SelectConfig | None = None, *, mvs: torch.Tensor | None = None,
+    def __init__(self, volume: Volume, config: SelectConfig | None = None, *, mvs: torch.Tensor | None = None,
                  postprocess_config: PostprocessConfig | None = None,
                  photos: list[tuple[Camera, np.ndarray]] | None = None):
-        self.mpi = mpi
+        self.volume = volume
         self.config = config or SelectConfig()
         self.use = parse_features(self.config.features)
         if "mvs" in self.use and mvs is None:
             raise ValueError("features include 'mvs' but no multi-view feature volume was given")
-        self.features = VoxelFeatures(mpi, self.use, mvs)
+        self.features = VoxelFeatures(volume, self.use, mvs)
         self.photos = list(photos or [])
         self.postprocess_config = postprocess_config or PostprocessConfig()
-        self.terms = EnergyTerms(mpi, self.postprocess_config, backend=self.config.backend)
-        self.empty = mpi.alpha < self.config.min_alpha  # empty voxels stay background: nothing there renders
+        self.terms = EnergyTerms(volume, self.postprocess_config, backend=self.config.backend)
+        self.empty = volume.alpha < self.config.min_alpha  # empty voxels stay background: nothing there renders
         self.occupied = torch.nonzero(~self.empty.reshape(-1)).flatten()
         self._surfaces: list[tuple[Camera, torch.Tensor]] = []
         self._operators: list[tuple[Camera, RenderingOperator]] = []
         self._last: tuple[list[tuple[Camera, Scribbles]], VoxelMLP] | None = None
 
     def surface(self, camera: Camera) -> torch.Tensor:
-        """:func:`surface_planes` of ``camera`` by the configured rule, computed once per camera."""
+        """:meth:`Volume.surface_voxels` of ``camera`` by the configured rule, computed once per camera."""
         c = self.config
-        return _cached(self._surfaces, camera, lambda: surface_planes(
-            self.mpi, camera, c.gamma, rule=c.lift, backend=c.backend))
+        return _cached(self._surfaces, camera, lambda: self.volume.surface_voxels(
+            camera, c.lift, c.gamma, backend=c.backend))
 
     def operator(self, camera: Camera) -> RenderingOperator:
-        """:meth:`MPI.operator` of ``camera``, built once per camera."""
-        return _cached(self._operators, camera, lambda: self.mpi.operator(camera, backend=self.config.backend))
+        """:meth:`Volume.operator` of ``camera``, built once per camera."""
+        return _cached(self._operators, camera, lambda: self.volume.operator(camera, backend=self.config.backend))
 
     def select(self, strokes: Scribbles | Strokes, camera: Camera | None = None,
                on_stage: Callable[[str, int, int], None] | None = None) -> Selection:
         """Select the object the strokes mark: one view's ``Scribbles`` drawn in ``camera`` (default: the
-        MPI's reference camera), or a list of (camera, scribbles) per view.
+        volume's reference camera), or a list of (camera, scribbles) per view.
 
         ``on_stage`` is called as ``on_stage(name, done, total)`` after each stage (progress for UIs).
         """
-        strokes = as_strokes(strokes, camera, self.mpi)
-        config, mpi = self.config, self.mpi
+        strokes = as_strokes(strokes, camera, self.volume)
+        config, volume = self.config, self.volume
         photos = nearest_photos(self.photos, [c for c, _ in strokes], config.refine_views) \
             if self.photos and config.refine_views > 0 else []
         timings: dict[str, float] = {}
@@ -273,8 +249,8 @@ class Selector:
         stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
 
         def stage(name: str, t0: float) -> float:
-            if mpi.device.type == "cuda":
-                torch.cuda.synchronize(mpi.device)  # stage times must include the GPU's work
+            if volume.device.type == "cuda":
+                torch.cuda.synchronize(volume.device)  # stage times must include the GPU's work
             timings[name] = time.perf_counter() - t0
             stages.set_postfix_str(name)
             stages.update(1)
@@ -295,12 +271,12 @@ class Selector:
             else:
                 definite.append((cam, scribbles))
             lifted_views.append((cam, scribbles))
-        lifted = lift_views(mpi, lifted_views, config.gamma, rule=config.lift, backend=config.backend,
+        lifted = lift_views(volume, lifted_views, config.gamma, rule=config.lift, backend=config.backend,
                             surfaces=self.surface)
         t = stage("lift", t)
 
         index = torch.cat([lifted.foreground, lifted.background])
-        labels = torch.cat([torch.ones(len(lifted.foreground)), torch.zeros(len(lifted.background))]).to(mpi.device)
+        labels = torch.cat([torch.ones(len(lifted.foreground)), torch.zeros(len(lifted.background))]).to(volume.device)
         x = self.features.at(index)
         t = stage("features", t)
 
@@ -311,7 +287,7 @@ class Selector:
         t = stage("train", t)
 
         occupied = self.occupied
-        probability = torch.zeros(mpi.shape, dtype=torch.float32, device=mpi.device)
+        probability = torch.zeros(volume.shape, dtype=torch.float32, device=volume.device)
         with tqdm(total=len(occupied), desc="classify voxels", unit="vox", unit_scale=True,
                   disable=not config.progress, leave=False) as bar:
             probability.view(-1)[occupied] = predict(net, self.features.flat, occupied, progress=bar.update,
@@ -326,7 +302,7 @@ class Selector:
                       "background_pixels": int(s.negative.sum())} for _, s in strokes],
             update={"warm_start": warm},
         )
-        selection = Selection(mpi, probability, probability > 0.5, info, strokes=strokes)
+        selection = Selection(volume, probability, probability > 0.5, info, strokes=strokes)
 
         def clean() -> None:  # the graph cut, then only what the foreground strokes reach
             if config.postprocess:
@@ -340,7 +316,7 @@ class Selector:
         if config.postprocess:
             info["postprocess"] = asdict(self.postprocess_config)
         if photos:
-            vote, weight, _ = multiview_votes(mpi, selection.labels, photos, definite, band=config.refine_band,
+            vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
                                               agreement=config.refine_agreement, size=config.refine_size,
                                               seed=config.seed, backend=config.backend,
@@ -369,17 +345,18 @@ def _cached(cache: list, camera: Camera, make: Callable[[], Any]) -> Any:
     return value
 
 
-def select(mpi: MPI, scribbles: Scribbles | Strokes, camera: Camera | None = None, config: SelectConfig | None = None,
-           mvs: torch.Tensor | None = None, postprocess_config: PostprocessConfig | None = None,
+def select(volume: Volume, scribbles: Scribbles | Strokes, camera: Camera | None = None,
+           config: SelectConfig | None = None, mvs: torch.Tensor | None = None,
+           postprocess_config: PostprocessConfig | None = None,
            on_stage: Callable[[str, int, int], None] | None = None,
            photos: list[tuple[Camera, np.ndarray]] | None = None) -> Selection:
     """Select the object the strokes mark (one :meth:`Selector.select`; keep a :class:`Selector` for corrections).
 
     Args:
-        mpi: the scene volume.
+        volume: the scene volume.
         scribbles: strokes drawn on ``camera``'s view, or strokes on several views: a list of
             (camera, scribbles) pairs (``camera`` then stays ``None``).
-        camera: the view the scribbles were drawn on (default: the MPI's reference camera).
+        camera: the view the scribbles were drawn on (default: the volume's reference camera).
         config: settings (defaults: :class:`SelectConfig`).
         mvs: optional multi-view feature volume (C, D, H', W') for the ``mvs`` feature.
         postprocess_config: energy weights of the graph cut (when ``config.postprocess``).
@@ -391,5 +368,5 @@ def select(mpi: MPI, scribbles: Scribbles | Strokes, camera: Camera | None = Non
     Returns:
         A :class:`Selection` (its ``strokes``: every view's strokes).
     """
-    selector = Selector(mpi, config, mvs=mvs, postprocess_config=postprocess_config, photos=photos)
+    selector = Selector(volume, config, mvs=mvs, postprocess_config=postprocess_config, photos=photos)
     return selector.select(scribbles, camera, on_stage)

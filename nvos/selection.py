@@ -1,5 +1,5 @@
 """The selection's data types, shared by the pipeline (:mod:`nvos.select`) and the graph cut
-(:mod:`nvos.postprocess`): lifted scribble voxels and a per-voxel selection of an MPI, with its
+(:mod:`nvos.postprocess`): lifted scribble voxels and a per-voxel selection of a volume, with its
 rendering and its ``.npz`` file.
 """
 
@@ -16,14 +16,14 @@ import torch
 
 from .camera import Camera
 from .scribbles import Scribbles
-from .volume import MPI, load_npz, mpi_from_arrays, save_npz
+from .volumes import Volume, load_npz, save_npz, volume_from_arrays
 
 SELECTION_FORMAT = "nvos-selection"
 
 
 @dataclass
 class Lifted:
-    """Scribble voxels: (N, 3) int64 indices (d, y, x) into the MPI grid, deduplicated."""
+    """Scribble voxels: (N, 3) int64 indices (d, y, x) into the volume's grid, deduplicated."""
 
     foreground: torch.Tensor
     background: torch.Tensor
@@ -32,10 +32,10 @@ class Lifted:
 
 @dataclass
 class Selection:
-    """A per-voxel selection of an MPI.
+    """A per-voxel selection of a volume (:class:`~nvos.volumes.Volume`).
 
     Attributes:
-        mpi: the volume it selects in.
+        volume: the volume it selects in.
         probability: (D, H', W') float32 foreground probability: the classifier's, or the multi-view
             vote where the capture views see the voxel (0 for empty voxels).
         labels: (D, H', W') bool final selection (after post-processing when enabled).
@@ -47,7 +47,7 @@ class Selection:
             capture view's index, −1 for a novel view); ``None`` when unknown (older files).
     """
 
-    mpi: MPI
+    volume: Volume
     probability: torch.Tensor
     labels: torch.Tensor
     info: dict[str, Any] = field(default_factory=dict)
@@ -65,20 +65,20 @@ class Selection:
         Returns:
             mask (H, W) float32 in [0, 1]; cutout (H, W, 3) float32.
         """
-        m = self.labels.to(self.mpi.alpha.dtype).unsqueeze(0)
-        values = torch.cat([m, m * self.mpi.color[:3]], dim=0)
-        image, _ = self.mpi.render(camera, values, backend=backend)
+        m = self.labels.to(self.volume.alpha.dtype).unsqueeze(0)
+        values = torch.cat([m, m * self.volume.color[:3]], dim=0)
+        image, _ = self.volume.render(camera, values, backend=backend)
         image = image.cpu().numpy()
         return image[0], np.clip(image[1:].transpose(1, 2, 0), 0, 1)
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the selection with its MPI to one ``.npz`` (no pickle), atomically."""
+        """Write the selection with its volume to one ``.npz`` (no pickle), atomically."""
         arrays = dict(
             format=np.array(SELECTION_FORMAT), version=np.array(1),
             probability=self.probability.cpu().numpy().astype(np.float16),
             labels=np.packbits(self.labels.cpu().numpy().reshape(-1)),
             info=np.array(json.dumps(self.info, default=str)),
-            **self.mpi.arrays(),
+            **self.volume.arrays(),
         )
         if self.cameras:  # optional arrays: files without them load as before (cameras=None)
             arrays.update(_camera_arrays("camera", self.cameras))
@@ -95,14 +95,13 @@ class Selection:
     @staticmethod
     def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Selection:
         """Read a selection written by :meth:`save`."""
-        f = load_npz(path, SELECTION_FORMAT, ["alpha", "color", "probability", "labels", "depths", "K", "R", "t",
-                                              "image_size", "offset"])
-        mpi = mpi_from_arrays(f, path, device)
-        n = int(np.prod(mpi.shape))
+        f = load_npz(path, SELECTION_FORMAT, ["probability", "labels"])
+        volume = volume_from_arrays(f, path, device)
+        n = int(np.prod(volume.shape))
         bits = np.unpackbits(f["labels"])
-        if f["probability"].shape != mpi.shape or len(bits) < n:
-            raise ValueError(f"{path}: selection arrays do not match the MPI shape {mpi.shape}")
-        labels = torch.from_numpy(bits[:n].reshape(mpi.shape).astype(bool)).to(device)
+        if f["probability"].shape != volume.shape or len(bits) < n:
+            raise ValueError(f"{path}: selection arrays do not match the volume's shape {volume.shape}")
+        labels = torch.from_numpy(bits[:n].reshape(volume.shape).astype(bool)).to(device)
         prob = torch.from_numpy(f["probability"].astype(np.float32)).to(device)
         info = json.loads(str(f["info"])) if "info" in f else {}
         cameras = names = strokes = None
@@ -122,7 +121,7 @@ class Selection:
                     strokes.append((c, Scribbles(pos, neg, int(f["stroke_view"][i]))))
             except (KeyError, ValueError, IndexError) as e:
                 raise ValueError(f"{path}: invalid strokes in selection file: {e}") from None
-        return Selection(mpi, prob, labels, info, cameras, names, strokes)
+        return Selection(volume, prob, labels, info, cameras, names, strokes)
 
 
 def _camera_arrays(prefix: str, cameras: list[Camera]) -> dict[str, np.ndarray]:

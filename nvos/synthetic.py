@@ -25,7 +25,7 @@ import torch
 
 from .camera import Camera, look_at
 from .scene import Scene
-from .volume import MPI, disparity_depths
+from .volumes import MPI, disparity_depths
 
 PALETTE = np.array(
     [[0.80, 0.25, 0.20], [0.20, 0.55, 0.30], [0.85, 0.75, 0.30], [0.25, 0.35, 0.75], [0.60, 0.60, 0.58]],

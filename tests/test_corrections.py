@@ -26,7 +26,7 @@ def scene():
 
 def voxel_pixels(mpi, voxels, camera):
     """Pixels (u, v) of ``camera`` where the centres of MPI voxels (N, 3) (d, y, x) project."""
-    points = mpi.voxel_points()[tuple(voxels.T.cpu().numpy())]
+    points = mpi.world_points(voxels.cpu().numpy())
     uv, _ = camera.project(points)
     return np.round(uv).astype(int)
 

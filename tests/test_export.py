@@ -17,7 +17,7 @@ from nvos.cli import main
 from nvos.metrics import mask_metrics
 from nvos.select import Selection
 from nvos.synthetic import make_scene
-from nvos.volume import MPI
+from nvos.volumes import MPI
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_point_cloud_ply_loads_back_inside_the_selection(selection, tmp_path):
     assert "faces" not in ply and len(v) == int(selection.labels.sum()) > 0
     points = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
     # Every point is the centre of a selected voxel: project it back into the MPI grid.
-    mpi = selection.mpi
+    mpi = selection.volume
     uv, depth = mpi.plane_camera.project(points)
     d = np.abs(depth[:, None] - mpi.depths[None]).argmin(1)
     x, y = np.rint(uv).astype(int).T
@@ -85,7 +85,7 @@ def test_mesh_is_watertight_with_the_selection_bbox(selection, tmp_path, suffix)
     assert 0.5 * (4 / 3 * np.pi * 0.55**3) < volume < 1.6 * (4 / 3 * np.pi * 0.55**3)
     # Bounding box: that of the selected voxel centres, within one voxel step per axis.
     centres = ex.point_cloud(selection).points
-    step = voxel_steps(selection.mpi, selection)
+    step = voxel_steps(selection.volume, selection)
     assert (np.abs(verts.min(0) - centres.min(0)) <= step).all(), (verts.min(0), centres.min(0), step)
     assert (np.abs(verts.max(0) - centres.max(0)) <= step).all(), (verts.max(0), centres.max(0), step)
 
@@ -105,13 +105,13 @@ def test_masks_match_selection_render_per_view(selection, tmp_path):
 
 
 def test_masks_without_recorded_cameras_use_reference_and_path(selection):
-    bare = Selection(selection.mpi, selection.probability, selection.labels, {})
+    bare = Selection(selection.volume, selection.probability, selection.labels, {})
     cams, names = ex.selection_cameras(bare, path_views=5)
     assert names == ["reference", "path00", "path01", "path02", "path03", "path04"]
-    assert cams[0] is bare.mpi.camera
+    assert cams[0] is bare.volume.camera
     for c in cams[1:]:  # the documented circle: radius max(offset, 5 % W) z_0 / f around the reference
-        r = max(bare.mpi.offset, 0.05 * c.width) * bare.mpi.depths[0] / c.K[0, 0]
-        np.testing.assert_allclose(np.linalg.norm(c.center - bare.mpi.camera.center), r, rtol=1e-9)
+        r = max(bare.volume.offset, 0.05 * c.width) * bare.volume.depths[0] / c.K[0, 0]
+        np.testing.assert_allclose(np.linalg.norm(c.center - bare.volume.camera.center), r, rtol=1e-9)
 
 
 def test_removed_object_mpi_renders_test_view_without_it(scene, selection, tmp_path):
@@ -140,7 +140,7 @@ def test_camera_path_interpolation_closes_the_loop(scene):
 
 
 def test_empty_selection_mesh_is_a_clear_error(selection):
-    empty = Selection(selection.mpi, selection.probability, torch.zeros_like(selection.labels), {})
+    empty = Selection(selection.volume, selection.probability, torch.zeros_like(selection.labels), {})
     with pytest.raises(ValueError, match="nothing to mesh"):
         ex.mesh(empty)
     assert len(ex.point_cloud(empty).points) == 0

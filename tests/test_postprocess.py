@@ -102,7 +102,7 @@ def test_postprocessing_does_not_hurt_and_modes_run(pipeline):
     for config in (pp.PostprocessConfig(), pp.PostprocessConfig(downsample=2, planes=10)):
         labels = pp.refine(sel, lifted, config, empty)
         assert not labels[empty].any()
-        after = mask_metrics(Selection(sel.mpi, sel.probability, labels).render(cam)[0], gt)["iou"]
+        after = mask_metrics(Selection(sel.volume, sel.probability, labels).render(cam)[0], gt)["iou"]
         assert after > before - 0.1
     baseline = pp.graph_cut_baseline(scene.gt_mpi, lifted, fixed_bg=empty)
     assert baseline.shape == scene.gt_mpi.shape and baseline.any() and not baseline[empty].any()
@@ -114,7 +114,8 @@ def test_pairwise_weights_follow_the_metric_spacing(pipeline):
     flat = type(mpi)(torch.full_like(mpi.alpha, 0.5), torch.full_like(mpi.color, 0.5), mpi.depths, mpi.camera,
                      mpi.offset)
     edges = pp.pairwise_edges(flat, pp.ibr_features(flat), smoothness=0.1, sigma=1.0)
-    lateral, unit = pp.voxel_spacing(flat)
+    lateral = mpi.depths / np.sqrt(mpi.camera.K[0, 0] * mpi.camera.K[1, 1])  # a plane's pixel size z_d / f
+    unit = np.median(lateral)
     # No contrast: in-plane weights are α · unit / (z_d / f): larger for near planes.
     assert torch.allclose(edges[2, :, 0, 0], torch.from_numpy(0.1 * unit / lateral).float(), rtol=1e-5)
     assert np.all(np.diff(edges[2, :, 0, 0].numpy()) < 0)

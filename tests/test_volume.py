@@ -6,7 +6,7 @@ import torch
 
 from nvos.camera import Camera
 from nvos.synthetic import make_scene
-from nvos.volume import MPI, disparity_depths
+from nvos.volumes import MPI, disparity_depths
 
 
 def test_disparity_depths():
@@ -23,8 +23,7 @@ def test_convention_mpi_pixels_are_offset_reference_pixels():
     H = mpi.H_mpi_from_cam(cam)  # the reference camera itself: a pure shift by the offset
     shift = torch.tensor([[1.0, 0, 3], [0, 1, 3], [0, 0, 1]]).expand(3, 3, 3)
     assert torch.allclose(H / H[:, 2:, 2:], shift, atol=1e-6)
-    pts = mpi.voxel_points()
-    pix, z = cam.project(pts[1, 3 + 2, 3 + 5][None])
+    pix, z = cam.project(mpi.world_points(np.array([[1, 3 + 2, 3 + 5]])))
     assert np.allclose(pix, [[5, 2]]) and np.isclose(z, mpi.depths[1])
 
 

@@ -13,7 +13,7 @@ import torch
 
 from nvos.select import SelectConfig
 from nvos.synthetic import make_scene
-from nvos.volume import MPI
+from nvos.volumes import MPI
 from nvos.web.server import MAX_BODY, OPENAPI, App, ServedScene, load_served_scene, serve_in_thread
 
 FAST = SelectConfig(max_steps=30, progress=False)

@@ -55,7 +55,7 @@ from ..config import option
 from ..io_utils import to_uint8
 from ..scribbles import Scribbles, _draw
 from ..select import SELECTION_FORMAT, SelectConfig, Selection, Selector, select
-from ..volume import MPI
+from ..volumes import MPI
 
 MAX_BODY = 1 << 20  #: largest request body accepted, bytes
 MAX_STROKES = 512  #: strokes per selection request
@@ -156,7 +156,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         cameras = names = None
         if tag == SELECTION_FORMAT:
             selection = Selection.load(path, config.device)
-            mpi, cameras, names = selection.mpi, selection.cameras, selection.camera_names
+            mpi, cameras, names = selection.volume, selection.cameras, selection.camera_names
         else:
             mpi = MPI.load(path, config.device)
         return _mpi_scene(path.name, mpi, cameras, names, config)
@@ -185,7 +185,7 @@ def _mpi_scene(name: str, mpi: MPI, cameras, names, config: ServeConfig) -> Serv
     if cameras:
         path = [cameras[i] for i in ex.order_cameras(cameras, mpi.camera)]
     else:
-        path = ex.camera_path(mpi, config.path_views)
+        path = mpi.camera_path(config.path_views)
     return ServedScene(name, mpi, image, path, cameras, names)
 
 
@@ -314,7 +314,7 @@ class App:
                     mpi = tiny.gt_mpi.to(self.scene.mpi.device)
                     scribbles = generate_scribbles(tiny.object_mask(tiny.reference), view=tiny.reference)
                     selection = select(mpi, scribbles, mpi.camera, replace(self.select_config, max_steps=5))
-                    selection.render(ex.camera_path(mpi, 1)[0], backend=self.select_config.backend)
+                    selection.render(mpi.camera_path(1)[0], backend=self.select_config.backend)
                 except Exception:  # noqa: BLE001 - warming up is an optimisation only
                     traceback.print_exc(file=sys.stderr)
 
@@ -505,7 +505,7 @@ class App:
             if name == "masks.zip":
                 return ex.masks_zip(selection, backend=self.select_config.backend)
             if name in ("object.npz", "removed.npz"):
-                return ex.npz_bytes(ex.masked_mpi(selection, remove=name == "removed.npz"))
+                return ex.npz_bytes(ex.masked_volume(selection, remove=name == "removed.npz"))
             if name == "points.ply":
                 return ex.point_cloud_bytes(selection)
             if name in ("mesh.ply", "mesh.obj"):

@@ -1,4 +1,4 @@
-"""Multiplane images (MPI): the scene volume nvos selects in.
+"""Multiplane images (MPI): a :class:`~nvos.volumes.base.Volume` of planes in a reference camera.
 
 Convention:
     ``D`` fronto-parallel planes in the reference camera at depths ``z_0 < … < z_{D-1}``
@@ -7,12 +7,13 @@ Convention:
     is reference pixel ``(u' − offset, v' − offset)`` (:meth:`Camera.padded`). Per voxel:
     ``alpha`` (D, H', W') and colour coefficients ``color`` (C, D, H', W'), C = 3 for a base
     colour, more for view-dependent basis coefficients (NeX), the first 3 being the base colour.
+    Grid axes ``(d, y, x)``: plane, row, column. A fractional plane index ``d`` lies at the disparity
+    interpolated linearly between planes (extrapolated beyond the first and last).
 """
 
 from __future__ import annotations
 
 import os
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,11 +22,13 @@ import torch
 
 import nvos_kernels as nk
 
-from .camera import Camera, plane_homography
-from .io_utils import atomic_write
+from ..camera import Camera, look_at, plane_homography
+from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, register, save_npz
 
 FORMAT = "nvos-mpi"
 FORMAT_VERSION = 1
+#: what an MPI's arrays hold (:meth:`MPI.arrays`), in its own files and in selection files
+MPI_ARRAYS = ["alpha", "color", "depths", "K", "R", "t", "image_size", "offset"]
 
 
 def disparity_depths(near: float, far: float, planes: int) -> np.ndarray:
@@ -40,7 +43,7 @@ def disparity_depths(near: float, far: float, planes: int) -> np.ndarray:
 
 
 @dataclass
-class MPI:
+class MPI(Volume):
     """A multiplane image in a reference camera.
 
     Attributes:
@@ -56,6 +59,7 @@ class MPI:
     depths: np.ndarray
     camera: Camera
     offset: int = 0
+    kind = "mpi"
 
     def __post_init__(self) -> None:
         self.depths = np.asarray(self.depths, dtype=np.float64).reshape(-1)
@@ -73,21 +77,15 @@ class MPI:
             )
 
     @property
-    def shape(self) -> tuple[int, int, int]:
-        """(D, H', W')."""
-        return tuple(self.alpha.shape)  # type: ignore[return-value]
-
-    @property
-    def device(self) -> torch.device:
-        return self.alpha.device
-
-    @property
     def plane_camera(self) -> Camera:
         """The reference camera with the margin: its pixels are MPI pixels."""
         return self.camera.padded(self.offset)
 
     def to(self, device: str | torch.device) -> MPI:
         return MPI(self.alpha.to(device), self.color.to(device), self.depths, self.camera, self.offset)
+
+    def with_alpha(self, alpha: torch.Tensor) -> MPI:
+        return MPI(alpha.contiguous(), self.color, self.depths, self.camera, self.offset)
 
     def H_mpi_from_cam(self, camera: Camera) -> torch.Tensor:
         """(D, 3, 3) homographies from ``camera``'s pixels to MPI pixels, per plane."""
@@ -140,24 +138,17 @@ class MPI:
         return T[:-1] - T[1:]
 
     def splat(self, camera: Camera, pixels: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
-        """(C, D, H', W') per-pixel values ``pixels`` (C, H, W) of ``camera`` spread onto the voxels
-        their rays render, each voxel receiving ``Σ_pixels T_d α_d · value`` (with the bilinear
-        sampling weights): the adjoint of :meth:`render` in its values. Splatting ones gives each
-        voxel's rendering weight in that view; a ratio of two splats is a weighted vote.
-        """
+        """:meth:`Volume.splat`; along the reference rays each voxel receives ``T_d α_d · value`` of its pixel
+        (no sampling), elsewhere through the composite's backward."""
+        if not self.is_reference(camera):
+            return super().splat(camera, pixels, backend=backend)
         pixels = pixels.to(self.alpha)
-        if self.is_reference(camera):
-            o = self.offset
-            h, w = camera.size
-            out = self.alpha.new_zeros((pixels.shape[0], *self.shape))
-            weights = self.rendering_weights(camera, backend=backend)
-            out[:, :, o : o + h, o : o + w] = weights.unsqueeze(0) * pixels.unsqueeze(1)
-            return out
-        values = self.alpha.new_zeros((pixels.shape[0], *self.shape), requires_grad=True)
-        with torch.enable_grad():
-            image, _ = self.render(camera, values, backend=backend)
-            (grad,) = torch.autograd.grad(image, values, grad_outputs=pixels)
-        return grad
+        o = self.offset
+        h, w = camera.size
+        out = self.alpha.new_zeros((pixels.shape[0], *self.shape))
+        weights = self.rendering_weights(camera, backend=backend)
+        out[:, :, o : o + h, o : o + w] = weights.unsqueeze(0) * pixels.unsqueeze(1)
+        return out
 
     def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None) -> RenderingOperator:
         """:meth:`render` and :meth:`splat` into ``camera`` as one sparse linear map, built once and reused
@@ -188,26 +179,107 @@ class MPI:
             weights_.append((b * weight)[keep])
         return RenderingOperator(camera, self.shape, torch.cat(pixels), torch.cat(voxels), torch.cat(weights_))
 
-    def fog_share(self, camera: Camera, below: float = 0.1, *, backend: str | None = None) -> float:
-        """Share of ``camera``'s rendering weight carried by voxels with α < ``below``: near 0 for a
-        volume of crisp surfaces, large for a fitted "fog" that mixes many faint voxels per ray (the
-        voxels that carry a selection's label into views where it does not belong)."""
-        seen = self.splat(camera, torch.ones(1, *camera.size), backend=backend)[0]
-        total = float(seen.sum())
-        return float(seen[self.alpha < below].sum()) / total if total > 0 else 0.0
+    def surface_planes(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
+                       *, backend: str | None = None) -> torch.Tensor:
+        """(H, W) int64 (CPU): the plane each pixel of ``camera`` lifts to by ``rule`` (:meth:`surface_voxels`),
+        −1 for a ray through empty space."""
+        if rule == "weight":
+            weights = self.rendering_weights(camera, backend=backend)
+            return torch.where(weights.sum(0) >= min_opacity, weights.argmax(dim=0), -1).cpu()
+        if rule == "first-surface":
+            return self.first_surface(camera, gamma, backend=backend).long().cpu()
+        raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
 
-    def is_reference(self, camera: Camera) -> bool:
-        """Whether ``camera`` is the MPI's reference camera (its rays run along the plane axis)."""
-        return self.camera.same_as(camera)
+    def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
+                       *, backend: str | None = None) -> torch.Tensor:
+        """:meth:`Volume.surface_voxels`: the pixel's plane by :meth:`surface_planes`; on it, the MPI pixel its ray
+        crosses (the reference's own pixel shifted by the margin; another camera's through the plane's
+        homography, rounded to the nearest voxel and clamped to the grid)."""
+        plane = self.surface_planes(camera, rule, gamma, min_opacity, backend=backend)
+        h, w = camera.size
+        v, u = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        if self.is_reference(camera):
+            x, y = u + self.offset, v + self.offset
+        else:
+            _, hp, wp = self.shape
+            H = self.H_mpi_from_cam(camera).double().cpu()[plane.clamp(min=0)]  # (H, W, 3, 3)
+            p = H @ torch.stack([u.double(), v.double(), torch.ones((h, w), dtype=torch.float64)], -1).unsqueeze(-1)
+            x = (p[..., 0, 0] / p[..., 2, 0]).round().long().clamp(0, wp - 1)
+            y = (p[..., 1, 0] / p[..., 2, 0]).round().long().clamp(0, hp - 1)
+        out = torch.stack([plane, y, x], dim=-1)
+        out[plane < 0] = -1
+        return out
 
-    def voxel_points(self, planes: slice = slice(None)) -> np.ndarray:
-        """World coordinates of voxel centres, (D, H', W', 3) for the chosen planes."""
-        cam = self.plane_camera
-        d = self.depths[planes]
-        v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
-        pix = np.stack([u.ravel(), v.ravel()], axis=1)
-        pts = [cam.unproject(pix, np.full(len(pix), z)) for z in d]
-        return np.stack(pts).reshape(len(d), cam.height, cam.width, 3)
+    def in_front(self, camera: Camera, hit: torch.Tensor) -> torch.Tensor:
+        """:meth:`Volume.in_front` along the reference rays (the plane axis: a reversed cumulative sum)."""
+        if not self.is_reference(camera):
+            raise ValueError("an MPI marks what lies in front of its voxels along the reference camera's rays only")
+        return hit.flip(0).int().cumsum(0).flip(0) > 0
+
+    def normalised_positions(self, index: torch.Tensor) -> torch.Tensor:
+        """(N, 3) ``(d, y, x) / (shape − 1)``: plane index (uniform in disparity), row, column."""
+        norm = torch.tensor([max(n - 1, 1) for n in self.shape], dtype=torch.float32, device=index.device)
+        return index.float() / norm
+
+    def _lateral(self) -> tuple[np.ndarray, float]:
+        """Per-plane lateral pixel size ``z_d / f`` (D,) and the middle plane's: the metric unit of the grid."""
+        f = float(np.sqrt(self.camera.K[0, 0] * self.camera.K[1, 1]))
+        lateral = self.depths / f
+        return lateral, float(np.median(lateral))
+
+    def edge_lengths(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """+d: the depth step (the voxel centres lie on one ray from the reference camera, ≈ its length near the
+        axis); +y, +x: the plane's lateral pixel size; in units of the middle plane's pixel size, (·, 1, 1)."""
+        lateral, unit = self._lateral()
+        dz = np.diff(self.depths) if len(self.depths) > 1 else np.zeros(0)
+        along, across = (torch.from_numpy(a / unit).float().to(self.device).view(-1, 1, 1) for a in (dz, lateral))
+        return along, across, across
+
+    def axis_coordinates(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Plane depths, rows and columns in units of the middle plane's pixel size (rows and columns one apart)."""
+        _, unit = self._lateral()
+        _, h, w = self.shape
+        dev = self.device
+        return (torch.from_numpy(self.depths / unit).float().to(dev), torch.arange(h, dtype=torch.float32, device=dev),
+                torch.arange(w, dtype=torch.float32, device=dev))
+
+    def world_points(self, index: np.ndarray) -> np.ndarray:
+        """:meth:`Volume.world_points`: MPI pixel ``(x, y)`` of :attr:`plane_camera` unprojected to the depth of
+        plane ``d`` (module docstring: disparity interpolated between planes)."""
+        index = np.asarray(index, dtype=np.float64).reshape(-1, 3)
+        disp = 1.0 / self.depths
+        d = index[:, 0]
+        if len(disp) == 1:
+            z = np.full(len(d), self.depths[0])
+        else:
+            inner = np.interp(d, np.arange(len(disp)), disp)
+            lo = disp[0] + d * (disp[1] - disp[0])
+            hi = disp[-1] + (d - (len(disp) - 1)) * (disp[-1] - disp[-2])
+            disparity = np.where(d < 0, lo, np.where(d > len(disp) - 1, hi, inner))
+            z = 1.0 / np.maximum(disparity, 1e-12)
+        return self.plane_camera.unproject(index[:, [2, 1]], z)
+
+    def camera_path(self, n: int = 12, radius: float | None = None) -> list[Camera]:
+        """``n`` novel views on a circle in the reference camera's image plane (z = 0 in its frame), all looking
+        at the point on the reference optical axis at the MPI's middle disparity (depth
+        ``2 / (1/z_0 + 1/z_{D−1})``), with the reference's intrinsics and image size. The default radius makes
+        the nearest plane shift by at most the MPI's margin (at least 5 % of the image width when the margin is
+        smaller): ``radius = max(offset, 0.05 W) · z_0 / f_x``, so the novel views stay (mostly) inside what the
+        MPI holds. The first view is on the reference's +x side; the path turns towards +y."""
+        if n < 1:
+            raise ValueError(f"camera path needs n >= 1 cameras, got {n}")
+        ref = self.camera
+        if radius is None:
+            radius = max(self.offset, 0.05 * ref.width) * float(self.depths[0]) / ref.K[0, 0]
+        focus = 2.0 / (1.0 / self.depths[0] + 1.0 / self.depths[-1])
+        cams = []
+        for k in range(n):
+            a = 2 * np.pi * k / n
+            centre = np.array([radius * np.cos(a), radius * np.sin(a), 0.0])  # in the reference frame
+            R_local, t_local = look_at(centre, np.array([0.0, 0.0, focus]))
+            # compose with the reference pose: x_cam = R_local (R_ref x + t_ref) + t_local
+            cams.append(Camera(ref.K, R_local @ ref.R, R_local @ ref.t + t_local, ref.width, ref.height))
+        return cams
 
     # ---------------------------------------------------------------- files
 
@@ -217,9 +289,9 @@ class MPI:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The volume and its geometry as numpy arrays, as MPI and selection files store them
-        (read back by :func:`mpi_from_arrays`)."""
+        (read back by :func:`mpi_from_arrays`, tagged ``volume = "mpi"``)."""
         c = self.camera
-        return dict(alpha=self.alpha.detach().cpu().numpy().astype(np.float32),
+        return dict(volume=np.array(self.kind), alpha=self.alpha.detach().cpu().numpy().astype(np.float32),
                     color=self.color.detach().cpu().numpy().astype(np.float32),
                     depths=self.depths, K=c.K, R=c.R, t=c.t, image_size=np.array([c.height, c.width]),
                     offset=np.array(self.offset))
@@ -227,54 +299,15 @@ class MPI:
     @staticmethod
     def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> MPI:
         """Read an MPI written by :meth:`save`; a wrong or corrupt file is a clear error."""
-        f = load_npz(path, FORMAT, ["alpha", "color", "depths", "K", "R", "t", "image_size", "offset"])
+        f = load_npz(path, FORMAT, MPI_ARRAYS)
         return mpi_from_arrays(f, path, device)
-
-
-@dataclass
-class RenderingOperator:
-    """Rendering into one camera as a sparse linear map of the per-voxel values.
-
-    ``render(m)[p] = Σ_k weight_k · m[voxel_k]`` over the entries ``k`` of pixel ``p``, each entry a
-    plane sample's rendering weight ``T_d α_d`` times its bilinear coefficient on one of the four
-    voxels around the sample: :meth:`MPI.render` of values with the MPI's own alpha, as a matrix.
-    :meth:`splat` is its transpose (:meth:`MPI.splat`). Entries below ``min_weight`` (of
-    :meth:`MPI.operator`) are dropped, so both agree with the composite to that tolerance per plane
-    sample. Built once per camera, the pair costs two ``index_add_`` over the entries, where the
-    composite's forward and backward each march every plane of every pixel.
-
-    Attributes:
-        camera: the camera it renders into.
-        shape: (D, H', W') of the MPI.
-        pixel, voxel: (N,) int64 flat pixel index into the (H, W) image, flat voxel index into the grid.
-        weight: (N,) float rendering weight × bilinear coefficient.
-    """
-
-    camera: Camera
-    shape: tuple[int, int, int]
-    pixel: torch.Tensor
-    voxel: torch.Tensor
-    weight: torch.Tensor
-
-    def render(self, values: torch.Tensor) -> torch.Tensor:
-        """(C, H, W) image of per-voxel ``values`` (C, D, H', W')."""
-        c = values.shape[0]
-        flat = values.reshape(c, -1).to(self.weight)
-        out = self.weight.new_zeros((c, self.camera.height * self.camera.width))
-        out.index_add_(1, self.pixel, flat[:, self.voxel] * self.weight)
-        return out.view(c, *self.camera.size)
-
-    def splat(self, pixels: torch.Tensor) -> torch.Tensor:
-        """(C, D, H', W'): per-pixel values ``pixels`` (C, H, W) spread onto the voxels (the transpose)."""
-        c = pixels.shape[0]
-        flat = pixels.reshape(c, -1).to(self.weight)
-        out = self.weight.new_zeros((c, int(np.prod(self.shape))))
-        out.index_add_(1, self.voxel, flat[:, self.pixel] * self.weight)
-        return out.view(c, *self.shape)
 
 
 def mpi_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> MPI:
     """Build an MPI from the arrays of an nvos file, naming the file in any error."""
+    missing = [k for k in MPI_ARRAYS if k not in f]
+    if missing:
+        raise ValueError(f"{path}: MPI arrays {missing} are missing")
     try:
         h, w = (int(v) for v in f["image_size"])
         camera = Camera(f["K"], f["R"], f["t"], w, h)
@@ -287,31 +320,5 @@ def mpi_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -
         raise ValueError(f"{path}: not a valid nvos MPI: {e}") from None
 
 
-def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
-    """``np.savez_compressed``, atomically (never a half-written file at ``path``)."""
 
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-
-    return atomic_write(path, write)
-
-
-def load_npz(path: str | os.PathLike, kind: str, keys: list[str]) -> dict[str, np.ndarray]:
-    """Read an nvos ``.npz`` of the given kind without pickle; clear errors for wrong files."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file (expected an {kind} .npz)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
-        # np.load raises ValueError for anything that would need pickle: refuse it as corrupt.
-        raise ValueError(f"{path}: corrupt or unreadable {kind} file ({e})") from None
-    if "format" not in arrays or str(arrays["format"]) != kind:
-        tag = arrays.get("format")
-        raise ValueError(f"{path}: not an {kind} file (format tag {None if tag is None else str(tag)!r})")
-    missing = [k for k in keys if k not in arrays]
-    if missing:
-        raise ValueError(f"{path}: {kind} file lacks arrays {missing}")
-    return arrays
+register(MPI.kind, mpi_from_arrays)

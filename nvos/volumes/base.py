@@ -1,0 +1,243 @@
+"""The volume interface: what the pipeline asks of a scene volume, whatever holds it.
+
+A volume is a regular 3D grid of voxels, ``shape = (A, B, C)`` (an MPI: planes × rows × columns;
+a dense grid: its three world axes), with a per-voxel opacity ``alpha`` in [0, 1] (what one voxel's
+worth of ray keeps back) and colour coefficients ``color`` (C_color, A, B, C). Everything the
+pipeline does goes through :class:`Volume`: the lift (where each pixel of a camera lands), the
+classifier's features (voxel values, normalised positions), the graph cut's grid (edge lengths,
+axis coordinates), rendering per-voxel values into any camera and its adjoint, world positions for
+exports, novel views for paths, and files. :class:`RenderingOperator` is one camera's rendering as
+a sparse map, for any volume.
+
+A second representation implements :class:`Volume` and registers its arrays' kind with
+:func:`register`, so files of either load through :func:`volume_from_arrays`.
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..io_utils import atomic_write
+
+#: How a pixel finds its voxel (:meth:`Volume.surface_voxels`).
+LIFT_RULES = ("weight", "first-surface")
+
+
+class Volume(ABC):
+    """A scene volume on a regular voxel grid (module docstring).
+
+    Attributes (every implementation):
+        alpha: (*shape) opacity per voxel in [0, 1], float32.
+        color: (C, *shape) colour coefficients, the first 3 the base RGB in [0, 1].
+        camera: the reference camera: the view strokes are drawn on by default, the centre of paths.
+    """
+
+    #: the ``volume`` tag of this kind's arrays (files, selections)
+    kind: str = ""
+    alpha: torch.Tensor
+    color: torch.Tensor
+    camera: Camera
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """The grid's (A, B, C)."""
+        return tuple(self.alpha.shape)  # type: ignore[return-value]
+
+    @property
+    def device(self) -> torch.device:
+        return self.alpha.device
+
+    @abstractmethod
+    def to(self, device: str | torch.device) -> Volume:
+        """The same volume on ``device``."""
+
+    @abstractmethod
+    def with_alpha(self, alpha: torch.Tensor) -> Volume:
+        """The same geometry and colour with another opacity (masked exports: the object alone, or removed)."""
+
+    # ---------------------------------------------------------------- rendering
+
+    @abstractmethod
+    def render(self, camera: Camera, values: torch.Tensor | None = None, alpha: torch.Tensor | None = None,
+               *, backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Composite per-voxel ``values`` (C, *shape) (default: the base colour) into ``camera`` with
+        ``alpha`` (default: the volume's): image (C, H, W) and opacity (H, W). Differentiable in both."""
+
+    @abstractmethod
+    def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
+                 ) -> RenderingOperator:
+        """:meth:`render` of values with the volume's own alpha into ``camera`` as one sparse linear map
+        (entries of weight ``≤ min_weight`` left out), built once and reused."""
+
+    @abstractmethod
+    def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
+                       *, backend: str | None = None) -> torch.Tensor:
+        """(H, W, 3) int64 (CPU): the voxel each pixel of ``camera`` lifts to, −1 for a ray through empty space.
+
+        Rules: ``weight``, the voxel of largest rendering weight ``T·α`` along the ray (rays of opacity below
+        ``min_opacity`` are empty); ``first-surface`` (the paper's), the first voxel after which ``T < gamma``.
+        """
+
+    def splat(self, camera: Camera, pixels: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
+        """(C, *shape): per-pixel values ``pixels`` (C, H, W) of ``camera`` spread onto the voxels their rays
+        render (the adjoint of :meth:`render` in its values). Splatting ones gives each voxel's rendering
+        weight in that view; a ratio of two splats is a weighted vote."""
+        pixels = pixels.to(self.alpha)
+        values = self.alpha.new_zeros((pixels.shape[0], *self.shape), requires_grad=True)
+        with torch.enable_grad():
+            image, _ = self.render(camera, values, backend=backend)
+            (grad,) = torch.autograd.grad(image, values, grad_outputs=pixels)
+        return grad
+
+    def fog_share(self, camera: Camera, below: float = 0.1, *, backend: str | None = None) -> float:
+        """Share of ``camera``'s rendering weight carried by voxels with α < ``below``: near 0 for a
+        volume of crisp surfaces, large for a fitted "fog" that mixes many faint voxels per ray (the
+        voxels that carry a selection's label into views where it does not belong)."""
+        seen = self.splat(camera, torch.ones(1, *camera.size), backend=backend)[0]
+        total = float(seen.sum())
+        return float(seen[self.alpha < below].sum()) / total if total > 0 else 0.0
+
+    def is_reference(self, camera: Camera) -> bool:
+        """Whether ``camera`` is the volume's reference camera."""
+        return self.camera.same_as(camera)
+
+    @abstractmethod
+    def in_front(self, camera: Camera, hit: torch.Tensor) -> torch.Tensor:
+        """(*shape) bool: the ``hit`` voxels and every voxel in front of one along ``camera``'s rays (a 2D
+        mask's generous transfer into the volume: each masked pixel's surface and what its ray crosses first)."""
+
+    # ---------------------------------------------------------------- geometry
+
+    @abstractmethod
+    def normalised_positions(self, index: torch.Tensor) -> torch.Tensor:
+        """(N, 3) float32 in [0, 1]: where voxels at (N, 3) indices sit in the volume's frame, per grid axis
+        (the classifier's ``v_XYZ``)."""
+
+    @abstractmethod
+    def edge_lengths(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The metric distance from each voxel to its + neighbour along each grid axis, in units of
+        :meth:`axis_coordinates`, each broadcastable to the shape shortened by one along its axis."""
+
+    @abstractmethod
+    def axis_coordinates(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each grid axis's voxel coordinates (1D, increasing) in one metric unit, for distances over the grid."""
+
+    @abstractmethod
+    def world_points(self, index: np.ndarray) -> np.ndarray:
+        """(N, 3) float64 world coordinates of (possibly fractional) grid positions (N, 3)."""
+
+    @abstractmethod
+    def camera_path(self, n: int = 12, radius: float | None = None) -> list[Camera]:
+        """``n`` novel views around what the volume holds (documented per kind)."""
+
+    # ---------------------------------------------------------------- files
+
+    @abstractmethod
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The volume and its geometry as numpy arrays, ``volume`` = :attr:`kind` among them (read back by
+        :func:`volume_from_arrays`)."""
+
+    @abstractmethod
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the volume as an ``.npz`` (no pickle), atomically."""
+
+
+@dataclass
+class RenderingOperator:
+    """Rendering into one camera as a sparse linear map of the per-voxel values.
+
+    ``render(m)[p] = Σ_k weight_k · m[voxel_k]`` over the entries ``k`` of pixel ``p``, each entry a
+    ray sample's rendering weight ``T α`` times its interpolation coefficient on one voxel around the
+    sample: :meth:`Volume.render` of values with the volume's own alpha, as a matrix. :meth:`splat` is
+    its transpose (:meth:`Volume.splat`). Entries below ``min_weight`` (of :meth:`Volume.operator`) are
+    dropped, so both agree with the composite to that tolerance per sample. Built once per camera, the
+    pair costs two ``index_add_`` over the entries, where the composite's forward and backward each
+    march every sample of every pixel.
+
+    Attributes:
+        camera: the camera it renders into.
+        shape: the volume's grid shape.
+        pixel, voxel: (N,) int64 flat pixel index into the (H, W) image, flat voxel index into the grid.
+        weight: (N,) float rendering weight × interpolation coefficient.
+    """
+
+    camera: Camera
+    shape: tuple[int, int, int]
+    pixel: torch.Tensor
+    voxel: torch.Tensor
+    weight: torch.Tensor
+
+    def render(self, values: torch.Tensor) -> torch.Tensor:
+        """(C, H, W) image of per-voxel ``values`` (C, *shape)."""
+        c = values.shape[0]
+        flat = values.reshape(c, -1).to(self.weight)
+        out = self.weight.new_zeros((c, self.camera.height * self.camera.width))
+        out.index_add_(1, self.pixel, flat[:, self.voxel] * self.weight)
+        return out.view(c, *self.camera.size)
+
+    def splat(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(C, *shape): per-pixel values ``pixels`` (C, H, W) spread onto the voxels (the transpose)."""
+        c = pixels.shape[0]
+        flat = pixels.reshape(c, -1).to(self.weight)
+        out = self.weight.new_zeros((c, int(np.prod(self.shape))))
+        out.index_add_(1, self.voxel, flat[:, self.pixel] * self.weight)
+        return out.view(c, *self.shape)
+
+
+# ---------------------------------------------------------------- kinds and files
+
+_KINDS: dict[str, Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device], Volume]] = {}
+
+
+def register(kind: str, from_arrays: Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device],
+                                              Volume]) -> None:
+    """Make arrays tagged ``volume = kind`` loadable by :func:`volume_from_arrays`."""
+    _KINDS[kind] = from_arrays
+
+
+def volume_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device: str | torch.device) -> Volume:
+    """The volume stored in the arrays of an nvos file (arrays without a ``volume`` tag are an MPI: files
+    written before the tag), naming the file in any error."""
+    kind = str(f["volume"]) if "volume" in f else "mpi"
+    if kind not in _KINDS:
+        raise ValueError(f"{path}: unknown volume kind {kind!r}; known: {', '.join(sorted(_KINDS))}")
+    return _KINDS[kind](f, path, device)
+
+
+def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
+    """``np.savez_compressed``, atomically (never a half-written file at ``path``)."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    return atomic_write(path, write)
+
+
+def load_npz(path: str | os.PathLike, kind: str, keys: list[str]) -> dict[str, np.ndarray]:
+    """Read an nvos ``.npz`` of the given kind without pickle; clear errors for wrong files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (expected an {kind} .npz)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        # np.load raises ValueError for anything that would need pickle: refuse it as corrupt.
+        raise ValueError(f"{path}: corrupt or unreadable {kind} file ({e})") from None
+    if "format" not in arrays or str(arrays["format"]) != kind:
+        tag = arrays.get("format")
+        raise ValueError(f"{path}: not an {kind} file (format tag {None if tag is None else str(tag)!r})")
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ValueError(f"{path}: {kind} file lacks arrays {missing}")
+    return arrays

@@ -1,0 +1,157 @@
+"""The :class:`nvos.volumes.Volume` contract, one suite for every implementation.
+
+Each kind contributes a small random volume and a camera other than its reference; every test
+checks what the pipeline relies on, whatever the representation: rendering and its sparse operator
+agree, splatting is rendering's adjoint, the lift lands on the voxel of largest rendering weight,
+geometry is consistent, and files and arrays round-trip.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from nvos.camera import Camera
+from nvos.synthetic import make_scene
+from nvos.volumes import LIFT_RULES, MPI, Volume, load_npz, volume_from_arrays
+
+
+def _mpi() -> tuple[Volume, Camera]:
+    scene = make_scene("occlusion", "tiny")
+    mpi = scene.gt_mpi
+    g = torch.Generator().manual_seed(0)
+    # soft random alpha over the exact scene's: every plane carries weight, so sums and argmaxes are exercised
+    alpha = (0.7 * mpi.alpha + 0.3 * torch.rand(mpi.alpha.shape, generator=g) ** 4).clamp(0, 1)
+    other = scene.cameras[(scene.reference + 1) % len(scene.cameras)]
+    return MPI(alpha, mpi.color, mpi.depths, mpi.camera, mpi.offset), other
+
+
+KINDS = {"mpi": _mpi}
+
+
+@pytest.fixture(params=sorted(KINDS), scope="module")
+def volume_and_camera(request) -> tuple[Volume, Camera]:
+    return KINDS[request.param]()
+
+
+def _cameras(volume: Volume, other: Camera) -> list[Camera]:
+    return [volume.camera, other]
+
+
+def test_render_of_ones_is_opacity_and_operator_agrees(volume_and_camera):
+    volume, other = volume_and_camera
+    for camera in _cameras(volume, other):
+        ones = torch.ones(1, *volume.shape)
+        image, opacity = volume.render(camera, ones, backend="torch")
+        assert image.shape == (1, *camera.size) and opacity.shape == camera.size
+        assert torch.allclose(image[0], opacity, atol=1e-5)
+        values = torch.rand(2, *volume.shape, generator=torch.Generator().manual_seed(1))
+        want, _ = volume.render(camera, values, backend="torch")
+        got = volume.operator(camera, min_weight=0.0, backend="torch").render(values)
+        assert torch.allclose(got, want, atol=1e-4)
+
+
+def test_splat_is_the_adjoint_of_render(volume_and_camera):
+    volume, other = volume_and_camera
+    g = torch.Generator().manual_seed(2)
+    for camera in _cameras(volume, other):
+        values = torch.rand(1, *volume.shape, generator=g)
+        pixels = torch.rand(1, *camera.size, generator=g)
+        image, _ = volume.render(camera, values, backend="torch")
+        splat = volume.splat(camera, pixels, backend="torch")
+        assert splat.shape == values.shape
+        lhs, rhs = float((image * pixels).sum()), float((values * splat).sum())
+        assert lhs == pytest.approx(rhs, rel=1e-4)
+        op = volume.operator(camera, min_weight=0.0, backend="torch")
+        assert torch.allclose(op.splat(pixels), splat, atol=1e-4)
+        assert 0.0 <= volume.fog_share(camera, backend="torch") <= 1.0
+
+
+def test_surface_voxels_land_where_the_rendering_weight_is(volume_and_camera):
+    volume, other = volume_and_camera
+    for camera in _cameras(volume, other):
+        for rule in LIFT_RULES:
+            voxels = volume.surface_voxels(camera, rule, backend="torch")
+            assert voxels.shape == (*camera.size, 3) and voxels.dtype == torch.int64
+            hit = voxels[..., 0] >= 0
+            assert hit.any()
+            assert ((voxels[hit] >= 0) & (voxels[hit] < torch.tensor(volume.shape))).all()
+            assert (voxels[~hit] == -1).all()
+        # the weight rule: splatting one pixel's ray, its lifted voxel carries the most weight of its ray
+        voxels = volume.surface_voxels(camera, "weight", backend="torch")
+        v, u = (int(i) for i in torch.nonzero(voxels[..., 0] >= 0)[len(torch.nonzero(voxels[..., 0] >= 0)) // 2])
+        pixel = torch.zeros(1, *camera.size)
+        pixel[0, v, u] = 1
+        weight = volume.splat(camera, pixel, backend="torch")[0]
+        assert weight[tuple(voxels[v, u])] >= 0.5 * float(weight.max())  # interpolation spreads a sample's weight
+
+
+def test_in_front_keeps_the_hit_and_adds_only_voxels_towards_the_camera(volume_and_camera):
+    volume, _ = volume_and_camera
+    camera = volume.camera
+    voxels = volume.surface_voxels(camera, "first-surface", backend="torch")
+    hit = torch.zeros(volume.shape, dtype=torch.bool)
+    picked = voxels[voxels[..., 0] >= 0][::7]
+    hit[tuple(picked.T)] = True
+    front = volume.in_front(camera, hit)
+    assert front.shape == hit.shape and bool(front[hit].all())
+    # the added voxels are nearer the camera than the hit voxel of their pixel
+    points = volume.world_points(torch.nonzero(front & ~hit).numpy().astype(np.float64))
+    nearest_hit = volume.world_points(picked.numpy().astype(np.float64))
+    assert camera.to_camera(points)[:, 2].min() < camera.to_camera(nearest_hit)[:, 2].max()
+
+
+def test_geometry_is_consistent(volume_and_camera):
+    volume, _ = volume_and_camera
+    index = torch.tensor([[0, 0, 0], [n - 1 for n in volume.shape]])
+    p = volume.normalised_positions(index)
+    assert torch.allclose(p, torch.tensor([[0.0, 0, 0], [1, 1, 1]]))
+    for axis, (length, coords) in enumerate(zip(volume.edge_lengths(), volume.axis_coordinates(), strict=True)):
+        full = list(volume.shape)
+        full[axis] -= 1
+        assert torch.broadcast_shapes(length.shape, tuple(full)) == tuple(full)
+        assert (length > 0).all()
+        assert coords.shape == (volume.shape[axis],) and (torch.diff(coords) > 0).all()
+    # a voxel's world point projects into the reference camera on the pixel the lift maps there
+    voxels = volume.surface_voxels(volume.camera, "weight", backend="torch")
+    v, u = 3, 5
+    pix, z = volume.camera.project(volume.world_points(voxels[v, u][None].numpy().astype(np.float64)))
+    assert np.allclose(pix[0], [u, v], atol=0.51) and z[0] > 0
+
+
+def test_camera_path_looks_at_the_volume(volume_and_camera):
+    volume, _ = volume_and_camera
+    path = volume.camera_path(5)
+    assert len(path) == 5 and all(c.size == volume.camera.size for c in path)
+    centre = volume.world_points(np.array([[(n - 1) / 2 for n in volume.shape]]))
+    for camera in path:
+        pix, z = camera.project(centre)
+        assert z[0] > 0 and 0 <= pix[0, 0] < camera.width and 0 <= pix[0, 1] < camera.height
+    with pytest.raises(ValueError, match="n >= 1"):
+        volume.camera_path(0)
+
+
+def test_files_and_arrays_round_trip(volume_and_camera, tmp_path):
+    volume, other = volume_and_camera
+    back = type(volume).load(volume.save(tmp_path / "v.npz"))
+    again = volume_from_arrays(volume.arrays(), "arrays", "cpu")
+    for v in (back, again):
+        assert type(v) is type(volume) and v.shape == volume.shape and v.kind == volume.kind
+        assert torch.equal(v.alpha, volume.alpha) and torch.equal(v.color, volume.color)
+        assert torch.allclose(v.render(other, backend="torch")[0], volume.render(other, backend="torch")[0])
+    half = volume.with_alpha(volume.alpha * 0.5)
+    assert type(half) is type(volume) and torch.equal(half.color, volume.color)
+    assert torch.allclose(half.alpha, volume.alpha * 0.5)
+    assert volume.to("cpu").shape == volume.shape
+
+
+def test_unknown_or_incomplete_arrays_are_clear_errors(volume_and_camera, tmp_path):
+    volume, _ = volume_and_camera
+    arrays = volume.arrays()
+    with pytest.raises(ValueError, match="unknown volume kind 'cloud'"):
+        volume_from_arrays({**arrays, "volume": np.array("cloud")}, "f.npz", "cpu")
+    with pytest.raises(ValueError, match="f.npz.*missing"):
+        volume_from_arrays({"volume": arrays["volume"]}, "f.npz", "cpu")
+    path = volume.save(tmp_path / "v.npz")
+    with pytest.raises(ValueError, match="not an nvos-selection file"):
+        load_npz(path, "nvos-selection", [])
+
