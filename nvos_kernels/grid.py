@@ -307,4 +307,55 @@ def grid_composite(
     return fn(density, values, lo, hi, origins, directions, near, far, step, occupancy)
 
 
-__all__ = ["GridMarch", "GridOccupancy", "grid_composite", "grid_march", "grid_occupancy"]
+def grid_samples(
+    density: torch.Tensor,
+    lo,
+    hi,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    near,
+    far,
+    step: float,
+    *,
+    min_weight: float = 1e-5,
+    occupancy: GridOccupancy | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The composite along rays as sparse entries: what :func:`grid_composite` sums, written out.
+
+    One entry per (sample, trilinear tap) whose ``w_k · b`` (rendering weight × tap coefficient)
+    exceeds ``min_weight``, so ``image[c, n] = Σ_{entries of ray n} weight · values[c].flat[voxel]``
+    up to the dropped entries (a rendering operator built once per camera). Computed by the torch
+    twin, chunk by chunk (no fast-backend kernel: the entries are a one-off per camera).
+
+    Args:
+        density, lo, hi, origins, directions, near, far, step, occupancy: as in :func:`grid_march`.
+        min_weight: entries of at most this weight are left out (≥ 0).
+
+    Returns:
+        ray (M,) int64, voxel (M,) int64 flat index into (X, Y, Z), weight (M,), depth (M,) ``t_k``
+        of the entry's sample.
+    """
+    from ._torch import grid as twin
+    from ._torch.march import exclusive_transmittance
+
+    if min_weight < 0:
+        raise ValueError(f"min_weight must be >= 0, got {min_weight}")
+    density, lo, hi, origins, directions, near, far, step, occupancy = _rays(
+        density, lo, hi, origins, directions, near, far, step, occupancy
+    )
+    parts = []
+    longest = twin.longest(lo, hi, origins, directions, near, far, step)
+    for s in twin.chunks(origins.shape[0], 8 * longest, origins.device):
+        t, alpha, index, weight, _ = twin.march_samples(
+            density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy
+        )
+        w = (exclusive_transmittance(alpha.T).T * alpha)[..., None] * weight  # (R, K, 8)
+        ray, k, tap = torch.nonzero(w > min_weight, as_tuple=True)
+        parts.append((ray + s.start, index[ray, k, tap], w[ray, k, tap], t[ray, k]))
+    if not parts:
+        empty = origins.new_zeros(0)
+        return empty.long(), empty.long(), empty, empty
+    return tuple(torch.cat(p) for p in zip(*parts, strict=True))  # type: ignore[return-value]
+
+
+__all__ = ["GridMarch", "GridOccupancy", "grid_composite", "grid_march", "grid_occupancy", "grid_samples"]

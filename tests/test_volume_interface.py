@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from nvos.camera import Camera
+from nvos.camera import Camera, look_at
 from nvos.synthetic import make_scene
-from nvos.volumes import LIFT_RULES, MPI, Volume, load_npz, volume_from_arrays
+from nvos.volumes import LIFT_RULES, MPI, Grid, Volume, load_npz, volume_from_arrays
 
 
 def _mpi() -> tuple[Volume, Camera]:
@@ -25,7 +25,26 @@ def _mpi() -> tuple[Volume, Camera]:
     return MPI(alpha, mpi.color, mpi.depths, mpi.camera, mpi.offset), other
 
 
-KINDS = {"mpi": _mpi}
+def _grid() -> tuple[Volume, Camera]:
+    # a ball on a slab inside a box, seen from two cameras a quarter turn apart
+    n = (20, 18, 16)
+    lo, hi = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 0.8, 1.2])
+    centres = [lo[a] + (np.arange(n[a]) + 0.5) * (hi[a] - lo[a]) / n[a] for a in range(3)]
+    x, y, z = np.meshgrid(*centres, indexing="ij")
+    density = 25.0 * (np.hypot(np.hypot(x, y + 0.1), z) < 0.5) + 40.0 * (y > 0.55)
+    g = torch.Generator().manual_seed(0)
+    color = torch.rand(3, *n, generator=g)
+    K = np.array([[36.0, 0, 19.5], [0, 36.0, 15.5], [0, 0, 1]])
+    cams = []
+    for angle in (0.0, 0.9):
+        centre = 3.2 * np.array([np.sin(angle), -0.3, -np.cos(angle)])
+        R, t = look_at(centre, np.zeros(3))
+        cams.append(Camera(K, R, t, 40, 32))
+    grid = Grid(torch.from_numpy(density).float(), color, lo, hi, cams[0], background=np.array([0.2, 0.3, 0.4]))
+    return grid, cams[1]
+
+
+KINDS = {"mpi": _mpi, "grid": _grid}
 
 
 @pytest.fixture(params=sorted(KINDS), scope="module")
@@ -111,11 +130,15 @@ def test_geometry_is_consistent(volume_and_camera):
         assert torch.broadcast_shapes(length.shape, tuple(full)) == tuple(full)
         assert (length > 0).all()
         assert coords.shape == (volume.shape[axis],) and (torch.diff(coords) > 0).all()
-    # a voxel's world point projects into the reference camera on the pixel the lift maps there
+    # the pixel a voxel is lifted from lies within the voxel's footprint in that camera (its cell's corners)
     voxels = volume.surface_voxels(volume.camera, "weight", backend="torch")
-    v, u = 3, 5
-    pix, z = volume.camera.project(volume.world_points(voxels[v, u][None].numpy().astype(np.float64)))
-    assert np.allclose(pix[0], [u, v], atol=0.51) and z[0] > 0
+    hits = torch.nonzero(voxels[..., 0] >= 0)
+    corners = np.array([[a, b, c] for a in (-0.5, 0.5) for b in (-0.5, 0.5) for c in (-0.5, 0.5)])
+    for v, u in hits[:: max(1, len(hits) // 25)].tolist():
+        cell = volume.world_points(voxels[v, u].numpy().astype(np.float64) + corners)
+        pix, z = volume.camera.project(cell)
+        assert (z > 0).all()
+        assert (pix.min(0) - 0.51 <= [u, v]).all() and ([u, v] <= pix.max(0) + 0.51).all()
 
 
 def test_camera_path_looks_at_the_volume(volume_and_camera):

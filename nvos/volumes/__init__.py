@@ -1,10 +1,13 @@
 """Scene volumes: the :class:`Volume` interface the pipeline uses, and its implementations.
 
 - :class:`MPI` (:mod:`nvos.volumes.mpi`): planes in a reference camera, for forward-facing captures.
+- :class:`Grid` (:mod:`nvos.volumes.grid`): density and colour on a world-space box, for captures around
+  an object (the paper's NeRF branch).
 """
 
 from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, save_npz, volume_from_arrays
+from .grid import Grid, grid_from_arrays
 from .mpi import MPI, disparity_depths, mpi_from_arrays
 
-__all__ = ["LIFT_RULES", "MPI", "RenderingOperator", "Volume", "disparity_depths", "load_npz", "mpi_from_arrays",
-           "save_npz", "volume_from_arrays"]
+__all__ = ["LIFT_RULES", "MPI", "Grid", "RenderingOperator", "Volume", "disparity_depths", "grid_from_arrays",
+           "load_npz", "mpi_from_arrays", "save_npz", "volume_from_arrays"]

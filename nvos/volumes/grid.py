@@ -1,0 +1,259 @@
+"""Dense voxel grids: a :class:`~nvos.volumes.base.Volume` of density and colour on a world-space box.
+
+The paper's NeRF branch (a NeRF baked into a dense volume) for captures whose cameras surround the
+object, where an MPI in one camera cannot hold the scene.
+
+Convention (that of :mod:`nvos_kernels.grid`):
+    ``density`` σ (X, Y, Z) in world units⁻¹ and colour coefficients ``color`` (C, X, Y, Z) (the
+    first 3 the base RGB in [0, 1]) on the axis-aligned box ``lo .. hi``; grid axes ``(i, j, k)`` run
+    along world x, y, z and voxel ``i`` is centred at ``lo + (i + 0.5) · (hi − lo) / n``. Rays are
+    sampled trilinearly every ``step`` (world units, default half the smallest voxel edge):
+    ``α_k = 1 − exp(−σ(x_k) · step)``. A voxel's ``alpha`` (what the pipeline compares and thresholds)
+    is the opacity of one voxel's worth of ray, ``1 − exp(−σ · e)`` with ``e`` the smallest voxel edge.
+    What lies outside the box is one ``background`` colour, seen where a ray's transmittance is left
+    (photos of unbounded captures; rendering of per-voxel values ignores it).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import nvos_kernels as nk
+
+from ..camera import Camera, look_at
+from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, register, save_npz
+
+FORMAT = "nvos-grid"
+FORMAT_VERSION = 1
+#: what a grid's arrays hold (:meth:`Grid.arrays`), in its own files and in selection files
+GRID_ARRAYS = ["density", "color", "lo", "hi", "step", "background", "K", "R", "t", "image_size"]
+#: the most opacity a voxel's alpha is converted back from (:meth:`Grid.with_alpha`): σ stays finite
+MAX_ALPHA = 1 - 1e-6
+
+
+@dataclass
+class Grid(Volume):
+    """A dense density + colour grid on a world-space box, with a reference camera.
+
+    Attributes:
+        density: (X, Y, Z) σ ≥ 0 in world units⁻¹, float32.
+        color: (C, X, Y, Z) colour coefficients (first 3: base RGB in [0, 1]).
+        lo, hi: (3,) the box's corners in world coordinates.
+        camera: the reference camera (strokes default to it; paths orbit the box from it).
+        step: ray sample spacing in world units (0: half the smallest voxel edge).
+        background: (3,) RGB of what lies outside the box.
+    """
+
+    density: torch.Tensor
+    color: torch.Tensor
+    lo: np.ndarray
+    hi: np.ndarray
+    camera: Camera
+    step: float = 0.0
+    background: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    kind = "grid"
+
+    def __post_init__(self) -> None:
+        self.lo = np.asarray(self.lo, dtype=np.float64).reshape(-1)
+        self.hi = np.asarray(self.hi, dtype=np.float64).reshape(-1)
+        self.background = np.asarray(self.background, dtype=np.float64).reshape(-1)
+        if self.density.ndim != 3:
+            raise ValueError(f"grid density must be (X, Y, Z), got {tuple(self.density.shape)}")
+        shape = tuple(self.density.shape)
+        if self.color.ndim != 4 or tuple(self.color.shape[1:]) != shape or self.color.shape[0] < 3:
+            raise ValueError(f"grid color must be (C>=3, {', '.join(map(str, shape))}), got {tuple(self.color.shape)}")
+        if self.lo.shape != (3,) or self.hi.shape != (3,) or not (self.hi > self.lo).all():
+            raise ValueError(f"grid box needs lo < hi on every axis (3 values each), got lo={self.lo}, hi={self.hi}")
+        if self.background.shape != (3,):
+            raise ValueError(f"grid background must be 3 values (RGB), got {self.background.tolist()}")
+        if not self.step > 0:
+            self.step = 0.5 * float(self.edge.min())
+        self.alpha = 1 - torch.exp(-self.density * float(self.edge.min()))
+
+    @property
+    def edge(self) -> np.ndarray:
+        """(3,) voxel edge lengths in world units."""
+        return (self.hi - self.lo) / np.array(self.density.shape, dtype=np.float64)
+
+    def to(self, device: str | torch.device) -> Grid:
+        return Grid(self.density.to(device), self.color.to(device), self.lo, self.hi, self.camera, self.step,
+                    self.background)
+
+    def with_alpha(self, alpha: torch.Tensor) -> Grid:
+        density = -torch.log1p(-alpha.clamp(0, MAX_ALPHA)) / float(self.edge.min())
+        return Grid(density.contiguous(), self.color, self.lo, self.hi, self.camera, self.step, self.background)
+
+    # ---------------------------------------------------------------- rays
+
+    def rays(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H·W, 3) origins and unit directions (world) of ``camera``'s pixel centres, row by row."""
+        h, w = camera.size
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        pixels = np.stack([u.ravel(), v.ravel(), np.ones(h * w)], axis=1)
+        directions = pixels @ np.linalg.inv(camera.K).T @ camera.R  # R^T K^-1 (u, v, 1)
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        origins = np.broadcast_to(camera.center, directions.shape)
+        like = self.density
+        return (torch.from_numpy(np.ascontiguousarray(origins)).to(like), torch.from_numpy(directions).to(like))
+
+    def _density_of(self, alpha: torch.Tensor | None) -> torch.Tensor:
+        return self.density if alpha is None else -torch.log1p(-alpha.clamp(0, MAX_ALPHA)) / float(self.edge.min())
+
+    # ---------------------------------------------------------------- rendering
+
+    def render(self, camera: Camera, values: torch.Tensor | None = None, alpha: torch.Tensor | None = None,
+               *, backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`Volume.render`; without ``values`` the photo: the base colour over the ``background``."""
+        origins, directions = self.rays(camera)
+        h, w = camera.size
+        image, opacity = nk.grid_composite(self._density_of(alpha), self.color[:3] if values is None else values,
+                                           self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
+                                           backend=backend)
+        if values is None:
+            image = image + torch.from_numpy(self.background).to(image).view(3, 1) * (1 - opacity)
+        return image.view(-1, h, w), opacity.view(h, w)
+
+    def samples(self, camera: Camera, min_weight: float = 1e-5) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                                           torch.Tensor]:
+        """``camera``'s ray samples as sparse entries: flat pixel, flat voxel, rendering weight × trilinear
+        coefficient (entries above ``min_weight``), and each entry's depth along its ray."""
+        origins, directions = self.rays(camera)
+        return nk.grid_samples(self.density, self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
+                               min_weight=min_weight)
+
+    def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
+                 ) -> RenderingOperator:
+        pixel, voxel, weight, _ = self.samples(camera, min_weight)
+        return RenderingOperator(camera, self.shape, pixel, voxel, weight)
+
+    def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
+                       *, backend: str | None = None) -> torch.Tensor:
+        """:meth:`Volume.surface_voxels`: the voxel holding the ray's sample of largest weight (``weight``) or
+        the first sample after which ``T < gamma`` (``first-surface``)."""
+        if rule not in LIFT_RULES:
+            raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
+        origins, directions = self.rays(camera)
+        march = nk.grid_march(self.density, self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
+                              gamma=gamma, backend=backend)
+        depth = march.max_weight_depth if rule == "weight" else march.first_depth
+        hit = torch.isfinite(depth) & ((march.opacity >= min_opacity) if rule == "weight" else True)
+        voxel = self.voxel_of(origins + depth.nan_to_num(posinf=0.0)[:, None] * directions)
+        voxel[~hit] = -1
+        return voxel.view(*camera.size, 3).cpu()
+
+    def voxel_of(self, points: torch.Tensor) -> torch.Tensor:
+        """(N, 3) int64: the voxel whose cell holds each world point (clamped to the grid)."""
+        lo = torch.from_numpy(self.lo).to(points)
+        edge = torch.from_numpy(self.edge).to(points)
+        n = torch.tensor(self.shape, device=points.device)
+        return torch.minimum(((points - lo) / edge).floor().long().clamp(min=0), n - 1)
+
+    def in_front(self, camera: Camera, hit: torch.Tensor) -> torch.Tensor:
+        """:meth:`Volume.in_front`: along each pixel's ray, the voxels of every sample up to the first sample
+        whose voxel is hit."""
+        origins, directions = self.rays(camera)
+        out = hit.clone()
+        corners = np.stack(np.meshgrid(*zip(self.lo, self.hi, strict=True), indexing="ij"), -1).reshape(-1, 3)
+        farthest = float(np.linalg.norm(corners - camera.center, axis=1).max())  # no ray meets the box beyond
+        t = torch.arange(0.5 * self.step, farthest, self.step, dtype=origins.dtype, device=origins.device)
+        flat_hit = hit.reshape(-1)
+        for rows in torch.split(torch.arange(len(origins), device=origins.device), max(1, (1 << 21) // len(t))):
+            voxel = self.voxel_of(origins[rows, None] + t[None, :, None] * directions[rows, None])  # (R, K, 3)
+            flat = (voxel[..., 0] * self.shape[1] + voxel[..., 1]) * self.shape[2] + voxel[..., 2]
+            reached = flat_hit[flat]
+            before = (reached.int().cumsum(1) - reached.int()) == 0  # samples up to the first hit
+            keep = before & reached.any(1, keepdim=True)
+            out.view(-1)[flat[keep]] = True
+        return out
+
+    # ---------------------------------------------------------------- geometry
+
+    def normalised_positions(self, index: torch.Tensor) -> torch.Tensor:
+        """(N, 3) ``(i, j, k) / (shape − 1)``: position in the box along world x, y, z."""
+        norm = torch.tensor([max(n - 1, 1) for n in self.shape], dtype=torch.float32, device=index.device)
+        return index.float() / norm
+
+    def edge_lengths(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The voxel edges along x, y, z in units of the smallest one."""
+        unit = float(self.edge.min())
+        return tuple(torch.full((1, 1, 1), float(e) / unit, device=self.device) for e in self.edge)  # type: ignore
+
+    def axis_coordinates(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Voxel centres along x, y, z in units of the smallest voxel edge."""
+        unit = float(self.edge.min())
+        return tuple(torch.arange(n, dtype=torch.float32, device=self.device) * float(e) / unit
+                     for n, e in zip(self.shape, self.edge, strict=True))  # type: ignore[return-value]
+
+    def world_points(self, index: np.ndarray) -> np.ndarray:
+        """``lo + (index + 0.5) · edge``: voxel centres (fractional indices in between)."""
+        return self.lo + (np.asarray(index, dtype=np.float64).reshape(-1, 3) + 0.5) * self.edge
+
+    def camera_path(self, n: int = 12, radius: float | None = None) -> list[Camera]:
+        """``n`` views on a circle around the box centre through the reference camera (the first view is it),
+        in the plane square to the reference's up direction (its image's −y), each looking at the centre with
+        the reference's intrinsics and image size; ``radius`` (default: the reference's distance to the
+        centre) scales the circle."""
+        if n < 1:
+            raise ValueError(f"camera path needs n >= 1 cameras, got {n}")
+        ref = self.camera
+        centre = 0.5 * (self.lo + self.hi)
+        up = -ref.R[1]  # the world direction the reference shows as up
+        offset = ref.center - centre
+        height = up * float(offset @ up)
+        across = offset - height
+        if radius is not None:
+            across = across / max(np.linalg.norm(across), 1e-12) * radius
+        side = np.cross(up, across)
+        cams = []
+        for k in range(n):
+            a = 2 * np.pi * k / n
+            position = centre + height + np.cos(a) * across + np.sin(a) * side
+            R, t = look_at(position, centre, up)
+            cams.append(Camera(ref.K, R, t, ref.width, ref.height))
+        return cams
+
+    # ---------------------------------------------------------------- files
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the grid as an ``.npz`` (no pickle), atomically."""
+        return save_npz(path, dict(format=np.array(FORMAT), version=np.array(FORMAT_VERSION), **self.arrays()))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The grid and its geometry as numpy arrays (read back by :func:`grid_from_arrays`, tagged
+        ``volume = "grid"``)."""
+        c = self.camera
+        return dict(volume=np.array(self.kind), density=self.density.detach().cpu().numpy().astype(np.float32),
+                    color=self.color.detach().cpu().numpy().astype(np.float32), lo=self.lo, hi=self.hi,
+                    step=np.array(self.step), background=self.background, K=c.K, R=c.R, t=c.t,
+                    image_size=np.array([c.height, c.width]))
+
+    @staticmethod
+    def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Grid:
+        """Read a grid written by :meth:`save`; a wrong or corrupt file is a clear error."""
+        return grid_from_arrays(load_npz(path, FORMAT, GRID_ARRAYS), path, device)
+
+
+def grid_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> Grid:
+    """Build a grid from the arrays of an nvos file, naming the file in any error."""
+    missing = [k for k in GRID_ARRAYS if k not in f]
+    if missing:
+        raise ValueError(f"{path}: grid arrays {missing} are missing")
+    try:
+        h, w = (int(v) for v in f["image_size"])
+        camera = Camera(f["K"], f["R"], f["t"], w, h)
+        density, color = f["density"].astype(np.float32), f["color"].astype(np.float32)
+        if not (np.isfinite(density).all() and np.isfinite(color).all()) or (density < 0).any():
+            raise ValueError("density/color hold non-finite values or negative density")
+        return Grid(torch.from_numpy(density).to(device), torch.from_numpy(color).to(device), f["lo"], f["hi"],
+                    camera, float(f["step"]), f["background"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: not a valid nvos grid: {e}") from None
+
+
+register(Grid.kind, grid_from_arrays)
