@@ -118,7 +118,12 @@ def main() -> int:
                 config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted,
                                     scribble_style=style, scribble_seed=args.seed, methods=methods, cache_dir=cache)
                 select_config = SelectConfig(progress=False, **changes)
-                result = run_eval(spec, config, select_config, fit_config=fit)
+                try:
+                    result = run_eval(spec, config, select_config, fit_config=fit)
+                except ValueError as e:  # the method cannot select on this volume (e.g. no stroke reaches T < γ)
+                    rows.append(dict(scene=name, style=style, method=variant, iou=None, error=str(e)))
+                    print(f"{name} {style} {variant}: fails: {e}")
+                    continue
                 mpi = result["_run"]["mpi"]
                 for method, m in result.items():
                     if method.startswith("_"):
