@@ -83,7 +83,8 @@ def main() -> int:
 
         for name in result.heldout_psnr:
             i = scene.names.index(name)
-            img = render_fitted(result.mpi, scene.cameras[i], backend=config.backend).cpu().numpy().transpose(1, 2, 0)
+            img = render_fitted(result.volume, scene.cameras[i], backend=config.backend)
+            img = img.cpu().numpy().transpose(1, 2, 0)
             write_png(Path(args.pictures) / f"{name}_photo_vs_fit.png", np.concatenate([scene.images[i], img], 1))
     return 0
 

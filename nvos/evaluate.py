@@ -157,9 +157,9 @@ def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None 
     report = {"fit_seconds": time.perf_counter() - t0, "heldout_psnr": result.heldout_psnr,
               "heldout_ssim": result.heldout_ssim, "heldout_fog": result.heldout_fog,
               "train_psnr": result.train_psnr, "fit": fit_settings(fit_config), "fit_info": result.info}
-    result.mpi.save(path)
+    result.volume.save(path)
     write_json(report_path, report)
-    return result.mpi.to(device), {**report, "source": "fitted", "path": str(path)}
+    return result.volume.to(device), {**report, "source": "fitted", "path": str(path)}
 
 
 # ---------------------------------------------------------------- evaluation

@@ -61,7 +61,7 @@ from .camera import Camera, plane_homography
 from .config import option
 from .metrics import psnr, ssim
 from .scene import Scene
-from .volumes import MPI, disparity_depths
+from .volumes import MPI, Volume, disparity_depths
 
 #: The view-dependent basis, in this order (``basis`` takes the first N).
 BASIS_TERMS = ("x", "y", "xy", "x2-y2", "x2", "y2")
@@ -157,10 +157,10 @@ class FitConfig:
 
 @dataclass
 class FitResult:
-    """A fitted MPI and how the fit went.
+    """A fitted volume and how the fit went.
 
     Attributes:
-        mpi: the fitted MPI (``color`` holds base RGB, then the view-dependent coefficients).
+        volume: the fitted volume (an MPI's ``color`` holds base RGB, then the view-dependent coefficients).
         heldout_psnr: final PSNR in dB of each held-out view at full size, by view name.
         heldout_ssim: final SSIM of each held-out view, by view name.
         heldout_fog: share of each held-out view's rendering weight carried by voxels with α < 0.1
@@ -171,7 +171,7 @@ class FitResult:
         info: settings and sizes (margin, planes, views, steps run, peak CUDA memory).
     """
 
-    mpi: MPI
+    volume: Volume
     heldout_psnr: dict[str, float]
     train_psnr: float
     heldout_ssim: dict[str, float] = field(default_factory=dict)
@@ -462,7 +462,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         config: settings (defaults: :class:`FitConfig`).
 
     Returns:
-        A :class:`FitResult`; ``result.mpi`` is on ``config.device``.
+        A :class:`FitResult`; ``result.volume`` is on ``config.device``.
 
     Raises:
         ValueError: bad settings, an unknown or held-out reference, fewer than two training views,
@@ -596,7 +596,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
 
 def fit_mpi(scene: Scene, reference: int | str | None = None, config: FitConfig | None = None) -> MPI:
     """Fit an MPI in view ``reference`` to the scene's photos; see :func:`fit`."""
-    return fit(scene, reference, config).mpi
+    return fit(scene, reference, config).volume
 
 
 def score_views(mpi: MPI, scene: Scene, views: list[int], *, backend: str | None = None
@@ -672,10 +672,10 @@ def register(subparsers) -> None:
         scene = load_fit_scene(args.scene, args.scale)
         print(budget_line(config), flush=True)
         result = fit(scene, args.ref, config)
-        result.mpi.save(args.out)
+        result.volume.save(args.out)
         scores = "  ".join(f"{k} {v:.2f} dB (SSIM {result.heldout_ssim[k]:.3f}, fog {result.heldout_fog[k]:.2f})"
                            for k, v in result.heldout_psnr.items()) or "none held out"
-        d, hh, ww = result.mpi.shape
+        d, hh, ww = result.volume.shape
         print(f"fitted {d} planes x {hh}x{ww} (margin {result.info['margin']}) in {result.timings['total']:.1f} s, "
               f"{result.info['steps']} steps; held-out PSNR: {scores}; train PSNR {result.train_psnr:.2f} dB")
         print(f"wrote {args.out}")

@@ -59,7 +59,7 @@ def test_fit_recovers_held_out_view(tiny, fitted):
     assert list(fitted.heldout_psnr) == [tiny.names[tiny.test]]
     assert fitted.heldout_psnr[tiny.names[tiny.test]] > MIN_HELDOUT_PSNR
     assert fitted.train_psnr > MIN_HELDOUT_PSNR
-    mpi = fitted.mpi
+    mpi = fitted.volume
     assert mpi.shape == (24, 36 + 2 * mpi.offset, 48 + 2 * mpi.offset) and mpi.color.shape[0] == 3
     assert 0 <= float(mpi.alpha.min()) and float(mpi.alpha.max()) <= 1
     # The held-out score is the PSNR of the MPI's own rendering.
@@ -72,7 +72,7 @@ def test_fitted_selection_stays_close_to_ground_truth_selection(tiny, fitted):
     scribbles = generate_scribbles(tiny.object_mask(ref), 0, view=ref)
     config = SelectConfig(progress=False, max_steps=150)
     iou = {}
-    for name, mpi in (("gt", tiny.gt_mpi), ("fit", fitted.mpi)):
+    for name, mpi in (("gt", tiny.gt_mpi), ("fit", fitted.volume)):
         mask, _ = select(mpi, scribbles, tiny.cameras[ref], config).render(tiny.cameras[test])
         iou[name] = mask_metrics(mask, tiny.object_mask(test))["iou"]
     assert iou["fit"] >= iou["gt"] - MAX_IOU_DROP, iou
@@ -125,7 +125,7 @@ def test_view_dependent_basis_renders_like_base_colour_when_zero(tiny):
 def test_fit_with_basis_and_coarse_to_fine_runs(tiny):
     config = FitConfig(**{**FAST, "steps": 4, "levels": 2, "basis": 2, "planes": 8, "holdout": "none"})
     result = fit(tiny, tiny.names[tiny.reference], config)
-    assert result.mpi.color.shape[0] == 3 + 6 and result.heldout_psnr == {}
+    assert result.volume.color.shape[0] == 3 + 6 and result.heldout_psnr == {}
     assert result.info["steps"] == 4 and np.isfinite(result.train_psnr)
 
 

@@ -29,7 +29,7 @@ def scene():
 
 @pytest.fixture(scope="module")
 def fitted(scene):
-    return fit(scene, None, FitConfig(**FAST)).mpi
+    return fit(scene, None, FitConfig(**FAST)).volume
 
 
 def photos(scene):
