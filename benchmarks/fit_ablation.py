@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, environment, print_table, write_json
 
-from nvos.evaluate import EvalConfig, obtain_mpi, run_eval
+from nvos.evaluate import EvalConfig, obtain_volume, run_eval
 from nvos.fit import FitConfig, score_views
 from nvos.io import open_scene
 from nvos.scribbles import SCRIBBLE_STYLES
@@ -123,7 +123,7 @@ def main() -> int:
         exact = {}
         for (variant, changes), seed in itertools.product(variants, range(args.seeds)):
             fit_config = replace(base, **changes, seed=seed)
-            mpi, report = obtain_mpi(scene, spec, scene.reference, fit=True, fit_config=fit_config, scale=scale,
+            mpi, report = obtain_volume(scene, spec, scene.reference, fit=True, fit_config=fit_config, scale=scale,
                                      cache_dir=cache, device=args.device)
             info = report.get("fit_info", {})
             if "heldout_fog" not in report:  # cached before the fit scored them

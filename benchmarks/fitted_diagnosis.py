@@ -27,7 +27,7 @@ import argparse
 import torch
 from _common import environment, write_json
 
-from nvos.evaluate import obtain_mpi
+from nvos.evaluate import obtain_volume
 from nvos.fit import FitConfig
 from nvos.metrics import mask_metrics
 from nvos.scribbles import SCRIBBLE_STYLES, generate_scribbles
@@ -44,8 +44,8 @@ def main() -> int:
     p.add_argument("--json", default=None)
     args = p.parse_args()
     scene = make_scene(args.preset)
-    exact, ref, test = scene.gt_mpi, scene.reference, scene.test
-    fitted, info = obtain_mpi(scene, f"synthetic:{args.preset}", ref, fit=True,
+    exact, ref, test = scene.gt_volume, scene.reference, scene.test
+    fitted, info = obtain_volume(scene, f"synthetic:{args.preset}", ref, fit=True,
                               fit_config=FitConfig(time_limit=args.time_limit), cache_dir=args.cache)
     if fitted.shape != exact.shape or fitted.offset != exact.offset:
         raise SystemExit(f"the fit's grid {fitted.shape} (margin {fitted.offset}) is not the exact MPI's "

@@ -124,7 +124,7 @@ def main() -> int:
                     rows.append(dict(scene=name, style=style, method=variant, iou=None, error=str(e)))
                     print(f"{name} {style} {variant}: fails: {e}")
                     continue
-                mpi = result["_run"]["mpi"]
+                mpi = result["_run"]["volume"]
                 for method, m in result.items():
                     if method.startswith("_"):
                         continue

@@ -9,21 +9,23 @@ Protocol:
        ``neg_*.png``; drawn at another scale of the same image: resized to the view), else
        :func:`nvos.scribbles.generate_scribbles` from the reference's ground-truth mask with
        ``--scribble-seed`` in ``--scribble-style`` (generated, outline, sparse).
-    3. The MPI in the reference view: ``--mpi FILE``; else for synthetic scenes the exact
-       ground-truth MPI (unless ``--fit``); else fitted with :func:`nvos.fit.fit` (the test
-       view held out of the fit) and cached (:func:`obtain_mpi`), so a rerun reuses it.
+    3. The volume (``--volume mpi``: planes in the reference view; ``grid``: a dense world grid,
+       for captures around an object): ``--mpi FILE`` (a volume file of either kind); else for
+       synthetic scenes the exact ground-truth volume (unless ``--fit``); else fitted
+       (:func:`nvos.fit.fit`, :func:`nvos.fit_grid.fit_grid`; the test view held out of the fit)
+       and cached (:func:`obtain_volume`), so a rerun reuses it.
     4. Every method (``ours`` = :func:`nvos.select.select`; the baselines of
-       :mod:`nvos.baselines`) makes a selection of that MPI, rendered into the test view and
+       :mod:`nvos.baselines`) makes a selection of that volume, rendered into the test view and
        scored there (IoU, Acc; PSNR, SSIM of the cut-out on the ground truth's tight box,
        :mod:`nvos.metrics`); with ``--all-views`` also on every other masked view, and their mean.
     5. ``metrics.json``: one entry per method by name (``iou``, ``acc``, ``psnr``, ``ssim``,
        ``seconds``, ``reference_view`` scores, ``views`` / ``all_views_mean`` with
-       ``--all-views``), plus ``"_run"`` (scene, views, MPI source, settings). PNGs:
+       ``--all-views``), plus ``"_run"`` (scene, views, the volume's kind and source, settings). PNGs:
        ``reference_scribbles.png`` and, per method, ``<method>/test_{image,gt_mask,pred_mask,
        overlay,cutout,summary}.png`` (:func:`nvos.demo.write_view_pictures`).
 
-MPI cache: ``<cache dir>/mpi-<scene name>-<key>.npz``, the key a hash of the scene's absolute
-path, the load scale, the reference view and every fit setting that changes the result. The
+Fit cache: ``<cache dir>/<kind>-<scene name>-<key>.npz`` (kind ``mpi`` or ``grid``), the key a hash of
+the scene's absolute path, the load scale, the reference view and every fit setting that changes the result. The
 cache dir is ``--cache-dir``, else ``$NVOS_CACHE_DIR``, else the output folder; the fit's report
 (held-out PSNR, seconds, settings) sits beside it as ``.json``.
 """
@@ -34,7 +36,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +55,7 @@ from .mvs import MVSConfig, features_with_mvs
 from .scene import Scene
 from .scribbles import Scribbles, draw_scribbles, generate_scribbles, read_scribble_folder, write_scribbles
 from .select import SelectConfig, Selection, Selector
-from .volumes import MPI
+from .volumes import Volume, load_volume, volume_kinds
 
 METHODS = ("ours", *BASELINES)
 #: Fit settings that do not change the fitted MPI (left out of the cache key).
@@ -73,9 +75,11 @@ class EvalConfig:
     scale: float = option(1.0, "resize the capture's images by this factor when loading (CPU: try 0.25-0.5)")
     device: str = option("cpu", "torch device: cpu or cuda")
     all_views: bool = option(False, "also score every other view with a ground-truth mask (and their mean)")
-    mpi: str | None = option(None, "MPI file (.npz) in the reference view; default: ground truth (synthetic) "
-                                   "or fit and cache one")
-    fit: bool = option(False, "synthetic scenes: fit an MPI to the photos instead of using the exact one")
+    volume: str = option("mpi", "the volume to select in when one is fitted: mpi (planes in the reference view: "
+                                "forward-facing captures) or grid (a dense world grid: captures around an object)")
+    mpi: str | None = option(None, "volume file (.npz: an MPI or a grid) to select in; default: ground truth "
+                                   "(synthetic) or fit and cache one")
+    fit: bool = option(False, "synthetic scenes: fit a volume to the photos instead of using the exact one")
     scribbles: str | None = option(None, "folder of NVOS scribbles (pos_*.png, neg_*.png) on the reference view; "
                                          "default: generated from the reference's ground-truth mask")
     scribble_seed: int = option(0, "seed of the generated scribbles")
@@ -97,11 +101,11 @@ def parse_methods(text: str) -> list[str]:
     return names
 
 
-# ---------------------------------------------------------------- the MPI
+# ---------------------------------------------------------------- the volume
 
 
 def fit_settings(fit_config) -> dict[str, Any]:
-    """The fit settings that change the MPI; numbers as floats, so ``150`` and ``150.0`` are one key."""
+    """The fit settings that change the volume; numbers as floats, so ``150`` and ``150.0`` are one key."""
     def norm(v):
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v
 
@@ -109,57 +113,76 @@ def fit_settings(fit_config) -> dict[str, Any]:
             if k not in _NOT_IN_KEY and not (k in _KEY_ONLY_UNLESS and norm(v) == _KEY_ONLY_UNLESS[k])}
 
 
-def cache_path(spec: str, scale: float, reference_name: str, fit_config, cache_dir: str | os.PathLike) -> Path:
-    """Where the MPI fitted to scene ``spec`` with these settings is cached (module docstring)."""
+def cache_path(spec: str, scale: float, reference_name: str, fit_config, cache_dir: str | os.PathLike,
+               kind: str = "mpi") -> Path:
+    """Where the volume of ``kind`` fitted to scene ``spec`` with these settings is cached (module docstring)."""
     text = str(spec)
     scene_id = text if text.startswith(SYNTHETIC_PREFIX) else str(Path(text).expanduser().resolve())
     key = json.dumps({"scene": scene_id, "scale": scale, "reference": reference_name,
                       "fit": fit_settings(fit_config)}, sort_keys=True, default=str)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     name = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(scene_id.rstrip("/")).name)
-    return Path(cache_dir) / f"mpi-{name}-{digest}.npz"
+    return Path(cache_dir) / f"{kind}-{name}-{digest}.npz"
 
 
 def default_cache_dir(out: str | os.PathLike) -> Path:
     return Path(os.environ.get("NVOS_CACHE_DIR") or out)
 
 
-def obtain_mpi(scene: Scene, spec: str, reference: int, *, mpi_path: str | None = None, fit: bool = False,
-               fit_config=None, scale: float = 1.0, cache_dir: str | os.PathLike = ".",
-               device: str = "cpu") -> tuple[MPI, dict[str, Any]]:
-    """The MPI to select in, and where it came from (``{"source": ..., "path": ...}``).
-
-    ``mpi_path`` wins; a synthetic scene gives its ground-truth MPI unless ``fit``; otherwise
-    the cached fit for these settings, fitting and caching it when there is none.
-    """
-    if mpi_path:
-        return MPI.load(mpi_path, device), {"source": "file", "path": str(mpi_path)}
-    gt = getattr(scene, "gt_mpi", None)
-    if gt is not None and not fit:
-        return gt.to(device), {"source": "ground truth (synthetic)"}
+def fitter(kind: str):
+    """``(config class, fit function, budget functions)`` of a volume kind's fit (:mod:`nvos.fit`,
+    :mod:`nvos.fit_grid`)."""
+    if kind not in volume_kinds():
+        raise ValueError(f"unknown volume kind {kind!r}; choose from {', '.join(volume_kinds())}")
     try:
-        from .fit import FitConfig, budget_line, fit, resolve_budget
+        if kind == "grid":
+            from .fit_grid import GridFitConfig as config_class
+            from .fit_grid import fit_grid as fit_fn
+        else:
+            from .fit import FitConfig as config_class
+            from .fit import fit as fit_fn
+        from .fit import budget_line, resolve_budget
     except ImportError as e:
-        raise ValueError(f"fitting an MPI needs nvos.fit, which is not available ({e}); pass --mpi FILE") from None
+        raise ValueError(f"fitting a volume needs nvos.fit / nvos.fit_grid, which are not available ({e}); "
+                         "pass --mpi FILE") from None
+    return config_class, fit_fn, resolve_budget, budget_line
+
+
+def obtain_volume(scene: Scene, spec: str, reference: int, *, path: str | None = None, fit: bool = False,
+                  kind: str = "mpi", fit_config=None, scale: float = 1.0, cache_dir: str | os.PathLike = ".",
+                  device: str = "cpu") -> tuple[Volume, dict[str, Any]]:
+    """The volume to select in, and where it came from (``{"kind": ..., "source": ..., "path": ...}``).
+
+    ``path`` (a volume file of any kind) wins; a synthetic scene gives its ground-truth volume unless ``fit``;
+    otherwise the cached fit of ``kind`` for these settings (``fit_config``, default the kind's defaults),
+    fitting and caching it when there is none.
+    """
+    if path:
+        volume = load_volume(path, device)
+        return volume, {"kind": volume.kind, "source": "file", "path": str(path)}
+    gt = getattr(scene, "gt_volume", getattr(scene, "gt_mpi", None))  # gt_mpi: until nvos.synthetic names it so
+    if gt is not None and not fit:
+        return gt.to(device), {"kind": gt.kind, "source": "ground truth (synthetic)"}
+    config_class, fit_fn, resolve_budget, budget_line = fitter(kind)
     # The device's budget (time_limit -1) resolved before the key: an automatic and an explicit budget
     # of the same seconds are one fit.
-    fit_config = resolve_budget(replace(fit_config or FitConfig(), device=device))
+    fit_config = resolve_budget(replace(fit_config or config_class(), device=device))
     if fit_config.holdout == "test":  # hold out the view we score, whatever --test chose
         fit_config = replace(fit_config, holdout="none" if scene.test == reference else str(scene.test))
-    path = cache_path(spec, scale, scene.names[reference], fit_config, cache_dir)
-    report_path = path.with_suffix(".json")  # how the cached fit went, beside it
-    if path.is_file():
+    cached = cache_path(spec, scale, scene.names[reference], fit_config, cache_dir, kind)
+    report_path = cached.with_suffix(".json")  # how the cached fit went, beside it
+    if cached.is_file():
         report = json.loads(report_path.read_text()) if report_path.is_file() else {}
-        return MPI.load(path, device), {**report, "source": "cache", "path": str(path)}
+        return load_volume(cached, device), {**report, "kind": kind, "source": "cache", "path": str(cached)}
     print(budget_line(fit_config), flush=True)
     t0 = time.perf_counter()
-    result = fit(scene, reference, fit_config)
+    result = fit_fn(scene, reference, fit_config)
     report = {"fit_seconds": time.perf_counter() - t0, "heldout_psnr": result.heldout_psnr,
               "heldout_ssim": result.heldout_ssim, "heldout_fog": result.heldout_fog,
               "train_psnr": result.train_psnr, "fit": fit_settings(fit_config), "fit_info": result.info}
-    result.volume.save(path)
+    result.volume.save(cached)
     write_json(report_path, report)
-    return result.volume.to(device), {**report, "source": "fitted", "path": str(path)}
+    return result.volume.to(device), {**report, "kind": kind, "source": "fitted", "path": str(cached)}
 
 
 # ---------------------------------------------------------------- evaluation
@@ -207,15 +230,15 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
     scribbles, scribble_source = reference_scribbles(scene, ref, config.scribbles, config.scribble_seed,
                                                      config.scribble_style)
     t_scene = time.perf_counter() - t0
-    mpi, mpi_info = obtain_mpi(scene, spec, ref, mpi_path=config.mpi, fit=config.fit, fit_config=fit_config,
-                               scale=config.scale, cache_dir=config.cache_dir or default_cache_dir(out),
-                               device=config.device)
+    volume, volume_info = obtain_volume(scene, spec, ref, path=config.mpi, fit=config.fit, kind=config.volume,
+                                        fit_config=fit_config, scale=config.scale,
+                                        cache_dir=config.cache_dir or default_cache_dir(out), device=config.device)
     others = [v for v in scene_masks(scene) if v not in (ref, test)] if config.all_views else []
     cam_ref, backend = scene.cameras[ref], select_config.backend
     has_ref_mask = ref in scene_masks(scene)
     mvs, mvs_info = None, {}
     if "ours" in methods:  # v_MVS when asked for and weights exist (else dropped, with a warning)
-        features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi,
+        features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), volume,
                                                     scene.images, scene.cameras, ref, backend=backend)
         select_config = replace(select_config, features=features)
     photos = scene.photos(without=test)  # what the selection may refine against: never the scored view
@@ -223,11 +246,12 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
     for name in tqdm(methods, desc="methods", disable=not select_config.progress or len(methods) < 2):
         t = time.perf_counter()
         if name == "ours":
-            selector = Selector(mpi, select_config, mvs=mvs, photos=photos)
+            selector = Selector(volume, select_config, mvs=mvs, photos=photos)
             select_views = selector.select
         else:
             def select_views(strokes, name=name):
-                return run_baseline(name, mpi, scene.images[ref], strokes, None, baseline_config, backend=backend)
+                return run_baseline(name, volume, scene.images[ref], strokes, None, baseline_config,
+                                    backend=backend)
         selection = select_views([(cam_ref, scribbles)])
         seconds = time.perf_counter() - t
         metrics, mask, cutout = evaluate_view(selection, scene.images[test], gt_test, scene.cameras[test],
@@ -258,7 +282,7 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
         "test_view": {"index": test, "name": scene.names[test]},
         "all_views": [scene.names[v] for v in others], "scribbles": scribble_source,
         "features": list(parse_features(select_config.features)) if "ours" in methods else None, **mvs_info,
-        "mpi": {**mpi_info, "shape": list(mpi.shape), "offset": mpi.offset},
+        "volume": {**volume_info, "shape": list(volume.shape)},
         "seconds": {"scene": t_scene, "total": time.perf_counter() - t0},
         "config": {"eval": asdict(config), "select": asdict(select_config), "baselines": asdict(baseline_config)},
     }
@@ -287,11 +311,18 @@ def add_fit_options(parser) -> None:
 
 
 def fit_config_from_args(args):
+    """The fit settings of the flags, for the volume kind of ``--volume``: the MPI fit's every flag; the grid fit
+    takes its budget (``--time-limit``) from them and its other settings at their defaults (``nvos fit --volume
+    grid`` sets them all; pass its file with ``--mpi``)."""
     try:
-        from .fit import FitConfig
-    except ImportError:
+        config_class = fitter(getattr(args, "volume", "mpi"))[0]
+    except ValueError:
         return None
-    return replace(from_args(FitConfig, args), device=args.device, progress=args.progress)
+    names = {f.name for f in fields(config_class)}
+    if getattr(args, "volume", "mpi") == "mpi":
+        return replace(from_args(config_class, args), device=args.device, progress=args.progress)
+    shared = {k: getattr(args, k) for k in ("time_limit",) if k in names and hasattr(args, k)}
+    return replace(config_class(**shared), device=args.device, progress=args.progress)
 
 
 def register(subparsers) -> None:
@@ -320,7 +351,7 @@ def register(subparsers) -> None:
                           from_args(MVSConfig, args))
         run_info = result["_run"]
         print(f"{args.scene}: reference {run_info['reference_view']['name']}, test {run_info['test_view']['name']}, "
-              f"MPI {run_info['mpi']['source']} {tuple(run_info['mpi']['shape'])}")
+              f"{run_info['volume']['kind']} {run_info['volume']['source']} {tuple(run_info['volume']['shape'])}")
         print(format_table(result))
         for name, entry in result.items():
             if entry.get("rounds"):

@@ -43,7 +43,7 @@ from .camera import Camera, nearest_views, plane_homography
 from .config import option
 from .features import parse_features
 from .networks import FEATURE_STRIDE, MVS_CHANNELS, VOLUME_MULTIPLE, MVSNetwork, load_mvs_network, resolve_weights
-from .volumes import MPI, disparity_depths
+from .volumes import MPI, Volume, disparity_depths
 
 log = logging.getLogger(__name__)
 
@@ -269,7 +269,7 @@ def mvs_volume(mpi: MPI, images: np.ndarray, cameras: Sequence[Camera], referenc
 _warned_missing = False
 
 
-def features_with_mvs(features: str | Sequence[str], config: MVSConfig, mpi: MPI, images: np.ndarray,
+def features_with_mvs(features: str | Sequence[str], config: MVSConfig, mpi: Volume, images: np.ndarray,
                       cameras: Sequence[Camera], reference: int, *,
                       backend: str | None = None) -> tuple[str, MVSVolume | None, dict[str, Any]]:
     """Resolve the ``mvs`` feature for a selection: build ``v_MVS``, or drop it when no weights exist.
@@ -279,12 +279,16 @@ def features_with_mvs(features: str | Sequence[str], config: MVSConfig, mpi: MPI
 
     Raises:
         FileNotFoundError / ValueError: weights given explicitly but missing or broken; ``mvs``
-            asked for alone without weights.
+            asked for alone without weights, or for a volume other than an MPI (its cost volume lies on the
+            MPI's planes).
     """
     global _warned_missing
     use = parse_features(features)
     if "mvs" not in use:
         return ",".join(use), None, {}
+    if not isinstance(mpi, MPI):
+        raise ValueError(f"feature 'mvs' is built on an MPI's planes; this volume is a {mpi.kind}: "
+                         "select with --features ibr,xyz")
     path = resolve_weights(config.mvs_weights)
     if path is None:
         rest = [u for u in use if u != "mvs"]

@@ -6,8 +6,9 @@ either image may be left out, ``VIEW::NEG.png``, when the other views carry that
 ``--scribbles DIR`` with one subfolder of ``pos_*.png`` / ``neg_*.png`` per view, named by the view:
 
 1. Load the capture (:func:`nvos.io.open_scene`; ``--scale`` resizes it).
-2. The MPI in view I: ``--mpi FILE``, else the fitted MPI cached for this scene and these fit
-   settings, else fit one (:func:`nvos.evaluate.obtain_mpi`: cached in ``--cache-dir``, else
+2. The volume: ``--mpi FILE`` (an MPI or a grid), else the fitted volume of ``--volume``'s kind (an MPI in
+   view I, or a grid) cached for this scene and these fit settings, else fit one
+   (:func:`nvos.evaluate.obtain_volume`: cached in ``--cache-dir``, else
    ``$NVOS_CACHE_DIR``, else ``--out``), so a second selection on the same scene does not fit
    again. The fit's budget is chosen by the device and printed first (:func:`nvos.fit.budget_line`:
    300 s on the CPU, the step count on CUDA; ``--steps`` / ``--time-limit`` change it).
@@ -31,7 +32,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from .config import add_options, from_args, option
-from .evaluate import add_fit_options, default_cache_dir, fit_config_from_args, obtain_mpi
+from .evaluate import add_fit_options, default_cache_dir, fit_config_from_args, obtain_volume
 from .io import open_scene
 from .io_utils import write_json, write_png
 from .scene import Scene
@@ -45,11 +46,14 @@ class _SelectCommand:
 
     ref: str | None = option(None, "the view the scribbles are drawn on (index or name; default: the scene's "
                                    "reference, the view nearest the mean camera)")
-    mpi: str | None = option(None, "MPI file (.npz) to select in (default: fit one, or reuse the cached fit)")
+    volume: str = option("mpi", "the volume to fit when none is given: mpi (planes in the reference view: "
+                                "forward-facing captures) or grid (a dense world grid: captures around an object)")
+    mpi: str | None = option(None, "volume file (.npz: an MPI or a grid) to select in (default: fit one of "
+                                   "--volume's kind, or reuse the cached fit)")
     out: str = option("nvos-select", "output folder")
     scale: float = option(1.0, "resize the capture's images by this factor when loading")
     device: str = option("cpu", "torch device: cpu or cuda")
-    cache_dir: str | None = option(None, "where fitted MPIs are cached (default: $NVOS_CACHE_DIR, else --out)")
+    cache_dir: str | None = option(None, "where fitted volumes are cached (default: $NVOS_CACHE_DIR, else --out)")
 
 
 def parse_view_strokes(text: str) -> tuple[str, list[str], list[str]]:
@@ -93,7 +97,8 @@ def read_strokes(scene: Scene, views: list[tuple[str, list[str], list[str]]]) ->
 
 def run_select(spec: str, positive: list[str] | None = None, negative: list[str] | None = None, *,
                ref: str | None = None, strokes: list[str] | None = None, scribbles: str | None = None,
-               mpi_path: str | None = None, out: str = "nvos-select", scale: float = 1.0, device: str = "cpu",
+               mpi_path: str | None = None, kind: str = "mpi", out: str = "nvos-select", scale: float = 1.0,
+               device: str = "cpu",
                cache_dir: str | None = None, select_config: SelectConfig | None = None,
                fit_config=None) -> dict[str, Any]:
     """Steps 1-4 of the module docstring; returns a summary (also written to ``out/selection.json``).
@@ -116,9 +121,9 @@ def run_select(spec: str, positive: list[str] | None = None, negative: list[str]
         raise ValueError("no strokes given: --pos POS.png --neg NEG.png (on --ref), --strokes VIEW:POS.png:NEG.png, "
                          "or --scribbles DIR")
     stroked = read_strokes(scene, views)
-    mpi, mpi_info = obtain_mpi(scene, spec, reference, mpi_path=mpi_path, fit_config=fit_config, scale=scale,
-                               cache_dir=cache_dir or default_cache_dir(out), device=device)
-    selection = select(mpi, [(scene.cameras[v], s) for v, s in stroked], config=select_config,
+    volume, volume_info = obtain_volume(scene, spec, reference, path=mpi_path, kind=kind, fit_config=fit_config,
+                                        scale=scale, cache_dir=cache_dir or default_cache_dir(out), device=device)
+    selection = select(volume, [(scene.cameras[v], s) for v, s in stroked], config=select_config,
                        photos=scene.photos())
     selection.cameras, selection.camera_names = list(scene.cameras), list(scene.names)
     out_dir = Path(out)
@@ -135,7 +140,7 @@ def run_select(spec: str, positive: list[str] | None = None, negative: list[str]
         "scribbles": [{"view": str(view), "positive": [str(p) for p in pos], "negative": [str(p) for p in neg]}
                       for view, pos, neg in views],
         "stroked_views": [scene.names[v] for v, _ in stroked],
-        "mpi": {**mpi_info, "shape": list(mpi.shape)}, "views": len(scene),
+        "volume": {**volume_info, "shape": list(volume.shape)}, "views": len(scene),
         "selected_voxels": selection.info["selected_voxels"], "timings": selection.info["timings"],
         "seconds": time.perf_counter() - t0,
     }
@@ -170,12 +175,12 @@ def register(subparsers) -> None:
     def run(args) -> int:
         command = from_args(_SelectCommand, args)
         summary = run_select(args.scene, args.pos, args.neg, ref=command.ref, strokes=args.strokes,
-                             scribbles=args.scribbles, mpi_path=command.mpi,
+                             scribbles=args.scribbles, mpi_path=command.mpi, kind=command.volume,
                              out=command.out, scale=command.scale, device=command.device,
                              cache_dir=command.cache_dir, select_config=from_args(SelectConfig, args),
                              fit_config=fit_config_from_args(args))
         print(f"selected {summary['selected_voxels']} voxels from views {', '.join(summary['stroked_views'])} "
-              f"(MPI {summary['mpi']['source']}) in {summary['seconds']:.1f} s")
+              f"({summary['volume']['kind']} {summary['volume']['source']}) in {summary['seconds']:.1f} s")
         print(f"wrote {command.out}/selection.npz and {summary['views']} views' masks and cut-outs in "
               f"{command.out}/views/")
         return 0

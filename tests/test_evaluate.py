@@ -32,7 +32,7 @@ def fake_fit(monkeypatch, synth):
 
     def fake(scene, reference=None, config=None):
         calls.append((reference, config))
-        return fit.FitResult(synth.gt_mpi, {"view000": 99.0}, 98.0)
+        return fit.FitResult(synth.gt_volume, {"view000": 99.0}, 98.0)
 
     monkeypatch.setattr(fit, "fit", fake)
     return calls
@@ -51,7 +51,7 @@ def test_eval_synthetic_writes_every_method(tmp_path):
             assert (out / name / f"test_{pic}.png").stat().st_size > 100
     assert metrics["ours"]["iou"] > 0.85 and metrics["ours"]["iou"] > metrics["projected_scribbles"]["iou"]
     run = metrics["_run"]
-    assert run["mpi"]["source"] == "ground truth (synthetic)"
+    assert run["volume"]["source"] == "ground truth (synthetic)"
     assert run["reference_view"]["name"] == "view007" and run["test_view"]["name"] == "view000"
     assert (out / "reference_scribbles.png").is_file() and (out / "scribbles" / "pos_0.png").is_file()
 
@@ -62,17 +62,17 @@ def test_eval_capture_fits_once_then_reuses_the_cache(tmp_path, synth, fake_fit,
             "--steps", "10", *TINY]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     first = json.loads((tmp_path / "a" / "metrics.json").read_text())
-    assert first["_run"]["mpi"]["source"] == "fitted" and len(fake_fit) == 1
+    assert first["_run"]["volume"]["source"] == "fitted" and len(fake_fit) == 1
     assert fake_fit[0][1].holdout == "0" and fake_fit[0][1].steps == 10  # the scored view is held out of the fit
-    assert fake_fit[0][1].time_limit == 300 and first["_run"]["mpi"]["fit"]["time_limit"] == 300
+    assert fake_fit[0][1].time_limit == 300 and first["_run"]["volume"]["fit"]["time_limit"] == 300
     assert "fit budget: 10 steps or 300 s on cpu (change with --steps / --time-limit" in capsys.readouterr().out
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     second = json.loads((tmp_path / "a" / "metrics.json").read_text())
-    assert second["_run"]["mpi"]["source"] == "cache" and len(fake_fit) == 1
+    assert second["_run"]["volume"]["source"] == "cache" and len(fake_fit) == 1
     assert "fit budget" not in capsys.readouterr().out  # nothing is fitted
     # The key holds the resolved budget: the device's 300 s given explicitly is the same fit.
     assert main([*args, "--out", str(tmp_path / "a"), "--time-limit", "300"]) == 0 and len(fake_fit) == 1
-    assert second["_run"]["mpi"]["heldout_psnr"] == {"view000": 99.0}  # the fit's report is cached beside it
+    assert second["_run"]["volume"]["heldout_psnr"] == {"view000": 99.0}  # the fit's report is cached beside it
     assert second["ours"]["iou"] == pytest.approx(first["ours"]["iou"]) and first["ours"]["iou"] > 0.85
     assert set(second) == {"ours", "grabcut", "_run"}
     # Other fit settings are another MPI: fitted again.
@@ -81,13 +81,13 @@ def test_eval_capture_fits_once_then_reuses_the_cache(tmp_path, synth, fake_fit,
 
 def test_eval_with_mpi_file_and_scribble_folder(tmp_path, synth):
     root = write_llff(tmp_path / "cap", synth)
-    synth.gt_mpi.save(tmp_path / "mpi.npz")
+    synth.gt_volume.save(tmp_path / "mpi.npz")
     main(["eval", "synthetic:easy:tiny", "--out", str(tmp_path / "gen"), "--methods", "projected_scribbles", *TINY])
     args = ["eval", str(root), "--mpi", str(tmp_path / "mpi.npz"), "--scribbles", str(tmp_path / "gen" / "scribbles"),
             "--methods", "ours", "--out", str(tmp_path / "b"), "--ref", "7", *TINY]
     assert main(args) == 0
     metrics = json.loads((tmp_path / "b" / "metrics.json").read_text())
-    assert metrics["_run"]["mpi"]["source"] == "file" and metrics["_run"]["scribbles"].startswith("files in")
+    assert metrics["_run"]["volume"]["source"] == "file" and metrics["_run"]["scribbles"].startswith("files in")
     assert metrics["ours"]["iou"] > 0.85
 
 
@@ -185,7 +185,7 @@ def test_select_on_a_capture_writes_views_and_reuses_the_fit(tmp_path, synth, fa
     # A second selection on the same scene (same out / cache) does not fit again.
     assert main(["select", str(root), *strokes, "--ref", "view007", "--out", str(out), *TINY]) == 0
     assert len(fake_fit) == 1
-    assert json.loads((out / "selection.json").read_text())["mpi"]["source"] == "cache"
+    assert json.loads((out / "selection.json").read_text())["volume"]["source"] == "cache"
 
 
 def test_select_bad_scribbles_are_one_line_errors(tmp_path, synth, capsys):

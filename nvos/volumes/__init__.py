@@ -5,9 +5,18 @@
   an object (the paper's NeRF branch).
 """
 
-from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, save_npz, volume_from_arrays
+from .base import (
+                   LIFT_RULES,
+                   RenderingOperator,
+                   Volume,
+                   load_npz,
+                   load_volume,
+                   save_npz,
+                   volume_from_arrays,
+                   volume_kinds,
+)
 from .grid import Grid, grid_from_arrays
 from .mpi import MPI, disparity_depths, mpi_from_arrays
 
 __all__ = ["LIFT_RULES", "MPI", "Grid", "RenderingOperator", "Volume", "disparity_depths", "grid_from_arrays",
-           "load_npz", "mpi_from_arrays", "save_npz", "volume_from_arrays"]
+           "load_npz", "load_volume", "mpi_from_arrays", "save_npz", "volume_from_arrays", "volume_kinds"]

@@ -196,12 +196,36 @@ class RenderingOperator:
 # ---------------------------------------------------------------- kinds and files
 
 _KINDS: dict[str, Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device], Volume]] = {}
+_FORMATS: dict[str, str] = {}  # a volume file's format tag -> its kind
 
 
-def register(kind: str, from_arrays: Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device],
-                                              Volume]) -> None:
-    """Make arrays tagged ``volume = kind`` loadable by :func:`volume_from_arrays`."""
+def register(kind: str, file_format: str,
+             from_arrays: Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device], Volume]) -> None:
+    """Make arrays tagged ``volume = kind`` loadable by :func:`volume_from_arrays`, and files of
+    ``file_format`` by :func:`load_volume`."""
     _KINDS[kind] = from_arrays
+    _FORMATS[file_format] = kind
+
+
+def volume_kinds() -> list[str]:
+    """The kinds of volume nvos knows (``mpi``, ``grid``)."""
+    return sorted(_KINDS)
+
+
+def load_volume(path: str | os.PathLike, device: str | torch.device = "cpu") -> Volume:
+    """Read a volume file of any kind (what :meth:`Volume.save` writes); a wrong or corrupt file is a clear error."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (expected a volume .npz: {', '.join(sorted(_FORMATS))})")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            tag = str(z["format"]) if "format" in z.files else None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise ValueError(f"{path}: corrupt or unreadable volume file ({e})") from None
+    if tag not in _FORMATS:
+        raise ValueError(f"{path}: not a volume file (format tag {tag!r}; expected one of {sorted(_FORMATS)})")
+    f = load_npz(path, tag, [])
+    return _KINDS[_FORMATS[tag]]({"volume": np.array(_FORMATS[tag]), **f}, path, device)
 
 
 def volume_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device: str | torch.device) -> Volume:

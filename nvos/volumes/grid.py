@@ -256,4 +256,4 @@ def grid_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) 
         raise ValueError(f"{path}: not a valid nvos grid: {e}") from None
 
 
-register(Grid.kind, grid_from_arrays)
+register(Grid.kind, FORMAT, grid_from_arrays)

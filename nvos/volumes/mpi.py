@@ -321,4 +321,4 @@ def mpi_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -
 
 
 
-register(MPI.kind, mpi_from_arrays)
+register(MPI.kind, FORMAT, mpi_from_arrays)
