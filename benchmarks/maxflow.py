@@ -66,11 +66,11 @@ def pipeline_energy(size: str, device: str):
     scene = make_scene("easy", size, device=device)
     ref = scene.reference
     scribbles = generate_scribbles(scene.object_mask(ref), 0, view=ref)
-    sel = select(scene.gt_mpi, scribbles, scene.cameras[ref], SelectConfig(progress=False, postprocess=False))
-    lifted = lift(scene.gt_mpi, scribbles, scene.cameras[ref])
+    sel = select(scene.gt_volume, scribbles, scene.cameras[ref], SelectConfig(progress=False, postprocess=False))
+    lifted = lift(scene.gt_volume, scribbles, scene.cameras[ref])
     p = sel.probability
-    cost_fg, cost_bg, edges = pp._energy_terms(scene.gt_mpi, lifted, 1 - p, p, pp.PostprocessConfig(), None)
-    empty = scene.gt_mpi.alpha < SelectConfig().min_alpha
+    cost_fg, cost_bg, edges = pp._energy_terms(scene.gt_volume, lifted, 1 - p, p, pp.PostprocessConfig(), None)
+    empty = scene.gt_volume.alpha < SelectConfig().min_alpha
     cost_fg = cost_fg + empty * pp.hard_gap(cost_fg - cost_bg, pp.incident_weight(edges))
     return cost_bg.contiguous(), cost_fg.contiguous(), edges.contiguous()
 

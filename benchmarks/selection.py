@@ -53,7 +53,7 @@ def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, 
     scribbles = generate_scribbles(scene.object_mask(ref), seed, view=ref)
     sync(device)
     t0 = time.perf_counter()
-    selection = select(scene.gt_mpi, scribbles, scene.cameras[ref], config, postprocess_config=post)
+    selection = select(scene.gt_volume, scribbles, scene.cameras[ref], config, postprocess_config=post)
     t1 = time.perf_counter()
     mask, _ = selection.render(scene.cameras[test], backend=config.backend)  # returns numpy: synchronised
     t2 = time.perf_counter()
@@ -91,9 +91,9 @@ def main() -> None:
     t = time.perf_counter()
     scene = make_scene(args.preset, args.size, device=device)
     build_s = time.perf_counter() - t
-    d, h, w = scene.gt_mpi.shape
+    d, h, w = scene.gt_volume.shape
     print(f"scene {args.preset}/{args.size}: MPI {d}×{h}×{w} = {d * h * w / 1e6:.1f}M voxels, "
-          f"{int((scene.gt_mpi.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied; built in {build_s:.1f} s on {device}")
+          f"{int((scene.gt_volume.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied; built in {build_s:.1f} s on {device}")
     base = dict(progress=False, backend=args.backend, max_steps=args.max_steps)
     paths = {
         "plain": (SelectConfig(**base, cuda_graph=False), PostprocessConfig()),

@@ -68,7 +68,7 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
     ref, test = scene.reference, scene.test
     scribbles = generate_scribbles(scene.object_mask(ref), config.scribble_seed, view=ref,
                                    style=config.scribble_style)
-    mpi = scene.gt_mpi.to(config.device)
+    mpi = scene.gt_volume.to(config.device)
     features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi, scene.images,
                                                 scene.cameras, ref, backend=select_config.backend)
     select_config = replace(select_config, features=features)

@@ -25,7 +25,7 @@ import torch
 
 from .camera import Camera, look_at
 from .scene import Scene
-from .volumes import MPI, disparity_depths
+from .volumes import MPI, Volume, disparity_depths
 
 PALETTE = np.array(
     [[0.80, 0.25, 0.20], [0.20, 0.55, 0.30], [0.85, 0.75, 0.30], [0.25, 0.35, 0.75], [0.60, 0.60, 0.58]],
@@ -139,7 +139,7 @@ class SyntheticScene(Scene):
         depth: (N, H, W) float32 camera-frame depth of the first surface.
         object_ids: (N, H, W) int16 object id per pixel, 0 = backdrop.
         target: the object id to select.
-        gt_mpi: the ground-truth MPI in the reference view.
+        gt_volume: the exact volume: the ground-truth MPI in the reference view.
         gt_voxel_ids: (D, H', W') int16 object id per voxel (0 = empty or backdrop).
         preset, seed: how it was made.
     """
@@ -147,10 +147,15 @@ class SyntheticScene(Scene):
     depth: np.ndarray = field(default=None)  # type: ignore[assignment]
     object_ids: np.ndarray = field(default=None)  # type: ignore[assignment]
     target: int = 1
-    gt_mpi: MPI | None = None
+    gt_volume: Volume | None = None
     gt_voxel_ids: np.ndarray | None = None
     preset: str = ""
     seed: int = 0
+
+    @property
+    def gt_mpi(self) -> MPI | None:  # transitional: nvos.evaluate still reads it
+        """:attr:`gt_volume` when it is an MPI (read-only; use :attr:`gt_volume`)."""
+        return self.gt_volume if isinstance(self.gt_volume, MPI) else None
 
     def object_mask(self, view: int, obj: int | None = None) -> np.ndarray:
         """(H, W) bool mask of object ``obj`` (default: the target) in ``view``."""
@@ -235,7 +240,7 @@ def make_scene(
         images=images.astype(np.float32), cameras=cameras, near=NEAR, far=BACKDROP_DEPTH,
         names=[f"view{i:03d}" for i in range(len(cameras))], masks=ids == target,
         reference=ref, test=0, depth=depth.astype(np.float32), object_ids=ids.astype(np.int16),
-        target=target, gt_mpi=mpi, gt_voxel_ids=voxel_ids, preset=preset, seed=seed,
+        target=target, gt_volume=mpi, gt_voxel_ids=voxel_ids, preset=preset, seed=seed,
     )
 
 

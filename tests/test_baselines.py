@@ -25,7 +25,7 @@ def case():
 def test_lift_mask_reproduces_the_mask_in_its_view_and_carries_it(case):
     scene, _ = case
     ref, test = scene.reference, scene.test
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     labels = lift_mask(mpi, scene.object_mask(ref), scene.cameras[ref])
     assert labels.shape == mpi.shape and labels.dtype == torch.bool
     from nvos.baselines import as_selection
@@ -65,8 +65,8 @@ MIN_IOU = {"projected_scribbles": 0.3, "graph_cut_2d": 0.4, "grabcut": 0.8, "gra
 def test_baselines_give_sensible_iou(case, name):
     scene, scribbles = case
     ref, test = scene.reference, scene.test
-    sel = run_baseline(name, scene.gt_mpi, scene.images[ref], scribbles, scene.cameras[ref])
-    assert sel.labels.shape == scene.gt_mpi.shape and sel.info["method"] == name
+    sel = run_baseline(name, scene.gt_volume, scene.images[ref], scribbles, scene.cameras[ref])
+    assert sel.labels.shape == scene.gt_volume.shape and sel.info["method"] == name
     iou = mask_metrics(sel.render(scene.cameras[test])[0], scene.object_mask(test))["iou"]
     assert MIN_IOU[name] < iou <= 1
 
@@ -75,7 +75,7 @@ def test_unknown_baseline_and_bad_scribbles(case):
     scene, scribbles = case
     ref = scene.reference
     with pytest.raises(ValueError, match="unknown baseline 'magic'"):
-        run_baseline("magic", scene.gt_mpi, scene.images[ref], scribbles, scene.cameras[ref])
+        run_baseline("magic", scene.gt_volume, scene.images[ref], scribbles, scene.cameras[ref])
     empty = type(scribbles)(np.zeros(scene.size, bool), scribbles.negative, ref)
     with pytest.raises(ValueError, match="foreground scribbles are empty"):
-        run_baseline("grabcut", scene.gt_mpi, scene.images[ref], empty, scene.cameras[ref])
+        run_baseline("grabcut", scene.gt_volume, scene.images[ref], empty, scene.cameras[ref])

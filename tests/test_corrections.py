@@ -32,7 +32,7 @@ def voxel_pixels(mpi, voxels, camera):
 
 
 def test_strokes_on_a_second_view_land_on_the_reference_strokes_voxels(scene):
-    mpi, ref, other = scene.gt_mpi, scene.reference, 0
+    mpi, ref, other = scene.gt_volume, scene.reference, 0
     inside = erode(scene.object_mask(ref), 2)  # the target's surface, away from its silhouette
     corner = np.zeros(scene.size, bool)
     corner[:3, :3] = True
@@ -56,7 +56,7 @@ def test_strokes_on_a_second_view_land_on_the_reference_strokes_voxels(scene):
 
 
 def test_lift_views_unites_views_and_names_bad_input(scene):
-    mpi, ref, other = scene.gt_mpi, scene.reference, 0
+    mpi, ref, other = scene.gt_volume, scene.reference, 0
     a = generate_scribbles(scene.object_mask(ref), 0, view=ref)
     b = generate_scribbles(scene.object_mask(other), 1, view=other)
     one, two = (lift(mpi, s, scene.cameras[v], backend="torch") for s, v in ((a, ref), (b, other)))
@@ -81,7 +81,7 @@ def test_lift_views_unites_views_and_names_bad_input(scene):
 def test_a_correction_reuses_the_selection_and_the_file_keeps_every_view(scene, tmp_path):
     ref, other = scene.reference, next(v for v in range(len(scene)) if v not in (scene.reference, scene.test))
     a = generate_scribbles(scene.object_mask(ref), 0, view=ref, style="sparse")
-    selector = Selector(scene.gt_mpi, FAST, photos=scene.photos(without=scene.test))
+    selector = Selector(scene.gt_volume, FAST, photos=scene.photos(without=scene.test))
     first = selector.select([(scene.cameras[ref], a)])
     assert first.info["update"] == {"warm_start": False}
     fg = erode(scene.object_mask(other), 2)
@@ -127,7 +127,7 @@ def test_corrective_stroke_goes_where_the_error_is_largest():
 def test_simulated_user_corrects_a_sparse_selection(scene):
     ref, test = scene.reference, scene.test
     a = generate_scribbles(scene.object_mask(ref), 0, view=ref, style="sparse")
-    selector = Selector(scene.gt_mpi, FAST, photos=scene.photos(without=test))
+    selector = Selector(scene.gt_volume, FAST, photos=scene.photos(without=test))
     records = run_rounds(selector.select, [(scene.cameras[ref], a)], scene, test, 3)
     assert [r["strokes"] for r in records] == list(range(len(records))) and records[0]["kind"] == "initial"
     assert all(r["view"] != scene.names[test] for r in records)  # never the test view

@@ -28,7 +28,7 @@ def scene():
 @pytest.fixture(scope="module")
 def selection(scene):
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
-    return Selection(scene.gt_mpi, labels.float(), labels, {}, list(scene.cameras), list(scene.names))
+    return Selection(scene.gt_volume, labels.float(), labels, {}, list(scene.cameras), list(scene.names))
 
 
 def voxel_steps(mpi: MPI, sel: Selection) -> np.ndarray:

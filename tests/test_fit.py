@@ -72,7 +72,7 @@ def test_fitted_selection_stays_close_to_ground_truth_selection(tiny, fitted):
     scribbles = generate_scribbles(tiny.object_mask(ref), 0, view=ref)
     config = SelectConfig(progress=False, max_steps=150)
     iou = {}
-    for name, mpi in (("gt", tiny.gt_mpi), ("fit", fitted.volume)):
+    for name, mpi in (("gt", tiny.gt_volume), ("fit", fitted.volume)):
         mask, _ = select(mpi, scribbles, tiny.cameras[ref], config).render(tiny.cameras[test])
         iou[name] = mask_metrics(mask, tiny.object_mask(test))["iou"]
     assert iou["fit"] >= iou["gt"] - MAX_IOU_DROP, iou
@@ -82,7 +82,7 @@ def test_sweep_start_puts_the_weight_at_the_surface(tiny):
     """Stick breaking: the composite weights T_d α_d of the start are the softmax over planes, and
     the heaviest plane along reference rays lies near the true depth."""
     ref = tiny.cameras[tiny.reference]
-    mpi = tiny.gt_mpi
+    mpi = tiny.gt_volume
     hw = mpi.plane_camera.size
     from nvos.camera import plane_homography
 
@@ -112,7 +112,7 @@ def test_auto_margin_covers_the_other_views(tiny):
 
 
 def test_view_dependent_basis_renders_like_base_colour_when_zero(tiny):
-    mpi = tiny.gt_mpi
+    mpi = tiny.gt_volume
     cam = tiny.cameras[tiny.test]
     coef = torch.zeros(6, *mpi.shape)
     with_basis = MPI(mpi.alpha, torch.cat([mpi.color, coef]), mpi.depths, mpi.camera, mpi.offset)
@@ -171,7 +171,7 @@ def test_holdout_spec(tiny):
 
 
 def test_reference_ray_weights_are_the_mpi_rendering_weights(tiny):
-    mpi = tiny.gt_mpi
+    mpi = tiny.gt_volume
     alpha = torch.rand(mpi.shape, generator=torch.Generator().manual_seed(0)) * 0.3
     foggy = MPI(alpha, mpi.color, mpi.depths, mpi.camera, mpi.offset)
     o = mpi.offset
@@ -215,7 +215,7 @@ def test_sample_color_loss_prefers_the_voxels_matching_the_photo():
 
 
 def test_fog_share_tells_crisp_surfaces_from_fog(tiny):
-    mpi, cam = tiny.gt_mpi, tiny.cameras[tiny.test]
+    mpi, cam = tiny.gt_volume, tiny.cameras[tiny.test]
     assert mpi.fog_share(cam) < 0.05
     foggy = MPI(torch.full(mpi.shape, 0.05).index_fill(0, torch.tensor([mpi.shape[0] - 1]), 1.0), mpi.color,
                 mpi.depths, mpi.camera, mpi.offset)

@@ -58,7 +58,7 @@ def test_weight_lift_lands_on_the_surface_of_a_fitted_volume(scene, fitted):
     """Foreground strokes go to the plane of the exact MPI's surface (±2 planes), not behind it."""
     ref = scene.reference
     strokes = generate_scribbles(scene.object_mask(ref), 0, view=ref)
-    exact = scene.gt_mpi
+    exact = scene.gt_volume
     truth = exact.first_surface(scene.cameras[ref]).cpu()  # the exact volume is opaque: its rule is right
     depth_of = {}
     for rule in ("weight", "first-surface"):
@@ -72,7 +72,7 @@ def test_weight_lift_lands_on_the_surface_of_a_fitted_volume(scene, fitted):
 
 
 def test_rendering_weights_sum_to_the_opacity_and_splat_is_renders_adjoint(scene):
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     torch.manual_seed(0)
     for camera in (scene.cameras[scene.reference], scene.cameras[scene.test]):
         weights = mpi.rendering_weights(camera)
@@ -112,7 +112,7 @@ def test_refine_mask_keeps_the_strokes_and_follows_the_photo():
 
 def test_votes_are_shares_of_rendering_weight(scene):
     """Every voxel's vote lies in [0, 1]; the selection's own voxels, refined in views that see them, vote fg."""
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
     views = nearest_photos(photos(scene), scene.cameras[scene.reference], 4)
     assert views[0][0] is scene.cameras[scene.reference]
@@ -125,7 +125,7 @@ def test_votes_are_shares_of_rendering_weight(scene):
 def test_a_view_whose_refinement_overturns_the_selection_keeps_its_rendered_mask(scene, monkeypatch):
     import nvos.multiview as mv
 
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
     views = nearest_photos(photos(scene), scene.cameras[scene.reference], 3)
     monkeypatch.setattr(mv, "refine_mask", lambda image, mask, *a, **k: np.zeros(mask.shape, bool))  # overturns all
@@ -140,7 +140,7 @@ def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
     from nvos.postprocess import PostprocessConfig, refine
     from nvos.selection import Selection
 
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference)
     lifted = lift(mpi, strokes, scene.cameras[scene.reference])
     occupied = mpi.alpha >= 1e-3

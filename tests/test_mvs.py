@@ -94,7 +94,7 @@ def test_source_views_are_reference_then_nearest(scene):
 
 
 def test_grid_covers_every_mpi_voxel(scene):
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     grid = mvs_grid(mpi)
     d, h, w = grid.shape
     assert d == mpi.shape[0] and h % 8 == 0 and w % 8 == 0
@@ -106,7 +106,7 @@ def test_grid_covers_every_mpi_voxel(scene):
 
 
 def test_cost_volume_matches_slow_computation(scene, network, backend):
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     idx = source_views(scene.cameras, scene.reference, 2)
     grid = mvs_grid(mpi)
     fast = cost_volume(network, scene.images[idx], [scene.cameras[i] for i in idx], grid, plane_chunk=7,
@@ -120,7 +120,7 @@ def test_cost_volume_matches_slow_computation(scene, network, backend):
 
 @pytest.mark.parametrize("planes", [None, 16])
 def test_v_mvs_at_voxels_equals_grid_sample_of_slow_volume(scene, network, planes, backend):
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     vol = mvs_volume(mpi, scene.images, scene.cameras, scene.reference, network, planes=planes, backend=backend)
     grid = vol.grid
     slow = slow_cost_volume(network, scene.images[vol.info["views"]], [scene.cameras[i] for i in vol.info["views"]],
@@ -160,7 +160,7 @@ def test_sampler_is_trilinear_grid_sample():
 
 
 def test_voxel_features_take_the_sampler(scene, network):
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     vol = mvs_volume(mpi, scene.images, scene.cameras, scene.reference, network, backend="torch")
     feats = VoxelFeatures(mpi, ("mvs", "ibr", "xyz"), vol)
     index = torch.tensor([[3, 10, 20], [20, 40, 5]])
@@ -173,7 +173,7 @@ def test_features_with_mvs_drops_it_without_weights_and_says_so_once(scene, monk
     monkeypatch.delenv(networks.ENV_VAR, raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))
     monkeypatch.setattr(mvs_module, "_warned_missing", False)
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     args = (MVSConfig(), mpi, scene.images, scene.cameras, scene.reference)
     with caplog.at_level(logging.WARNING, logger="nvos.mvs"):
         used, vol, info = features_with_mvs("mvs,ibr,xyz", *args)
@@ -190,7 +190,7 @@ def test_features_with_mvs_drops_it_without_weights_and_says_so_once(scene, monk
 
 @pytest.mark.skipif(not WEIGHTS.is_file(), reason=f"MVSNeRF checkpoint not found at {WEIGHTS}")
 def test_features_with_mvs_builds_the_volume(scene):
-    used, vol, info = features_with_mvs("ibr,mvs", MVSConfig(mvs_weights=str(WEIGHTS)), scene.gt_mpi, scene.images,
+    used, vol, info = features_with_mvs("ibr,mvs", MVSConfig(mvs_weights=str(WEIGHTS)), scene.gt_volume, scene.images,
                                         scene.cameras, scene.reference, backend="torch")
     assert used == "mvs,ibr" and isinstance(vol, MVSVolume)
     assert info["mvs"]["weights"] == str(WEIGHTS) and info["mvs"]["views"][0] == scene.reference

@@ -23,8 +23,8 @@ def pipeline():
     scene = make_scene("occlusion", "tiny", seed=1)
     ref = scene.reference
     s = generate_scribbles(scene.object_mask(ref), 0, view=ref)
-    sel = select(scene.gt_mpi, s, scene.cameras[ref], SelectConfig(progress=False, postprocess=False, max_steps=100))
-    return scene, sel, lift(scene.gt_mpi, s, scene.cameras[ref])
+    sel = select(scene.gt_volume, s, scene.cameras[ref], SelectConfig(progress=False, postprocess=False, max_steps=100))
+    return scene, sel, lift(scene.gt_volume, s, scene.cameras[ref])
 
 
 def test_incident_weight_counts_every_edge_twice():
@@ -79,7 +79,7 @@ def test_scattered_undecided_voxels_are_cut_in_packed_groups_exactly(seed):
 def test_reduced_solve_is_exact_on_a_pipeline_energy(pipeline):
     scene, sel, lifted = pipeline
     p = sel.probability
-    cost_fg, cost_bg, edges = pp._energy_terms(scene.gt_mpi, lifted, 1 - p, p, pp.PostprocessConfig(), None)
+    cost_fg, cost_bg, edges = pp._energy_terms(scene.gt_volume, lifted, 1 - p, p, pp.PostprocessConfig(), None)
     labels, _, stats = pp.solve(cost_fg, cost_bg, edges)
     full = nk.maxflow_grid(cost_bg.contiguous(), cost_fg.contiguous(), edges)
     assert energy(cost_fg, cost_bg, edges, labels) == pytest.approx(full.flow, rel=1e-5)
@@ -95,7 +95,7 @@ def test_scribble_voxels_keep_their_labels(pipeline):
 
 def test_postprocessing_does_not_hurt_and_modes_run(pipeline):
     scene, sel, lifted = pipeline
-    empty = scene.gt_mpi.alpha < 1e-3
+    empty = scene.gt_volume.alpha < 1e-3
     cam = scene.cameras[scene.test]
     gt = scene.object_mask(scene.test)
     before = mask_metrics(sel.render(cam)[0], gt)["iou"]
@@ -104,13 +104,13 @@ def test_postprocessing_does_not_hurt_and_modes_run(pipeline):
         assert not labels[empty].any()
         after = mask_metrics(Selection(sel.volume, sel.probability, labels).render(cam)[0], gt)["iou"]
         assert after > before - 0.1
-    baseline = pp.graph_cut_baseline(scene.gt_mpi, lifted, fixed_bg=empty)
-    assert baseline.shape == scene.gt_mpi.shape and baseline.any() and not baseline[empty].any()
+    baseline = pp.graph_cut_baseline(scene.gt_volume, lifted, fixed_bg=empty)
+    assert baseline.shape == scene.gt_volume.shape and baseline.any() and not baseline[empty].any()
 
 
 def test_pairwise_weights_follow_the_metric_spacing(pipeline):
     scene, _, _ = pipeline
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     flat = type(mpi)(torch.full_like(mpi.alpha, 0.5), torch.full_like(mpi.color, 0.5), mpi.depths, mpi.camera,
                      mpi.offset)
     edges = pp.pairwise_edges(flat, pp.ibr_features(flat), smoothness=0.1, sigma=1.0)

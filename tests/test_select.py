@@ -33,23 +33,23 @@ def test_positional_encoding_dims_and_values():
 
 
 def test_feature_layout(scene):
-    f = VoxelFeatures(scene.gt_mpi, ("ibr", "xyz"))
+    f = VoxelFeatures(scene.gt_volume, ("ibr", "xyz"))
     assert f.dim == 4 + 40 + 16
     idx = torch.tensor([[3, 5, 7]])
     x = f.at(idx)
     assert x.shape == (1, f.dim)
-    assert x[0, 0] == scene.gt_mpi.alpha[3, 5, 7] and torch.equal(x[0, 1:4], scene.gt_mpi.color[:, 3, 5, 7])
-    d, h, w = scene.gt_mpi.shape
+    assert x[0, 0] == scene.gt_volume.alpha[3, 5, 7] and torch.equal(x[0, 1:4], scene.gt_volume.color[:, 3, 5, 7])
+    d, h, w = scene.gt_volume.shape
     assert torch.equal(f.flat(torch.tensor([(3 * h + 5) * w + 7])), x)
     assert parse_features("xyz, IBR") == ("ibr", "xyz")
     with pytest.raises(ValueError, match="unknown feature"):
         parse_features("ibr,rgb")
     with pytest.raises(ValueError, match="needs the multi-view feature volume"):
-        VoxelFeatures(scene.gt_mpi, ("mvs",))
+        VoxelFeatures(scene.gt_volume, ("mvs",))
 
 
 def test_lift_lands_on_the_target_surface(scene, scribbles):
-    lifted = lift(scene.gt_mpi, scribbles, scene.cameras[scene.reference], backend="torch")
+    lifted = lift(scene.gt_volume, scribbles, scene.cameras[scene.reference], backend="torch")
     ids = torch.from_numpy(scene.gt_voxel_ids.astype(np.int64))
     fg_ids = ids[tuple(lifted.foreground.T)]
     assert (fg_ids == scene.target).float().mean() > 0.95
@@ -58,12 +58,12 @@ def test_lift_lands_on_the_target_surface(scene, scribbles):
     # Lifting from another view through the homographies also lands on the target.
     test = scene.test
     other = generate_scribbles(scene.object_mask(test), seed=1, view=test)
-    lifted_other = lift(scene.gt_mpi, other, scene.cameras[test], backend="torch")
+    lifted_other = lift(scene.gt_volume, other, scene.cameras[test], backend="torch")
     assert (ids[tuple(lifted_other.foreground.T)] == scene.target).float().mean() > 0.8
 
 
 def test_scribbles_in_empty_space_are_a_clear_error(scene):
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     empty = type(mpi)(torch.zeros_like(mpi.alpha), mpi.color, mpi.depths, mpi.camera, mpi.offset)
     s = generate_scribbles(scene.object_mask(scene.reference), seed=0)
     with pytest.raises(ValueError, match="foreground scribble pixels hit empty space"):
@@ -73,7 +73,7 @@ def test_scribbles_in_empty_space_are_a_clear_error(scene):
 def test_wrong_size_scribbles_are_a_clear_error(scene):
     s = Scribbles(np.ones((5, 5), bool), np.zeros((5, 5), bool))
     with pytest.raises(ValueError, match="scribble images are 5x5"):
-        select(scene.gt_mpi, s, config=FAST)
+        select(scene.gt_volume, s, config=FAST)
 
 
 def test_classifier_learns_a_separable_problem():
@@ -113,7 +113,7 @@ def test_cuda_graph_training_takes_the_same_steps(n):
 
 
 def test_selection_on_tiny_scene_renders_the_target(scene, scribbles, tmp_path):
-    sel = select(scene.gt_mpi, scribbles, scene.cameras[scene.reference], FAST)
+    sel = select(scene.gt_volume, scribbles, scene.cameras[scene.reference], FAST)
     assert sel.info["features"] == ["ibr", "xyz"]
     for view in (scene.reference, scene.test):
         mask, cutout = sel.render(scene.cameras[view], backend="torch")
@@ -130,7 +130,7 @@ def test_occluders_hide_the_mask(scene):
     # Select exactly the target's voxels: the rendered mask equals the visible-object mask,
     # occluded parts excluded (the transmittance is the whole scene's).
     ids = torch.from_numpy(scene.gt_voxel_ids == scene.target)
-    sel = Selection(scene.gt_mpi, ids.float(), ids)
+    sel = Selection(scene.gt_volume, ids.float(), ids)
     mask, _ = sel.render(scene.cameras[scene.test], backend="torch")
     assert mask_metrics(mask, scene.object_mask(scene.test))["iou"] > 0.9
 
@@ -139,7 +139,7 @@ def test_select_works_from_a_non_reference_view(scene):
     test = scene.test
     s = generate_scribbles(scene.object_mask(test), seed=2, view=test)
     cam = scene.cameras[test]
-    sel = select(scene.gt_mpi, s, cam, FAST)
+    sel = select(scene.gt_volume, s, cam, FAST)
     mask, _ = sel.render(scene.cameras[scene.reference], backend="torch")
     assert mask_metrics(mask, scene.object_mask(scene.reference))["iou"] > 0.5
     assert isinstance(cam, Camera)

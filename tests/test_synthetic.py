@@ -16,7 +16,7 @@ def scene(request):
 def test_deterministic_from_seed():
     a, b = make_scene("easy", "tiny", seed=5), make_scene("easy", "tiny", seed=5)
     c = make_scene("easy", "tiny", seed=6)
-    assert np.array_equal(a.images, b.images) and torch.equal(a.gt_mpi.alpha, b.gt_mpi.alpha)
+    assert np.array_equal(a.images, b.images) and torch.equal(a.gt_volume.alpha, b.gt_volume.alpha)
     assert not np.array_equal(a.images, c.images)
 
 
@@ -25,25 +25,25 @@ def test_layout(scene):
     assert np.allclose(scene.cameras[scene.reference].R, np.eye(3))
     assert scene.object_mask(scene.reference).sum() > 20
     assert scene.object_mask(scene.test).sum() > 20
-    assert scene.gt_mpi.shape == (24, 48, 60)
+    assert scene.gt_volume.shape == (24, 48, 60)
 
 
 @pytest.mark.parametrize("which", ["reference", "test"])
 def test_rendering_ground_truth_mpi_reproduces_images_and_masks(scene, which):
     view = getattr(scene, which)
     cam = scene.cameras[view]
-    image, opacity = scene.gt_mpi.render(cam, backend="torch")
+    image, opacity = scene.gt_volume.render(cam, backend="torch")
     assert torch.all(opacity > 0.999)  # the backdrop closes every ray
     assert psnr(image.numpy().transpose(1, 2, 0), scene.images[view]) > 24
     target = torch.from_numpy((scene.gt_voxel_ids == scene.target).astype(np.float32))[None]
-    mask, _ = scene.gt_mpi.render(cam, target, backend="torch")
+    mask, _ = scene.gt_volume.render(cam, target, backend="torch")
     assert mask_metrics(mask[0].numpy(), scene.object_mask(view))["iou"] > 0.9
 
 
 def test_depth_agrees_with_the_mpi(scene):
     ref = scene.reference
-    z = torch.from_numpy(scene.gt_mpi.depths).float().view(1, -1, 1, 1).expand(1, *scene.gt_mpi.shape)
-    depth, _ = scene.gt_mpi.render(scene.cameras[ref], z.contiguous(), backend="torch")
+    z = torch.from_numpy(scene.gt_volume.depths).float().view(1, -1, 1, 1).expand(1, *scene.gt_volume.shape)
+    depth, _ = scene.gt_volume.render(scene.cameras[ref], z.contiguous(), backend="torch")
     rel = np.abs(depth[0].numpy() - scene.depth[ref]) / scene.depth[ref]
     assert np.median(rel) < 0.03  # plane quantisation in disparity
 

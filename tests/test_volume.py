@@ -30,19 +30,19 @@ def test_convention_mpi_pixels_are_offset_reference_pixels():
 def test_reference_render_equals_render_through_homographies():
     s = make_scene("occlusion", "tiny")
     ref_cam = s.cameras[s.reference]
-    direct, _ = s.gt_mpi.render(ref_cam, backend="torch")
+    direct, _ = s.gt_volume.render(ref_cam, backend="torch")
     shifted = Camera(ref_cam.K, ref_cam.R, ref_cam.t + 1e-9, *ref_cam.size[::-1])  # forces the homography path
-    warped, _ = s.gt_mpi.render(shifted, backend="torch")
+    warped, _ = s.gt_volume.render(shifted, backend="torch")
     assert torch.allclose(direct, warped, atol=1e-4)
 
 
 def test_save_load_roundtrip(tmp_path):
     s = make_scene("easy", "tiny")
-    path = s.gt_mpi.save(tmp_path / "scene.npz")
+    path = s.gt_volume.save(tmp_path / "scene.npz")
     back = MPI.load(path)
-    assert torch.equal(back.alpha, s.gt_mpi.alpha) and torch.equal(back.color, s.gt_mpi.color)
-    assert np.allclose(back.depths, s.gt_mpi.depths) and back.offset == s.gt_mpi.offset
-    assert np.allclose(back.camera.K, s.gt_mpi.camera.K)
+    assert torch.equal(back.alpha, s.gt_volume.alpha) and torch.equal(back.color, s.gt_volume.color)
+    assert np.allclose(back.depths, s.gt_volume.depths) and back.offset == s.gt_volume.offset
+    assert np.allclose(back.camera.K, s.gt_volume.camera.K)
     assert [p.name for p in tmp_path.iterdir()] == ["scene.npz"], "no temporary files left behind"
 
 
@@ -72,14 +72,14 @@ def test_inconsistent_mpi_is_a_clear_error():
 def test_rendering_operator_is_render_and_its_transpose(view):
     s = make_scene("occlusion", "tiny")
     camera = s.cameras[s.reference if view == "reference" else 0]
-    op = s.gt_mpi.operator(camera, min_weight=0.0, backend="torch")
+    op = s.gt_volume.operator(camera, min_weight=0.0, backend="torch")
     g = torch.Generator().manual_seed(0)
-    values = torch.rand((2, *s.gt_mpi.shape), generator=g)
-    want, _ = s.gt_mpi.render(camera, values, backend="torch")
+    values = torch.rand((2, *s.gt_volume.shape), generator=g)
+    want, _ = s.gt_volume.render(camera, values, backend="torch")
     assert torch.allclose(op.render(values), want, atol=1e-5)
     pixels = torch.rand((2, *camera.size), generator=g)
-    assert torch.allclose(op.splat(pixels), s.gt_mpi.splat(camera, pixels, backend="torch"), atol=1e-5)
+    assert torch.allclose(op.splat(pixels), s.gt_volume.splat(camera, pixels, backend="torch"), atol=1e-5)
     # Dropping plane samples of weight <= 1e-5 changes a rendered value by at most that per sample.
-    sparse = s.gt_mpi.operator(camera, backend="torch")
+    sparse = s.gt_volume.operator(camera, backend="torch")
     assert len(sparse.weight) <= len(op.weight)
-    assert torch.allclose(sparse.render(values), want, atol=1e-5 * s.gt_mpi.shape[0] * 4)
+    assert torch.allclose(sparse.render(values), want, atol=1e-5 * s.gt_volume.shape[0] * 4)

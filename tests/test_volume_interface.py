@@ -17,7 +17,7 @@ from nvos.volumes import LIFT_RULES, MPI, Grid, Volume, load_npz, volume_from_ar
 
 def _mpi() -> tuple[Volume, Camera]:
     scene = make_scene("occlusion", "tiny")
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     g = torch.Generator().manual_seed(0)
     # soft random alpha over the exact scene's: every plane carries weight, so sums and argmaxes are exercised
     alpha = (0.7 * mpi.alpha + 0.3 * torch.rand(mpi.alpha.shape, generator=g) ** 4).clamp(0, 1)

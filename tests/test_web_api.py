@@ -248,7 +248,7 @@ def test_concurrent_clients_keep_their_own_sessions(server, scene):
 
 def test_failing_selection_is_reported_and_the_server_goes_on(scene):
     # An MPI that is empty in its top-left quarter: strokes there hit empty space and the selection fails.
-    mpi = scene.gt_mpi
+    mpi = scene.gt_volume
     alpha = mpi.alpha.clone()
     alpha[:, : alpha.shape[1] // 2, : alpha.shape[2] // 2] = 0
     holey = MPI(alpha, mpi.color, mpi.depths, mpi.camera, mpi.offset)
@@ -270,11 +270,12 @@ def test_serve_cli_loads_mpi_and_selection_files(scene, tmp_path):
     from nvos.select import Selection
     from nvos.web.server import ServeConfig
 
-    scene.gt_mpi.save(tmp_path / "mpi.npz")
+    scene.gt_volume.save(tmp_path / "mpi.npz")
     served = load_served_scene(str(tmp_path / "mpi.npz"), ServeConfig(path_views=7))
     assert served.cameras is None and len(served.path) == 7 and served.image.shape == (*scene.size, 3)
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
-    Selection(scene.gt_mpi, labels.float(), labels, {}, list(scene.cameras), list(scene.names)).save(tmp_path / "s.npz")
+    selection = Selection(scene.gt_volume, labels.float(), labels, {}, list(scene.cameras), list(scene.names))
+    selection.save(tmp_path / "s.npz")
     served = load_served_scene(str(tmp_path / "s.npz"))
     assert len(served.cameras) == len(scene.cameras) and len(served.path) == len(scene.cameras)
     with pytest.raises(FileNotFoundError, match="not a synthetic preset"):

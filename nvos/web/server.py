@@ -147,7 +147,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         scene = make_scene(name, config.size)
         ref = scene.reference
         order = ex.order_cameras(scene.cameras, scene.cameras[ref])
-        return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_mpi.to(config.device), scene.images[ref],
+        return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_volume.to(config.device), scene.images[ref],
                            [scene.cameras[i] for i in order], list(scene.cameras), list(scene.names),
                            scene.photos())
     if path.is_file():
@@ -311,7 +311,7 @@ class App:
             with self._compute:
                 try:
                     tiny = make_scene("easy", "tiny")
-                    mpi = tiny.gt_mpi.to(self.scene.mpi.device)
+                    mpi = tiny.gt_volume.to(self.scene.mpi.device)
                     scribbles = generate_scribbles(tiny.object_mask(tiny.reference), view=tiny.reference)
                     selection = select(mpi, scribbles, mpi.camera, replace(self.select_config, max_steps=5))
                     selection.render(mpi.camera_path(1)[0], backend=self.select_config.backend)
