@@ -164,7 +164,7 @@ class FitResult:
         heldout_psnr: final PSNR in dB of each held-out view at full size, by view name.
         heldout_ssim: final SSIM of each held-out view, by view name.
         heldout_fog: share of each held-out view's rendering weight carried by voxels with α < 0.1
-            (:meth:`MPI.fog_share`), by view name.
+            (:meth:`Volume.fog_share`), by view name.
         train_psnr: final mean PSNR of the training views at full size.
         history: (step, level, seconds, mean held-out PSNR) at each evaluation.
         timings: seconds for loading to the device, the plane sweep, the optimisation, the final scoring.
@@ -193,16 +193,18 @@ def auto_time_limit(device: str | torch.device) -> float:
     return AUTO_TIME_LIMIT.get(kind, AUTO_TIME_LIMIT["cpu"])
 
 
-def resolve_budget(config: FitConfig) -> FitConfig:
+def resolve_budget(config: Any) -> Any:
     """``config`` with an automatic ``time_limit`` (-1) replaced by its device's (:func:`auto_time_limit`);
-    an explicit one, 0 (no limit) included, is kept."""
+    an explicit one, 0 (no limit) included, is kept. Any fit's config dataclass with ``time_limit`` and
+    ``device`` (:class:`FitConfig`, :class:`nvos.fit_grid.GridFitConfig`)."""
     if config.time_limit != AUTO:
         return config
     return replace(config, time_limit=auto_time_limit(config.device))
 
 
-def budget_line(config: FitConfig) -> str:
-    """One line saying how long a fit with ``config`` may run, and which flags change it."""
+def budget_line(config: Any) -> str:
+    """One line saying how long a fit with ``config`` (any fit's config: ``steps``, ``time_limit``, ``device``)
+    may run, and which flags change it."""
     config = resolve_budget(config)
     limit = f"or {config.time_limit:g} s" if config.time_limit else "(no time limit)"
     return (f"fit budget: {config.steps} steps {limit} on {config.device} "
@@ -271,13 +273,14 @@ def ray_basis(ref: Camera, cam: Camera, terms: int) -> torch.Tensor:
     return torch.from_numpy(np.stack(all_terms[:terms]).astype(np.float32)) if terms else torch.zeros(0, h, w)
 
 
-def render_fitted(mpi: MPI, camera: Camera, *, backend: str | None = None) -> torch.Tensor:
-    """Render a fitted MPI into ``camera`` with its view-dependent colour: (3, H, W) in [0, 1]."""
-    terms = (mpi.color.shape[0] - 3) // 3
+def render_fitted(volume: Volume, camera: Camera, *, backend: str | None = None) -> torch.Tensor:
+    """Render a fitted volume into ``camera``: (3, H, W) in [0, 1]. A volume of base colour alone (any kind) is its
+    :meth:`Volume.render`; an MPI with view-dependent coefficients combines them per pixel (module docstring)."""
+    terms = (volume.color.shape[0] - 3) // 3
     if terms == 0:
-        return mpi.render(camera, backend=backend)[0].clamp(0, 1)
-    image, _ = mpi.render(camera, mpi.color, backend=backend)
-    basis = ray_basis(mpi.camera, camera, terms).to(image)
+        return volume.render(camera, backend=backend)[0].clamp(0, 1)
+    image, _ = volume.render(camera, volume.color, backend=backend)
+    basis = ray_basis(volume.camera, camera, terms).to(image)
     return combine_basis(image, basis).clamp(0, 1)
 
 
@@ -599,16 +602,17 @@ def fit_mpi(scene: Scene, reference: int | str | None = None, config: FitConfig 
     return fit(scene, reference, config).volume
 
 
-def score_views(mpi: MPI, scene: Scene, views: list[int], *, backend: str | None = None
+def score_views(volume: Volume, scene: Scene, views: list[int], *, backend: str | None = None
                 ) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
-    """PSNR, SSIM and fog share (:meth:`MPI.fog_share`) of a fitted MPI in each of ``views``, by view name."""
+    """PSNR, SSIM and fog share (:meth:`Volume.fog_share`) of a fitted volume of any kind (rendered by
+    :func:`render_fitted`) in each of ``views``, by view name."""
     scores: tuple[dict[str, float], dict[str, float], dict[str, float]] = ({}, {}, {})
     for i in views:
-        image = render_fitted(mpi, scene.cameras[i], backend=backend).cpu().numpy().transpose(1, 2, 0)
+        image = render_fitted(volume, scene.cameras[i], backend=backend).cpu().numpy().transpose(1, 2, 0)
         name = scene.names[i]
         scores[0][name] = psnr(image, scene.images[i])
         scores[1][name] = ssim(image, scene.images[i])
-        scores[2][name] = mpi.fog_share(scene.cameras[i], backend=backend)
+        scores[2][name] = volume.fog_share(scene.cameras[i], backend=backend)
     return scores
 
 
