@@ -160,7 +160,7 @@ def obtain_volume(scene: Scene, spec: str, reference: int, *, path: str | None =
     if path:
         volume = load_volume(path, device)
         return volume, {"kind": volume.kind, "source": "file", "path": str(path)}
-    gt = getattr(scene, "gt_volume", getattr(scene, "gt_mpi", None))  # gt_mpi: until nvos.synthetic names it so
+    gt = getattr(scene, "gt_volume", None)
     if gt is not None and not fit:
         return gt.to(device), {"kind": gt.kind, "source": "ground truth (synthetic)"}
     config_class, fit_fn, resolve_budget, budget_line = fitter(kind)
