@@ -1,0 +1,89 @@
+"""Benchmark `nvos.fit_grid`: fit a dense grid to a capture, report time, held-out PSNR / SSIM / fog, memory.
+
+    python benchmarks/fit_grid.py --scene ../shared/data/dtu/scan24 --scale 0.25 --holdout test \
+        --time-limit 300 --json fit_grid.json --pictures pictures/
+
+``--scene`` is a capture folder read by ``nvos.io.open_scene`` at ``--scale`` (DTU's IDR layout, LLFF,
+NeRF, COLMAP) or ``synthetic:PRESET[:SIZE]``. Every option of ``nvos fit --volume grid``
+(``GridFitConfig``) is a flag here too; ``--holdout test`` holds out the scene's test view, as
+``nvos eval`` does.
+
+Prints one table row and writes JSON (commit, device, versions, settings, results); with
+``--pictures DIR`` also each held-out view's photo and rendering side by side as PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+# benchmarks/ holds scripts named like stdlib modules (select.py): keep it behind the stdlib on the path.
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+sys.path.insert(0, os.path.dirname(_HERE))
+sys.path.append(_HERE)
+
+from _common import environment, print_table, write_json  # noqa: E402
+
+from nvos.config import add_options, from_args  # noqa: E402
+from nvos.fit import render_fitted  # noqa: E402
+from nvos.fit_grid import GridFitConfig, fit_grid  # noqa: E402
+from nvos.io import open_scene  # noqa: E402
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", default="../shared/data/dtu/scan24")
+    p.add_argument("--scale", type=float, default=0.25, help="image scale the capture is read at")
+    p.add_argument("--ref", default=None, help="the grid's reference view (default: the scene's)")
+    p.add_argument("--json", default=None)
+    p.add_argument("--pictures", default=None, help="folder for the held-out views' photo | rendering PNGs")
+    add_options(p, GridFitConfig)
+    args = p.parse_args()
+    config = from_args(GridFitConfig, args)
+    t = time.perf_counter()
+    scene = open_scene(args.scene, args.scale)
+    t_read = time.perf_counter() - t
+    result = fit_grid(scene, args.ref, config)
+    info = result.info
+    mean = (lambda d: float(np.mean(list(d.values()))) if d else None)  # noqa: E731
+    row = dict(scene=args.scene.rstrip("/").split("/")[-1], size=f"{scene.size[1]}x{scene.size[0]}",
+               grid="x".join(map(str, info["shape"])), kept=info["kept"], steps=info["steps"],
+               optimise_s=result.timings["optimise"], total_s=result.timings["total"],
+               heldout_psnr=mean(result.heldout_psnr), heldout_ssim=mean(result.heldout_ssim),
+               heldout_fog=mean(result.heldout_fog), train_psnr=result.train_psnr,
+               peak_gb=info["peak_cuda_bytes"] / 1e9 if "peak_cuda_bytes" in info else None)
+    if config.device.startswith("cuda"):
+        import torch
+
+        free, total = torch.cuda.mem_get_info()
+        # torch's peak misses Taichi's own CUDA memory pool; what the process holds now includes it.
+        row["reserved_gb"] = torch.cuda.max_memory_reserved() / 1e9
+        row["device_used_gb"] = (total - free) / 1e9
+    print_table([row], [(k, k) for k in row])
+    print("box:", info["box"], "background:", [round(c, 3) for c in info["background"]])
+    print("history (step, level, s, PSNR):", [(s, lv, round(t, 1), round(q, 2)) for s, lv, t, q in result.history])
+    if args.json:
+        write_json(args.json, dict(environment(config.device), read_s=t_read, config=asdict(config), result=row,
+                                   heldout_psnr=result.heldout_psnr, heldout_ssim=result.heldout_ssim,
+                                   heldout_fog=result.heldout_fog, timings=result.timings, info=info,
+                                   history=result.history))
+    if args.pictures:
+        from nvos.io_utils import write_png
+
+        for name in result.heldout_psnr:
+            i = scene.names.index(name)
+            img = render_fitted(result.volume, scene.cameras[i], backend=config.backend)
+            img = img.cpu().numpy().transpose(1, 2, 0)
+            write_png(Path(args.pictures) / f"{name}_photo_vs_grid.png", np.concatenate([scene.images[i], img], 1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,572 @@
+"""Fit a dense density + colour grid to a capture's photos (`nvos fit --volume grid`).
+
+Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plenoxels: a
+:class:`~nvos.volumes.Grid` whose voxels are the parameters, rendered through the differentiable
+:func:`nvos_kernels.grid_composite` along random rays of the training photos.
+
+1. **Box** (:func:`fit_box`): ``--box`` when given; else the region the training cameras' frusta
+   cover between the scene's near and far bounds (:func:`camera_box`, DVGO's
+   ``compute_bbox_by_cam_frustrm``: the bounding box of every frustum's corners; for IDR / NeuS
+   captures the loader's near and far are those of the unit sphere that holds the object).
+   Voxels are cubes: ``resolution`` voxels along the box's longest edge, the other edges in
+   proportion.
+2. **Parameters**: raw density ``d``, colour logits ``k`` (3, X, Y, Z), one background colour
+   logit ``b`` (3,) for everything outside the box, started at the median colour of the photos'
+   borders (:func:`border_colour`; a grey start left a fog of background colour in the box).
+   Density ``σ = act(d + shift) / u · keep`` (``act`` softplus or exp; ``u`` the final voxel
+   edge, so that up-sampling ``d`` keeps ``σ``), colour ``sigmoid(k)``, background ``sigmoid(b)``;
+   ``keep`` is the pruning mask. ``d = 0`` at the start, and ``shift`` makes a ray across the
+   whole box start with opacity ``init_opacity`` (DVGO's ``alpha_init``: the start is nearly
+   transparent, so no early surface hides what lies behind it).
+3. **Steps**: ``rays_per_step`` random pixels of all the training photos (drawn on the device:
+   no host round trip a step), composited with jittered sample offsets, over the background;
+   loss = mean squared error + ``tv_density · TV(d) + tv_color · TV(k)`` on the whole grid every
+   step (:func:`total_variation`: Huber on neighbour differences, scaled by the grid size so
+   that a weight means the same prior at every resolution; its gradient added directly). Adam with a learning rate per
+   parameter, decayed exponentially to ``lr_decay`` × over the budget.
+4. **Coarse to fine**: the grid starts ``2^len(upsample_at)`` times coarser and doubles when the
+   budget's progress (steps or seconds, whichever is further along) passes each fraction of
+   ``upsample_at``; the parameters are up-sampled trilinearly and Adam starts afresh.
+5. **Pruning** (at the start and at every up-sampling): voxels no ``min_views`` training
+   cameras see (their centres project outside those images; dilated by one voxel) and voxels
+   whose one-voxel opacity ``1 − exp(−σ u)`` is below ``prune_below`` are set empty for good
+   (``keep``); :func:`nvos_kernels.grid_occupancy` of ``keep`` skips the empty blocks in the
+   march. The saved grid is pruned once more at the end.
+
+Budget: ``steps`` and ``time_limit`` as :class:`nvos.fit.FitConfig`'s (``-1``: by device,
+:func:`nvos.fit.resolve_budget`); the time spent scoring at evaluation points is not counted.
+The result is a :class:`nvos.fit.FitResult` scored by :func:`nvos.fit.score_views`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+import nvos_kernels as nk
+
+from .camera import Camera
+from .config import option
+from .fit import AUTO, AUTO_TIME_LIMIT, FitResult, holdout_views, resolve_budget, score_views
+from .metrics import psnr
+from .scene import Scene
+from .volumes import Grid
+
+#: Sizes of ``--preset`` (resolution: voxels along the box's longest edge; random rays per step).
+PRESETS = {"default": dict(resolution=160, rays_per_step=4096), "paper": dict(resolution=512, rays_per_step=8192)}
+ACTIVATIONS = ("softplus", "exp")
+#: Voxels per block edge of the occupancy grid that skips empty space in the march.
+OCCUPANCY_BLOCK = 8
+#: At most this many training views (evenly spread) are rendered for ``FitResult.train_psnr``.
+TRAIN_SCORE_VIEWS = 8
+
+
+@dataclass
+class GridFitConfig:
+    """Settings of one grid fit (each field is also a CLI option of ``nvos fit --volume grid``).
+
+    Fields named as :class:`nvos.fit.FitConfig`'s (``holdout``, ``steps``, ``time_limit``, ``lr_color``,
+    ``eval_every``, ``seed``, ``device``, ``backend``, ``progress``) mean the same and have the same defaults:
+    ``nvos fit`` gives both kinds one flag for each.
+    """
+
+    preset: str = option("default", "sizes: 'default' (160 voxels along the box's longest edge, 4096 rays a step: "
+                                    "a CPU fit in minutes) or 'paper' (512 voxels, 8192 rays: a GPU)")
+    resolution: int = option(0, "voxels along the box's longest edge at the end (cubic voxels); 0: the preset's")
+    rays_per_step: int = option(0, "random rays of all the training photos per step; 0: the preset's")
+    box: str = option("", "the grid's world box 'x0,y0,z0,x1,y1,z1'; empty: from the training cameras (the region "
+                          "their frusta cover between the scene's near and far)")
+    upsample_at: str = option("0.1,0.2", "coarse to fine: the grid doubles its resolution when this share of the "
+                                         "budget is spent, at each of these comma-separated fractions (it starts "
+                                         "2^count times coarser; empty: fit at the final resolution only)")
+    holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
+                                  "'test' = the scene's test view, 'every8' = every 8th view from the first (the "
+                                  "LLFF protocol; any 'everyN'), 'none' = fit every view")
+    steps: int = option(3000, "most optimisation steps in total (over all levels)")
+    time_limit: float = option(AUTO, "stop after this many seconds of optimisation (0: no limit; -1: by device, "
+                                     f"{AUTO_TIME_LIMIT['cpu']:.0f} s on the CPU, no limit on CUDA)")
+    lr_density: float = option(0.1, "Adam learning rate of the raw density")
+    lr_color: float = option(0.1, "Adam learning rate of the colour logits")
+    lr_background: float = option(0.05, "Adam learning rate of the background colour's logits")
+    lr_decay: float = option(0.1, "learning rates fall exponentially to this factor over the budget")
+    tv_density: float = option(1e-5, "weight of the total-variation prior on the raw density (Huber of neighbour "
+                                     "differences times the squared grid size: the same prior at every resolution)")
+    tv_color: float = option(1e-6, "weight of the total-variation prior on the colour logits (as --tv-density)")
+    activation: str = option("softplus", "density activation of the raw density: 'softplus' (shifted, DVGO) or 'exp'")
+    init_opacity: float = option(0.1, "opacity of a ray across the whole box at the start (DVGO's alpha_init)")
+    prune_below: float = option(0.001, "voxels whose opacity over one voxel is below this are emptied for good at "
+                                       "each up-sampling and in the saved grid (their blocks skipped in the march)")
+    min_views: int = option(1, "voxels seen by fewer training cameras are emptied at the start (0: keep all)")
+    jitter: bool = option(True, "jitter each training ray's sample offsets (stratified sampling)")
+    eval_every: int = option(100, "steps between held-out PSNR evaluations on the progress bar")
+    seed: int = option(0, "seed of the random rays and their jitter")
+    device: str = option("cpu", "torch device: cpu or cuda")
+    backend: str | None = option(None, "kernel backend: taichi or torch (default: $NVOS_BACKEND, else taichi)")
+    progress: bool = option(True, "show a progress bar")
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming the first bad setting."""
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.resolution != 0 and self.resolution < 4:
+            raise ValueError(f"resolution must be >= 4 voxels (or 0: the preset's), got {self.resolution}")
+        if self.rays_per_step < 0:
+            raise ValueError(f"rays_per_step must be >= 1 (or 0: the preset's), got {self.rays_per_step}")
+        if self.box.strip():
+            parse_box(self.box)
+        fractions = upsample_fractions(self.upsample_at)
+        if self.final_resolution() >> len(fractions) < 2:
+            raise ValueError(f"resolution {self.final_resolution()} cannot be halved {len(fractions)} times "
+                             f"(upsample_at {self.upsample_at!r}) and keep 2 voxels")
+        if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
+            raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
+                             f"{self.time_limit}")
+        for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.lr_decay <= 1:
+            raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        if not 0 < self.init_opacity < 1:
+            raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+        if not 0 <= self.prune_below < 1:
+            raise ValueError(f"prune_below must be in [0, 1), got {self.prune_below}")
+        if self.min_views < 0 or self.eval_every < 0:
+            raise ValueError(f"min_views and eval_every must be >= 0, got {self.min_views}, {self.eval_every}")
+
+    def final_resolution(self) -> int:
+        """Voxels along the box's longest edge at the end (``resolution``, else the preset's)."""
+        return self.resolution or PRESETS[self.preset]["resolution"]
+
+    def rays(self) -> int:
+        """Random rays per step (``rays_per_step``, else the preset's)."""
+        return self.rays_per_step or PRESETS[self.preset]["rays_per_step"]
+
+
+# ----------------------------------------------------------------------------- the box
+
+
+def parse_box(text: str) -> tuple[np.ndarray, np.ndarray]:
+    """``'x0,y0,z0,x1,y1,z1'`` -> (lo, hi); a clear error unless six finite numbers with lo < hi."""
+    try:
+        values = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 6 or not all(map(math.isfinite, values)):
+        raise ValueError(f"box must be six numbers 'x0,y0,z0,x1,y1,z1', got {text!r}")
+    lo, hi = np.array(values[:3]), np.array(values[3:])
+    if not (hi > lo).all():
+        raise ValueError(f"box needs x0 < x1, y0 < y1 and z0 < z1, got lo={lo.tolist()}, hi={hi.tolist()}")
+    return lo, hi
+
+
+def camera_box(cameras: list[Camera], near: float, far: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi): the bounding box of the cameras' frusta between camera depths ``near`` and ``far``.
+
+    A frustum slice is convex, so its box is that of its 8 corners: the image corners unprojected
+    to depths ``near`` and ``far`` (DVGO's ``compute_bbox_by_cam_frustrm``, with pinhole corners
+    instead of every pixel's ray).
+    """
+    if not cameras:
+        raise ValueError("camera_box needs at least one camera")
+    if not 0 < near < far:
+        raise ValueError(f"camera_box needs 0 < near < far, got {near}, {far}")
+    points = []
+    for cam in cameras:
+        h, w = cam.size
+        corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+        for z in (near, far):
+            points.append(cam.unproject(corners, np.full(4, z)))
+    points = np.concatenate(points)
+    return points.min(0), points.max(0)
+
+
+def fit_box(scene: Scene, views: list[int], box: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of the grid fitted to ``scene``: ``box`` when given (:func:`parse_box`), else :func:`camera_box`
+    of the ``views``' cameras between the scene's near and far.
+
+    For IDR / NeuS captures (DTU) the loader's cameras are in the frame where the object fills the unit
+    sphere, and its near / far are that sphere's (``nvos.io.idr``), so the frusta between them hold the
+    object and what the photos show around it. The unit sphere's cube alone (``--box -1,-1,-1,1,1,1``) leaves
+    DTU's table and backdrop to the one background colour: on scan 24 at 200×150, 300 s on the CPU, its
+    held-out view scored 17.3 dB against 20.5 dB in the frusta's box.
+    """
+    if box.strip():
+        return parse_box(box)
+    return camera_box([scene.cameras[i] for i in views], scene.near, scene.far)
+
+
+def grid_shape(lo: np.ndarray, hi: np.ndarray, resolution: int) -> tuple[int, int, int]:
+    """Voxels per axis: ``resolution`` along the longest edge, the others in proportion (at least 2)."""
+    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    return tuple(max(2, int(round(resolution * e / extent.max()))) for e in extent)  # type: ignore[return-value]
+
+
+def upsample_fractions(text: str) -> list[float]:
+    """The fractions of ``upsample_at``: increasing, each in (0, 1)."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = [math.nan]
+    if not all(0 < v < 1 for v in values) or values != sorted(set(values)):
+        raise ValueError(f"upsample_at must be increasing fractions in (0, 1), comma-separated, got {text!r}")
+    return values
+
+
+# ----------------------------------------------------------------------------- priors and pruning
+
+
+def total_variation(x: torch.Tensor) -> torch.Tensor:
+    """``Σ_a n_a² · mean(huber(Δ_a x))`` over the last three (grid) axes, ``n_a`` voxels along axis ``a``.
+
+    ``huber`` is the Huber loss of neighbour differences with δ = 1 (quadratic below, linear above:
+    DVGO clamps the TV gradient at 1). The ``n_a²`` factor makes it the Dirichlet energy
+    ``mean |∇x|²`` in units of the box for smooth ``x``, so one weight is the same prior at every
+    resolution of the coarse-to-fine schedule. The fit adds its gradient directly
+    (:func:`add_total_variation_grad`).
+    """
+    total = x.new_zeros(())
+    for axis in range(-3, 0):
+        n = x.shape[axis]
+        if n < 2:
+            continue
+        diff = x.narrow(axis, 1, n - 1) - x.narrow(axis, 0, n - 1)
+        total = total + n * n * F.huber_loss(diff, torch.zeros_like(diff), delta=1.0)
+    return total
+
+
+@torch.no_grad()
+def add_total_variation_grad(x: torch.Tensor, weight: float) -> None:
+    """Add the gradient of ``weight · total_variation(x)`` to ``x.grad`` (created if missing), without an
+    autograd graph: per axis one difference, clamped to [−1, 1] (the Huber loss's derivative), scattered to
+    both neighbours (DVGO's ``total_variation_add_grad``, in torch)."""
+    if x.grad is None:
+        x.grad = torch.zeros_like(x)
+    for axis in range(-3, 0):
+        n = x.shape[axis]
+        if n < 2 or not weight:
+            continue
+        diff = x.narrow(axis, 1, n - 1) - x.narrow(axis, 0, n - 1)
+        diff.clamp_(-1.0, 1.0).mul_(weight * n * n / diff.numel())
+        x.grad.narrow(axis, 1, n - 1).add_(diff)
+        x.grad.narrow(axis, 0, n - 1).sub_(diff)
+
+
+def voxel_centres(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int], device) -> list[torch.Tensor]:
+    """Each axis's voxel centres ``lo + (i + 0.5) · edge`` (float32, 1D)."""
+    return [torch.tensor(lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n, dtype=torch.float32, device=device)
+            for a, n in enumerate(shape)]
+
+
+def seen_voxels(cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int],
+                min_views: int = 1, device: str | torch.device = "cpu") -> torch.Tensor:
+    """(X, Y, Z) bool: voxels whose centre at least ``min_views`` cameras see (in front of the camera, inside its
+    image), dilated by one voxel (a voxel whose centre lies just outside a frustum may still be crossed by its
+    border pixels' rays). ``min_views = 0``: every voxel."""
+    if min_views <= 0:
+        return torch.ones(shape, dtype=torch.bool, device=device)
+    xs, ys, zs = voxel_centres(lo, hi, shape, device)
+    count = torch.zeros(shape, dtype=torch.int32, device=device)
+    rows = max(1, (1 << 22) // (shape[1] * shape[2]))  # slabs of ~4M voxels
+    for x0 in range(0, shape[0], rows):
+        x = xs[x0 : x0 + rows]
+        pts = torch.stack(torch.meshgrid(x, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+        slab = count[x0 : x0 + rows].view(-1)
+        for cam in cameras:
+            P = torch.tensor(cam.K @ np.concatenate([cam.R, cam.t[:, None]], 1), dtype=torch.float32, device=device)
+            uvw = pts @ P[:, :3].T + P[:, 3]
+            z = uvw[:, 2]
+            u, v = uvw[:, 0] / z, uvw[:, 1] / z
+            h, w = cam.size
+            slab += ((z > 0) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)).int()
+    seen = (count >= min_views).float()
+    return F.max_pool3d(seen[None, None], 3, stride=1, padding=1)[0, 0] > 0
+
+
+def empty_below(density: torch.Tensor, unit: float, below: float) -> torch.Tensor:
+    """(X, Y, Z) bool: voxels whose opacity over a length ``unit``, ``1 − exp(−σ · unit)``, is below ``below``.
+
+    Emptying them moves any rendering by at most ``2 max|values| (1 − exp(−σ_b L))`` for a ray of length ``L``
+    in the box, ``σ_b = −log(1 − below) / unit`` (the bound of :mod:`nvos_kernels.grid`'s occupancy skipping).
+    """
+    return density * unit < -math.log1p(-below)
+
+
+def border_colour(images: np.ndarray) -> np.ndarray:
+    """(3,) the median colour of the photos' outermost pixels: the background colour's start (what lies
+    behind the object fills the photos' borders more than anything else does)."""
+    ring = np.concatenate([images[:, 0], images[:, -1], images[:, :, 0], images[:, :, -1]], 1)
+    return np.median(ring.reshape(-1, 3), axis=0)
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+class _GridModel:
+    """The fitted parameters: raw density, colour logits, background logit, and the pruning mask."""
+
+    def __init__(self, shape, lo, hi, unit: float, shift: float, activation: str, background: np.ndarray,
+                 device: torch.device):
+        self.lo, self.hi, self.unit, self.shift, self.activation = lo, hi, unit, shift, activation
+        self.raw = torch.zeros(shape, device=device, requires_grad=True)
+        self.color_logit = torch.zeros((3, *shape), device=device, requires_grad=True)
+        start = torch.tensor(np.clip(background, 0.01, 0.99), dtype=torch.float32, device=device)
+        self.background_logit = torch.logit(start).requires_grad_()
+        self.keep = torch.ones(shape, dtype=torch.bool, device=device)
+        self.occupancy: nk.GridOccupancy | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.raw.shape)  # type: ignore[return-value]
+
+    @property
+    def step(self) -> float:
+        """Sample spacing: half the smallest voxel edge of the current level (the :class:`Grid` default)."""
+        return 0.5 * float(((self.hi - self.lo) / np.array(self.shape)).min())
+
+    def density(self) -> torch.Tensor:
+        act = F.softplus if self.activation == "softplus" else torch.exp
+        return act(self.raw + self.shift) / self.unit * self.keep
+
+    def color(self) -> torch.Tensor:
+        return torch.sigmoid(self.color_logit)
+
+    def background(self) -> torch.Tensor:
+        return torch.sigmoid(self.background_logit)
+
+    def prune(self, seen: torch.Tensor, below: float) -> None:
+        """Empty for good the voxels nobody sees and those below ``below`` (:func:`empty_below`); rebuild the
+        occupancy grid the march skips by."""
+        with torch.no_grad():
+            self.keep &= seen
+            if below > 0:
+                self.keep &= ~empty_below(self.density(), self.unit, below)
+            self.occupancy = nk.grid_occupancy(self.keep.float(), 0.0, OCCUPANCY_BLOCK)
+
+    def upsample(self, shape: tuple[int, int, int]) -> None:
+        """Trilinear up-sampling of the parameters to ``shape`` (voxel centres as the grid's convention,
+        ``align_corners=False``); a fine voxel is kept where any coarse voxel it interpolates is."""
+        def up(x: torch.Tensor) -> torch.Tensor:
+            lead = x.shape[:-3]
+            flat = x.detach().reshape(1, -1, *x.shape[-3:])
+            out = F.interpolate(flat, size=shape, mode="trilinear", align_corners=False)
+            return out.reshape(*lead, *shape).contiguous()
+
+        self.raw = up(self.raw).requires_grad_()
+        self.color_logit = up(self.color_logit).requires_grad_()
+        self.keep = up(self.keep.float()) > 0
+
+    def render_rays(self, origins, directions, near, backend) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(N, 3) RGB over the background, (N,) opacity, and the density rendered (for the priors)."""
+        density = self.density()
+        image, opacity = nk.grid_composite(density, self.color(), self.lo, self.hi, origins, directions, near,
+                                           math.inf, self.step, occupancy=self.occupancy, backend=backend)
+        rgb = image.T + (1 - opacity)[:, None] * self.background()
+        return rgb, opacity, density
+
+    @torch.no_grad()
+    def grid(self, camera: Camera, prune: float = 0.0) -> Grid:
+        """The model as a :class:`Grid` (the final grid: pruned once more below ``prune``)."""
+        density = self.density()
+        if prune > 0:
+            density = torch.where(empty_below(density, self.unit, prune), 0.0, density)
+        return Grid(density.contiguous(), self.color().contiguous(), self.lo, self.hi, camera, self.step,
+                    self.background().double().cpu().numpy())
+
+
+class _Rays:
+    """Every pixel of the training photos as a ray, drawn at random on the device."""
+
+    def __init__(self, scene: Scene, views: list[int], device: torch.device, seed: int):
+        self.images = torch.from_numpy(np.ascontiguousarray(scene.images[views])).to(device).view(-1, 3)
+        self.h, self.w = scene.size
+        # direction of pixel (u, v) of view i: Rᵀ K⁻¹ (u, v, 1)
+        world_from_pixel = np.stack([scene.cameras[i].R.T @ np.linalg.inv(scene.cameras[i].K) for i in views])
+        self.world_from_pixel = torch.tensor(world_from_pixel, dtype=torch.float32, device=device)
+        self.centres = torch.tensor(np.stack([scene.cameras[i].center for i in views]), dtype=torch.float32,
+                                    device=device)
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(seed)
+        self.device = device
+
+    def draw(self, n: int, jitter: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``n`` random rays: origins (n, 3), directions (n, 3), near (n,) offsets in ``[0, jitter)``, colours."""
+        index = torch.randint(self.images.shape[0], (n,), generator=self.generator, device=self.device)
+        view = index // (self.h * self.w)
+        pixel = index % (self.h * self.w)
+        uv1 = torch.stack([pixel % self.w, pixel // self.w, torch.ones_like(pixel)], 1).float()
+        directions = (self.world_from_pixel[view] @ uv1[:, :, None])[:, :, 0]
+        near = torch.rand(n, generator=self.generator, device=self.device) * jitter
+        return self.centres[view], directions.contiguous(), near, self.images[index]
+
+
+# ----------------------------------------------------------------------------- the fit
+
+
+def _progress(step: int, steps: int, seconds: float, limit: float) -> float:
+    """How far along the budget is: steps or seconds, whichever is further (0 .. 1)."""
+    by_steps = step / steps if steps else 1.0
+    return max(by_steps, seconds / limit if limit else 0.0)
+
+
+def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitConfig | None = None) -> FitResult:
+    """Fit a dense :class:`Grid` to the scene's photos (module docstring).
+
+    Args:
+        scene: the capture (images, cameras, near/far).
+        reference: the grid's reference camera (strokes default to it), index or name (default ``scene.reference``).
+        config: settings (defaults: :class:`GridFitConfig`).
+
+    Returns:
+        A :class:`nvos.fit.FitResult` whose ``volume`` is the :class:`Grid` on ``config.device``; held-out PSNR,
+        SSIM and fog share by view name; ``train_psnr`` over at most :data:`TRAIN_SCORE_VIEWS` training views.
+
+    Raises:
+        ValueError: bad settings, an unknown or held-out reference, fewer than two training views, a box that
+            holds no voxel a training camera sees.
+    """
+    config = config or GridFitConfig()
+    config.check()
+    config = resolve_budget(config)
+    ref = scene.reference if reference is None else scene.view(reference)
+    held = holdout_views(scene, ref, config.holdout)
+    train = [i for i in range(len(scene)) if i not in held]
+    if len(train) < 2:
+        raise ValueError(f"fitting needs at least two training views, got {len(train)} of {len(scene)} "
+                         f"({len(held)} held out)")
+    try:
+        device = torch.device(config.device)
+    except RuntimeError as e:
+        raise ValueError(f"unknown device {config.device!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' asked for, but torch sees no CUDA GPU here")
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    lo, hi = fit_box(scene, train, config.box)
+    fractions = upsample_fractions(config.upsample_at)
+    final = config.final_resolution()
+    shapes = [grid_shape(lo, hi, max(2, final >> (len(fractions) - k))) for k in range(len(fractions) + 1)]
+    unit = float(((hi - lo) / np.array(shapes[-1])).min())
+    # A ray across the longest edge crosses `final` voxels of edge `unit`: optical depth τ = act(shift)·final.
+    depth = -math.log1p(-config.init_opacity) / final
+    shift = math.log(math.expm1(depth)) if config.activation == "softplus" else math.log(depth)
+    model = _GridModel(shapes[0], lo, hi, unit, shift, config.activation, border_colour(scene.images[train]), device)
+    train_cams = [scene.cameras[i] for i in train]
+    model.prune(seen_voxels(train_cams, lo, hi, shapes[0], config.min_views, device), 0.0)
+    if not bool(model.keep.any()):
+        raise ValueError(f"no voxel of the box lo={lo.tolist()}, hi={hi.tolist()} is seen by {config.min_views} "
+                         "training cameras; pass another --box or lower --min-views")
+    rays = _Rays(scene, train, device, config.seed)
+    _sync(device)
+    timings["load"] = time.perf_counter() - t0
+
+    history: list[tuple[int, int, float, float]] = []
+    level, step, spent, t_eval = 0, 0, 0.0, 0.0
+    bar = tqdm(total=config.steps, desc="fit grid", unit="step", disable=not config.progress, leave=False)
+    opt = _optimizer(model, config, device)
+    t_opt = time.perf_counter()
+    n_rays = config.rays()
+    while True:
+        spent = time.perf_counter() - t_opt - t_eval
+        progress = _progress(step, config.steps, spent, config.time_limit)
+        if progress >= 1:
+            break
+        while level < len(fractions) and progress >= fractions[level]:
+            level = _next_level(model, shapes, level, train_cams, config, device)
+            opt = _optimizer(model, config, device)
+        for group, lr in zip(opt.param_groups, _rates(config), strict=True):
+            group["lr"] = lr * config.lr_decay ** progress
+        origins, directions, near, target = rays.draw(n_rays, model.step if config.jitter else 0.0)
+        rgb, _, _ = model.render_rays(origins, directions, near, config.backend)
+        opt.zero_grad(set_to_none=True)
+        F.mse_loss(rgb, target).backward()
+        add_total_variation_grad(model.raw, config.tv_density)
+        add_total_variation_grad(model.color_logit, config.tv_color)
+        opt.step()
+        step += 1
+        bar.update(1)
+        if config.eval_every and step % config.eval_every == 0:
+            t = time.perf_counter()
+            views = held or train[:1]
+            grid = model.grid(scene.cameras[ref])
+            score = float(np.mean([_psnr(grid, scene, v, config.backend) for v in views]))
+            history.append((step, level, spent, score))
+            bar.set_postfix_str(f"{'x'.join(map(str, model.shape))} {'held-out' if held else 'train'} "
+                                f"PSNR {score:.2f} dB")
+            t_eval += time.perf_counter() - t
+    bar.close()
+    while level < len(fractions):  # the budget ran out early: the result still has the final resolution
+        level = _next_level(model, shapes, level, train_cams, config, device)
+    _sync(device)
+    timings["optimise"] = time.perf_counter() - t_opt
+
+    t = time.perf_counter()
+    grid = model.grid(scene.cameras[ref], config.prune_below)
+    heldout, heldout_ssim, heldout_fog = score_views(grid, scene, held, backend=config.backend)
+    scored = [train[int(k)] for k in np.unique(np.linspace(0, len(train) - 1, min(TRAIN_SCORE_VIEWS, len(train))
+                                                           ).round().astype(int))]
+    train_psnr = float(np.mean([_psnr(grid, scene, i, config.backend) for i in scored]))
+    timings["score"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    info: dict[str, Any] = dict(
+        reference=scene.names[ref], holdout=[scene.names[i] for i in held], box=[lo.tolist(), hi.tolist()],
+        shape=list(grid.shape), levels=[list(s) for s in shapes], steps=step, time_limit=config.time_limit,
+        optimise_seconds=spent, rays_per_step=n_rays, train_views=len(train),
+        train_scored=[scene.names[i] for i in scored], kept=float((grid.density > 0).float().mean()),
+        background=grid.background.tolist(), device=str(device))
+    if device.type == "cuda":
+        info["peak_cuda_bytes"] = int(torch.cuda.max_memory_allocated(device))
+    return FitResult(grid, heldout, train_psnr, heldout_ssim, heldout_fog, history, timings, info)
+
+
+def _rates(config: GridFitConfig) -> tuple[float, float, float]:
+    return config.lr_density, config.lr_color, config.lr_background
+
+
+def _optimizer(model: _GridModel, config: GridFitConfig, device: torch.device) -> torch.optim.Adam:
+    params = [{"params": [p], "lr": lr}
+              for p, lr in zip((model.raw, model.color_logit, model.background_logit), _rates(config), strict=True)]
+    return torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")
+
+
+def _next_level(model: _GridModel, shapes, level: int, cameras: list[Camera], config: GridFitConfig,
+                device: torch.device) -> int:
+    """Up-sample the model to the next level's shape and prune it there; the next level's index."""
+    level += 1
+    model.upsample(shapes[level])
+    model.prune(seen_voxels(cameras, model.lo, model.hi, shapes[level], config.min_views, device), config.prune_below)
+    return level
+
+
+def _psnr(grid: Grid, scene: Scene, view: int, backend: str | None) -> float:
+    image = grid.render(scene.cameras[view], backend=backend)[0].clamp(0, 1)
+    return psnr(image.cpu().numpy().transpose(1, 2, 0), scene.images[view])
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def grid_options() -> list[str]:
+    """The :class:`GridFitConfig` fields that :class:`nvos.fit.FitConfig` lacks (the grid's own CLI flags)."""
+    from .fit import FitConfig
+
+    shared = {f.name for f in fields(FitConfig)}
+    return [f.name for f in fields(GridFitConfig) if f.name not in shared]
+
+
+__all__ = ["GridFitConfig", "add_total_variation_grad", "border_colour", "camera_box", "empty_below", "fit_box",
+           "fit_grid", "grid_options", "grid_shape", "parse_box", "seen_voxels", "total_variation",
+           "upsample_fractions"]

@@ -1,0 +1,250 @@
+"""Dense grid fitting (`nvos.fit_grid`): a coloured ball seen by a ring of cameras, rendered through a ground-truth
+:class:`Grid`, fitted back; priors, pruning, the box, clear errors, the CLI.
+
+Measured on the 2-core dev CPU (Taichi CPU), the ball scene below (12 views of 24×32, one held out), the fit
+:data:`FAST` (16³ on the box [-1, 1]³, 1024 rays a step, 100 steps, ~3 s): held-out PSNR 19.9 dB at the start (the
+background colour started at the photos' border colour), 19.7 dB for the training photos' mean colour,
+24.5 dB fitted; voxels inside the ball 9× as opaque as those outside. The bounds leave ~1.5 dB and 3.6× of
+slack.
+"""
+
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from nvos.camera import Camera, look_at
+from nvos.cli import main
+from nvos.fit import FitConfig, budget_line, resolve_budget
+from nvos.fit_grid import (
+    GridFitConfig,
+    add_total_variation_grad,
+    border_colour,
+    camera_box,
+    empty_below,
+    fit_box,
+    fit_grid,
+    grid_options,
+    grid_shape,
+    seen_voxels,
+    total_variation,
+)
+from nvos.metrics import psnr
+from nvos.scene import Scene
+from nvos.volumes import Grid
+
+BACKGROUND = np.array([0.2, 0.3, 0.4])
+#: a quick fit of the ball scene (module docstring)
+FAST = dict(resolution=16, rays_per_step=1024, steps=100, box="-1,-1,-1,1,1,1", eval_every=0, progress=False,
+            time_limit=0)
+#: the recovery bound over the flat-colour baseline (module docstring)
+MIN_GAIN_OVER_FLAT = 3.0
+
+
+def ball_grid(n: int = 24) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor]:
+    """A ball of radius 0.6, slightly off centre, colour varying along x, y, z, in the box [-1, 1]³."""
+    lo, hi = np.full(3, -1.0), np.full(3, 1.0)
+    c = (np.arange(n) + 0.5) / n * 2 - 1
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    r = np.sqrt((x - 0.1) ** 2 + y**2 + (z + 0.05) ** 2)
+    density = np.where(r < 0.6, 30.0, 0.0).astype(np.float32)
+    color = np.clip(np.stack([0.5 + 0.4 * x, 0.5 + 0.4 * y, 0.5 - 0.4 * z]), 0, 1).astype(np.float32)
+    return lo, hi, torch.from_numpy(density), torch.from_numpy(color)
+
+
+@pytest.fixture(scope="module")
+def ball():
+    """(scene, ground-truth grid): 12 cameras on a wavy ring of radius 3 looking at the ball, 24×32 pixels."""
+    lo, hi, density, color = ball_grid()
+    h, w = 24, 32
+    K = np.array([[1.3 * w, 0, (w - 1) / 2], [0, 1.3 * w, (h - 1) / 2], [0, 0, 1.0]])
+    cams = []
+    for k in range(12):
+        a = 2 * np.pi * k / 12
+        R, t = look_at(np.array([3 * np.cos(a), 0.8 * np.sin(3 * a), 3 * np.sin(a)]), np.zeros(3),
+                       np.array([0.0, -1.0, 0.0]))
+        cams.append(Camera(K, R, t, w, h))
+    gt = Grid(density, color, lo, hi, cams[0], background=BACKGROUND)
+    images = np.stack([gt.render(c)[0].clamp(0, 1).numpy().transpose(1, 2, 0) for c in cams]).astype(np.float32)
+    return Scene(images, cams, 2.0, 4.0, reference=0, test=5), gt
+
+
+@pytest.fixture(scope="module")
+def fitted(ball):
+    return fit_grid(ball[0], None, GridFitConfig(**FAST))
+
+
+def flat_psnr(scene: Scene) -> float:
+    """PSNR of the test view painted in the training photos' mean colour."""
+    train = [i for i in range(len(scene)) if i != scene.test]
+    mean = scene.images[train].mean((0, 1, 2))
+    return psnr(np.broadcast_to(mean, scene.images[scene.test].shape), scene.images[scene.test])
+
+
+def test_fit_improves_on_the_start_and_on_a_flat_colour(ball, fitted):
+    scene, _ = ball
+    start = fit_grid(scene, None, GridFitConfig(**{**FAST, "steps": 0}))
+    name = scene.names[scene.test]
+    assert list(fitted.heldout_psnr) == [name]
+    assert fitted.heldout_psnr[name] > start.heldout_psnr[name] + 3
+    assert fitted.heldout_psnr[name] > flat_psnr(scene) + MIN_GAIN_OVER_FLAT
+    assert fitted.train_psnr > fitted.heldout_psnr[name] - 3
+    assert 0 <= fitted.heldout_fog[name] <= 1 and 0 < fitted.heldout_ssim[name] <= 1
+    grid = fitted.volume
+    assert isinstance(grid, Grid) and grid.shape == (16, 16, 16) and start.volume.shape == (16, 16, 16)
+    assert np.abs(grid.background - BACKGROUND).max() < 0.1  # the learnt background colour
+    assert fitted.info["levels"] == [[4, 4, 4], [8, 8, 8], [16, 16, 16]] and fitted.info["steps"] == 100
+
+
+def test_fitted_density_sits_on_the_ball(ball, fitted):
+    """The fit puts its opacity into the true ball: voxels inside are several times as opaque as those outside."""
+    _, gt = ball
+    grid = fitted.volume
+    truth = torch.nn.functional.interpolate(gt.density[None, None], size=grid.shape, mode="trilinear")[0, 0] > 1
+    assert float(grid.alpha[truth].mean()) > 2.5 * float(grid.alpha[~truth].mean())
+
+
+def test_total_variation_lowers_a_noise_measure(ball):
+    scene, _ = ball
+    config = dict(FAST, steps=60, upsample_at="")
+    plain = fit_grid(scene, None, GridFitConfig(**config, tv_density=0.0, tv_color=0.0))
+    smooth = fit_grid(scene, None, GridFitConfig(**config, tv_density=1e-4, tv_color=1e-4))
+    for name in ("color", "density"):  # measured: 4.90 -> 0.35 and 2.34 -> 0.82
+        assert float(total_variation(getattr(smooth.volume, name))) < 0.5 * float(total_variation(
+            getattr(plain.volume, name)))
+    view = scene.names[scene.test]
+    assert smooth.heldout_psnr[view] > plain.heldout_psnr[view] - 1.5  # measured: 24.1 -> 23.6 dB
+
+
+def test_total_variation_gradient_is_added_as_autograd_would():
+    x = (torch.randn(3, 5, 6, 7, generator=torch.Generator().manual_seed(0)) * 0.8).requires_grad_()
+    (0.3 * total_variation(x)).backward()
+    expected, x.grad = x.grad.clone(), None
+    add_total_variation_grad(x, 0.3)
+    torch.testing.assert_close(x.grad, expected)
+
+
+def test_total_variation_is_the_same_prior_at_every_resolution():
+    """A smooth field sampled at two resolutions has (nearly) the same prior; a constant has none."""
+    def ramp(n: int) -> torch.Tensor:
+        c = (torch.arange(n) + 0.5) / n
+        return (0.3 * c).view(n, 1, 1).expand(n, n, n).contiguous()
+
+    assert float(total_variation(torch.ones(8, 8, 8))) == 0
+    coarse, fine = float(total_variation(ramp(16))), float(total_variation(ramp(64)))
+    assert coarse == pytest.approx(fine, rel=0.1) and coarse == pytest.approx(0.5 * 0.3**2, rel=0.1)
+
+
+def test_pruning_leaves_renderings_within_its_bound(ball):
+    """A faint fog added to the true ball is exactly what pruning removes: the renderings go back to the clean
+    grid's, having moved by no more than the bound of :func:`empty_below`."""
+    scene, gt = ball
+    unit, below = float(gt.edge.min()), 1e-3
+    fog = -np.log1p(-2e-4) / unit  # every voxel 2e-4 opaque
+    foggy = Grid(gt.density + fog, gt.color, gt.lo, gt.hi, gt.camera, gt.step, gt.background)
+    empty = empty_below(foggy.density, unit, below)
+    assert empty.any() and not empty.all()
+    pruned = Grid(torch.where(empty, 0.0, foggy.density), gt.color, gt.lo, gt.hi, gt.camera, gt.step, gt.background)
+    longest = float(np.linalg.norm(gt.hi - gt.lo))  # no ray runs longer through the box
+    bound = 2 * (1 - np.exp(np.log1p(-below) / unit * longest))
+    for cam in scene.cameras[:4]:
+        a, b = foggy.render(cam)[0], pruned.render(cam)[0]
+        assert 1e-4 < float((a - b).abs().max()) <= bound
+        torch.testing.assert_close(b, gt.render(cam)[0], atol=1e-4, rtol=0)  # the fog left inside the ball
+
+
+def test_pruning_in_the_fit_empties_space_and_keeps_the_picture(ball):
+    scene, _ = ball
+    config = dict(FAST, steps=80)
+    keep_all = fit_grid(scene, None, GridFitConfig(**config, prune_below=0.0))
+    pruned = fit_grid(scene, None, GridFitConfig(**config, prune_below=0.01))
+    assert pruned.info["kept"] < 0.7 * keep_all.info["kept"]
+    name = scene.names[scene.test]
+    assert pruned.heldout_psnr[name] > keep_all.heldout_psnr[name] - 1.5
+
+
+def test_box_from_the_cameras_holds_all_the_content(ball):
+    scene, gt = ball
+    lo, hi = camera_box(scene.cameras, scene.near, scene.far)
+    content = gt.world_points(torch.nonzero(gt.density > 0).numpy())
+    assert (content >= lo).all() and (content <= hi).all()
+    assert np.allclose(fit_box(scene, list(range(len(scene)))), (lo, hi))
+    # every training camera sees each voxel of the ball
+    seen = seen_voxels(scene.cameras, lo, hi, grid_shape(lo, hi, 16), min_views=len(scene))
+    inside = grid_shape(lo, hi, 16)
+    centre = tuple(int(np.floor((0 - lo[a]) / (hi[a] - lo[a]) * inside[a])) for a in range(3))
+    assert seen[centre]
+    assert np.allclose(fit_box(scene, [0], "-1,-2,-3,1,2,3"), (np.array([-1.0, -2, -3]), np.array([1.0, 2, 3])))
+
+
+def test_background_starts_at_the_photos_border_colour(ball):
+    assert np.allclose(border_colour(ball[0].images), BACKGROUND, atol=0.02)
+
+
+def test_grid_shape_keeps_voxels_cubic():
+    assert grid_shape(np.zeros(3), np.array([2.0, 1.0, 0.5]), 16) == (16, 8, 4)
+
+
+def test_fit_runs_with_exp_activation_and_every8_holdout(ball):
+    scene, _ = ball
+    result = fit_grid(scene, 1, GridFitConfig(**{**FAST, "steps": 20, "activation": "exp", "holdout": "every8",
+                                                 "jitter": False}))
+    assert list(result.heldout_psnr) == [scene.names[0], scene.names[8]]
+    assert result.info["reference"] == scene.names[1]
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(box="1,0,0,0,1,1"), "box needs x0 < x1"),
+    (dict(box="0,0,0,1,1"), "box must be six numbers"),
+    (dict(resolution=3), "resolution must be >= 4"),
+    (dict(resolution=4, upsample_at="0.1,0.2,0.3"), "cannot be halved"),
+    (dict(upsample_at="0.5,0.2"), "upsample_at must be increasing"),
+    (dict(preset="huge"), "preset must be one of"),
+    (dict(activation="relu"), "activation must be one of"),
+    (dict(init_opacity=1.0), "init_opacity must be in"),
+    (dict(prune_below=1.0), "prune_below must be in"),
+    (dict(lr_decay=0.0), "lr_decay must be in"),
+    (dict(holdout="every1"), "everyN"),
+    (dict(box="0,20,0,1,21,1"), "no voxel of the box"),
+])
+def test_bad_inputs_are_clear_errors(ball, change, message):
+    with pytest.raises(ValueError, match=message):
+        fit_grid(ball[0], None, GridFitConfig(**{**FAST, "steps": 1, **change}))
+
+
+def test_presets_and_budget():
+    assert GridFitConfig().final_resolution() == 160 and GridFitConfig().rays() == 4096
+    assert GridFitConfig(preset="paper").final_resolution() == 512 and GridFitConfig(preset="paper").rays() == 8192
+    assert GridFitConfig(preset="paper", resolution=64).final_resolution() == 64
+    assert resolve_budget(GridFitConfig()).time_limit == 300 and resolve_budget(GridFitConfig(device="cuda")
+                                                                                 ).time_limit == 0
+    assert "3000 steps or 300 s on cpu" in budget_line(GridFitConfig())
+
+
+def test_options_named_like_the_mpi_fits_mean_the_same():
+    """`nvos fit` gives a field of both configs one flag: its default must be the same in both."""
+    mpi = {f.name: f.default for f in fields(FitConfig)}
+    grid = {f.name: f.default for f in fields(GridFitConfig)}
+    shared = set(mpi) & set(grid)
+    assert {"holdout", "steps", "time_limit", "device", "seed"} <= shared
+    assert {k: mpi[k] for k in shared} == {k: grid[k] for k in shared}
+    assert set(grid_options()) == set(grid) - shared
+
+
+def test_cli_fit_grid_writes_a_grid(tmp_path, capsys):
+    out = tmp_path / "g.npz"
+    args = ["fit", "synthetic:easy:tiny", "--volume", "grid", "--steps", "4", "--resolution", "8",
+            "--rays-per-step", "256", "--no-progress", "--time-limit", "0", "--out", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "fit budget: 4 steps" in text and "fitted grid" in text and "wrote" in text
+    grid = Grid.load(out)
+    assert max(grid.shape) == 8
+
+
+def test_cli_fit_flags_of_the_other_kind_are_clear_errors(tmp_path, capsys):
+    assert main(["fit", "synthetic:easy:tiny", "--resolution", "8", "--no-progress"]) == 2
+    assert "--resolution apply only to --volume grid" in capsys.readouterr().err
+    assert main(["fit", "synthetic:easy:tiny", "--volume", "grid", "--planes", "8", "--no-progress"]) == 2
+    assert "--planes apply only to --volume mpi" in capsys.readouterr().err
