@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -654,35 +654,65 @@ def load_fit_scene(spec: str, scale: float = 1.0) -> Scene:
 
 
 def register(subparsers) -> None:
-    """Add ``nvos fit`` to the CLI."""
+    """Add ``nvos fit`` to the CLI (``--volume mpi``, the default, or ``grid``: :mod:`nvos.fit_grid`)."""
     from .config import add_options, from_args
+    from .fit_grid import GridFitConfig, fit_grid, grid_options
 
     p = subparsers.add_parser(
-        "fit", help="fit an MPI to a capture's photos",
+        "fit", help="fit an MPI (or, --volume grid, a dense grid) to a capture's photos",
         description="Fit a multiplane image (MPI) in a reference view to the photos of a capture by gradient descent "
                     "through the differentiable compositing kernel, started from a plane-sweep cost volume and "
                     "refined coarse to fine. Shows held-out PSNR on the progress bar and writes the MPI (.npz) to "
-                    "--out.")
+                    "--out. With --volume grid it fits a dense density + colour grid on a world-space box instead "
+                    "(for captures around an object; the grid options below).")
     p.add_argument("scene", metavar="SCENE", help="capture folder (LLFF poses_bounds.npy, IDR cameras_sphere.npz, "
                                                   "NeRF transforms.json) or synthetic:PRESET[:SIZE[:SEED]]")
+    p.add_argument("--volume", choices=("mpi", "grid"), default="mpi",
+                   help="what to fit: an MPI in the reference view, or a dense grid on a world box (default: mpi)")
     p.add_argument("--ref", default=None, help="reference view, index or name (default: the scene's reference)")
     p.add_argument("--scale", type=float, default=1.0, help="image scale for loading the capture (default: 1.0)")
-    p.add_argument("--out", default="mpi.npz", help="output MPI file (default: mpi.npz)")
+    p.add_argument("--out", default=None, help="output volume file (default: mpi.npz; grid.npz with --volume grid)")
     add_options(p, FitConfig)
+    grid_only = grid_options()
+    add_options(p.add_argument_group("grid options (with --volume grid; the options above named in both apply "
+                                     "to both)"), GridFitConfig, skip=tuple(f.name for f in fields(GridFitConfig)
+                                                                            if f.name not in grid_only))
+    mpi_only = [f.name for f in fields(FitConfig) if f.name not in {g.name for g in fields(GridFitConfig)}]
+
+    def stray(args, names: list[str], cls: type, kind: str) -> None:
+        """A flag of the other kind set away from its default is a mistake, not something to ignore."""
+        defaults = {f.name: f.default for f in fields(cls)}
+        given = [n for n in names if getattr(args, n) != defaults[n]]
+        if given:
+            flags = ", ".join("--" + n.replace("_", "-") for n in given)
+            raise ValueError(f"{flags} apply only to --volume {kind}, not --volume {args.volume}")
 
     def run(args) -> int:
-        config = from_args(FitConfig, args)
+        out = args.out or f"{args.volume}.npz"
+        if args.volume == "grid":
+            stray(args, mpi_only, FitConfig, "mpi")
+            config = from_args(GridFitConfig, args)
+            fit_fn = fit_grid
+        else:
+            stray(args, grid_only, GridFitConfig, "grid")
+            config = from_args(FitConfig, args)
+            fit_fn = fit
         config.check()
         scene = load_fit_scene(args.scene, args.scale)
         print(budget_line(config), flush=True)
-        result = fit(scene, args.ref, config)
-        result.volume.save(args.out)
+        result = fit_fn(scene, args.ref, config)
+        result.volume.save(out)
         scores = "  ".join(f"{k} {v:.2f} dB (SSIM {result.heldout_ssim[k]:.3f}, fog {result.heldout_fog[k]:.2f})"
                            for k, v in result.heldout_psnr.items()) or "none held out"
-        d, hh, ww = result.volume.shape
-        print(f"fitted {d} planes x {hh}x{ww} (margin {result.info['margin']}) in {result.timings['total']:.1f} s, "
-              f"{result.info['steps']} steps; held-out PSNR: {scores}; train PSNR {result.train_psnr:.2f} dB")
-        print(f"wrote {args.out}")
+        if args.volume == "grid":
+            lo, hi = (", ".join(f"{c:.3g}" for c in corner) for corner in result.info["box"])
+            what = f"grid {'x'.join(map(str, result.volume.shape))} on the box ({lo}) .. ({hi})"
+        else:
+            d, hh, ww = result.volume.shape
+            what = f"{d} planes x {hh}x{ww} (margin {result.info['margin']})"
+        print(f"fitted {what} in {result.timings['total']:.1f} s, {result.info['steps']} steps; held-out PSNR: "
+              f"{scores}; train PSNR {result.train_psnr:.2f} dB")
+        print(f"wrote {out}")
         return 0
 
     p.set_defaults(run=run)
