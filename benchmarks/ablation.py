@@ -1,7 +1,7 @@
 """The paper's Table 3 feature ablation on nvos's synthetic presets.
 
 Rows (as in the NVOS paper, Table 3): w/o MVS, w/o IBR, w/o XYZ, w/o post-processing, full
-(``mvs,ibr,xyz`` + graph cut). For every preset of ``nvos.synthetic.PRESETS`` at ``--size``,
+(``mvs,ibr,xyz`` + graph cut). For every preset of ``nvos.synthetic.FORWARD_PRESETS`` at ``--size``,
 one scene, ``--seeds`` generated scribble sets on the reference view; each row is scored on
 the held-out test view (IoU, Acc; NVOS protocol) and the table gives mean ± std over seeds.
 ``v_MVS`` is built once per scene with the MVSNeRF checkpoint (``--mvs-weights``, else
@@ -37,7 +37,7 @@ from nvos.mvs import mvs_volume
 from nvos.networks import load_mvs_network, resolve_weights
 from nvos.scribbles import generate_scribbles
 from nvos.select import SelectConfig, select
-from nvos.synthetic import PRESETS, make_scene
+from nvos.synthetic import FORWARD_PRESETS, make_scene
 
 ROWS = [  # name, features, post-processing, cost-volume planes (None: the MPI's)
     ("w/o MVS", "ibr,xyz", True, None),
@@ -54,7 +54,8 @@ EXTRA_ROWS = [
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--presets", default=",".join(PRESETS), help="comma-separated synthetic presets")
+    p.add_argument("--presets", default=",".join(FORWARD_PRESETS),
+                   help="comma-separated synthetic presets (v_MVS lies on an MPI's planes: the forward-facing ones)")
     p.add_argument("--size", default="default", help="synthetic size: tiny, small, default, or HxWxPLANESxOFFSET")
     p.add_argument("--seeds", default="0,1,2", help="scribble seeds")
     p.add_argument("--scene-seed", type=int, default=0)

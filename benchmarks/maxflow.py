@@ -161,8 +161,8 @@ def main(argv=None):
         if size.startswith("synthetic:"):
             from nvos.synthetic import SIZES as SYNTHETIC_SIZES
 
-            h, w, d, off = SYNTHETIC_SIZES[size.split(":", 1)[1]]
-            shape = (d, h + 2 * off, w + 2 * off)
+            syn = SYNTHETIC_SIZES[size.split(":", 1)[1]]
+            shape = (syn.planes, syn.height + 2 * syn.offset, syn.width + 2 * syn.offset)
         else:
             shape = SIZES[size] if size in SIZES else tuple(int(v) for v in size.split("x"))
         n = shape[0] * shape[1] * shape[2]

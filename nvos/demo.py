@@ -52,7 +52,8 @@ def write_view_pictures(out: Path, prefix: str, image, gt_mask, mask, cutout) ->
 
 def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
              mvs_config: MVSConfig | None = None) -> dict[str, Any]:
-    """Generate the scene, scribble on the reference view, select, score the test view, write files.
+    """Generate the scene, scribble on the reference view, select in its exact volume (an MPI, or
+    ``orbit``'s grid), score the test view, write files.
 
     With ``mvs`` among the features, ``v_MVS`` is built from the capture (:mod:`nvos.mvs`); without
     MVSNeRF weights it is dropped with a warning, and ``metrics.json`` lists the features used.
@@ -68,11 +69,12 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
     ref, test = scene.reference, scene.test
     scribbles = generate_scribbles(scene.object_mask(ref), config.scribble_seed, view=ref,
                                    style=config.scribble_style)
-    mpi = scene.gt_volume.to(config.device)
-    features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), mpi, scene.images,
-                                                scene.cameras, ref, backend=select_config.backend)
+    volume = scene.gt_volume.to(config.device)  # the exact volume: an MPI, or orbit's grid
+    features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), volume,
+                                                scene.images, scene.cameras, ref, backend=select_config.backend)
     select_config = replace(select_config, features=features)
-    selection = select(mpi, scribbles, scene.cameras[ref], select_config, mvs=mvs, photos=scene.photos(without=test))
+    selection = select(volume, scribbles, scene.cameras[ref], select_config, mvs=mvs,
+                       photos=scene.photos(without=test))
     metrics, mask, cutout = evaluate_view(selection, scene.images[test], scene.object_mask(test), scene.cameras[test],
                                           backend=select_config.backend)
     ref_metrics, ref_mask, ref_cutout = evaluate_view(selection, scene.images[ref], scene.object_mask(ref),
@@ -82,6 +84,7 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
         "reference_view": {"index": ref, "name": scene.names[ref], **ref_metrics},
         "test_view": {"index": test, "name": scene.names[test]},
         "preset": config.preset, "size": config.size, "device": config.device,
+        "volume": {"kind": volume.kind, "shape": list(volume.shape)},
         "features": selection.info["features"], **mvs_info, "postprocess": select_config.postprocess,
         "timings": {"scene": t_scene, **selection.info["timings"], "total": time.perf_counter() - t0},
         "selection": {k: selection.info[k] for k in ("train", "scribble_voxels", "selected_voxels",

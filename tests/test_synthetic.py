@@ -1,14 +1,14 @@
-"""The synthetic generator's ground truth is self-consistent."""
+"""The synthetic generator's ground truth is self-consistent (forward-facing presets; orbit: test_orbit.py)."""
 
 import numpy as np
 import pytest
 import torch
 
 from nvos.metrics import mask_metrics, psnr
-from nvos.synthetic import PRESETS, make_scene
+from nvos.synthetic import FORWARD_PRESETS, PRESETS, SIZES, Size, make_scene
 
 
-@pytest.fixture(scope="module", params=PRESETS)
+@pytest.fixture(scope="module", params=FORWARD_PRESETS)
 def scene(request):
     return make_scene(request.param, "tiny", seed=3)
 
@@ -73,6 +73,14 @@ def test_colour_alone_cannot_solve_it(scene):
     for others in (img[ids == 0], img[(ids != 0) & (ids != scene.target)]):
         dist = np.linalg.norm(target[:, None] - others[None], axis=2).min(1)
         assert (dist < 0.06).mean() > 0.8
+
+
+def test_presets_and_sizes():
+    assert PRESETS == (*FORWARD_PRESETS, "orbit")
+    assert all(isinstance(s, Size) and s.grid > 0 for s in SIZES.values())
+    a, b = make_scene("easy", "tiny"), make_scene("easy", tuple(SIZES["tiny"])[:4])  # a 4-tuple needs no grid
+    assert np.array_equal(a.images, b.images) and a.gt_volume.shape == b.gt_volume.shape
+    assert a.gt_mpi is a.gt_volume  # transitional: nvos.evaluate still reads it
 
 
 def test_unknown_preset_and_size_are_clear_errors():
