@@ -190,11 +190,6 @@ class SyntheticScene(Scene):
     preset: str = ""
     seed: int = 0
 
-    @property
-    def gt_mpi(self) -> MPI | None:  # transitional: nvos.evaluate still reads it
-        """:attr:`gt_volume` when it is an MPI (read-only; use :attr:`gt_volume`)."""
-        return self.gt_volume if isinstance(self.gt_volume, MPI) else None
-
     def object_mask(self, view: int, obj: int | None = None) -> np.ndarray:
         """(H, W) bool mask of object ``obj`` (default: the target) in ``view``."""
         return self.object_ids[view] == (self.target if obj is None else obj)

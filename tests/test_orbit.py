@@ -36,7 +36,6 @@ def test_layout(scene):
     assert len(scene) == n == 24 and scene.images.shape == (n, size.height, size.width, 3)
     assert isinstance(scene.gt_volume, Grid) and scene.gt_volume.shape == (size.grid,) * 3
     assert scene.gt_voxel_ids.shape == (size.grid,) * 3
-    assert scene.gt_mpi is None  # transitional: the MPI presets only
     assert scene.gt_volume.camera.same_as(scene.cameras[scene.reference])
     assert np.allclose(scene.gt_volume.lo, syn.ORBIT_BOX[0]) and np.allclose(scene.gt_volume.hi, syn.ORBIT_BOX[1])
     for view in (scene.reference, scene.test):

@@ -6,6 +6,7 @@ import torch
 
 from nvos.metrics import mask_metrics, psnr
 from nvos.synthetic import FORWARD_PRESETS, PRESETS, SIZES, Size, make_scene
+from nvos.volumes import MPI
 
 
 @pytest.fixture(scope="module", params=FORWARD_PRESETS)
@@ -80,7 +81,7 @@ def test_presets_and_sizes():
     assert all(isinstance(s, Size) and s.grid > 0 for s in SIZES.values())
     a, b = make_scene("easy", "tiny"), make_scene("easy", tuple(SIZES["tiny"])[:4])  # a 4-tuple needs no grid
     assert np.array_equal(a.images, b.images) and a.gt_volume.shape == b.gt_volume.shape
-    assert a.gt_mpi is a.gt_volume  # transitional: nvos.evaluate still reads it
+    assert isinstance(a.gt_volume, MPI) and not hasattr(a, "gt_mpi")  # gt_volume is the one name
 
 
 def test_unknown_preset_and_size_are_clear_errors():
