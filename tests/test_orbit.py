@@ -1,5 +1,6 @@
 """The 360° synthetic preset ``orbit``: its exact grid, cameras, photos and masks agree, and a selection works."""
 
+import json
 import math
 from dataclasses import replace
 
@@ -8,9 +9,10 @@ import pytest
 import torch
 
 from nvos import synthetic as syn
+from nvos.cli import main
 from nvos.metrics import mask_metrics
 from nvos.scribbles import generate_scribbles
-from nvos.select import SelectConfig, select
+from nvos.select import SelectConfig, Selection, select
 from nvos.synthetic import make_scene
 from nvos.volumes import Grid
 
@@ -158,3 +160,19 @@ def _volume(shape) -> float:
     if shape.kind == "box":
         return 8 * float(np.prod(shape.size))
     return math.pi * shape.size[0] ** 2 * 2 * shape.size[1]
+
+
+def test_demo_runs_on_orbit(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--preset", "orbit", "--size", "tiny", "--out", str(out), "--no-progress",
+                 "--max-steps", "150", "--refine-views", "2"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["volume"] == {"kind": "grid", "shape": [32, 32, 32]} and metrics["test_view"]["index"] == 3
+    assert metrics["reference_view"]["iou"] > 0.8 and 0 <= metrics["iou"] <= 1
+    for name in ("reference_scribbles", "test_overlay", "test_summary", "reference_summary"):
+        assert (out / f"{name}.png").stat().st_size > 100
+    assert isinstance(Selection.load(out / "selection.npz").volume, Grid)
+    # v_MVS lies on an MPI's planes: asking for it on the grid is a clear error
+    assert main(["demo", "--preset", "orbit", "--size", "tiny", "--out", str(out), "--no-progress",
+                 "--features", "ibr,mvs"]) == 2
+    assert "feature 'mvs' is built on an MPI's planes" in capsys.readouterr().err
