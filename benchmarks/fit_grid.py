@@ -9,7 +9,8 @@ NeRF, COLMAP) or ``synthetic:PRESET[:SIZE]``. Every option of ``nvos fit --volum
 ``nvos eval`` does.
 
 Prints one table row and writes JSON (commit, device, versions, settings, results); with
-``--pictures DIR`` also each held-out view's photo and rendering side by side as PNG.
+``--pictures DIR`` also each held-out view's photo, rendering and opacity side by side as PNG; with
+``--out FILE`` the fitted grid.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ def main() -> int:
     p.add_argument("--scale", type=float, default=0.25, help="image scale the capture is read at")
     p.add_argument("--ref", default=None, help="the grid's reference view (default: the scene's)")
     p.add_argument("--json", default=None)
-    p.add_argument("--pictures", default=None, help="folder for the held-out views' photo | rendering PNGs")
+    p.add_argument("--pictures", default=None, help="folder for the held-out views' photo | rendering | opacity PNGs")
+    p.add_argument("--out", default=None, help="also write the fitted grid (.npz) here")
     add_options(p, GridFitConfig)
     args = p.parse_args()
     config = from_args(GridFitConfig, args)
@@ -74,6 +76,8 @@ def main() -> int:
                                    heldout_psnr=result.heldout_psnr, heldout_ssim=result.heldout_ssim,
                                    heldout_fog=result.heldout_fog, timings=result.timings, info=info,
                                    history=result.history))
+    if args.out:
+        result.volume.save(args.out)
     if args.pictures:
         from nvos.io_utils import write_png
 
@@ -81,7 +85,9 @@ def main() -> int:
             i = scene.names.index(name)
             img = render_fitted(result.volume, scene.cameras[i], backend=config.backend)
             img = img.cpu().numpy().transpose(1, 2, 0)
-            write_png(Path(args.pictures) / f"{name}_photo_vs_grid.png", np.concatenate([scene.images[i], img], 1))
+            opacity = result.volume.render(scene.cameras[i], backend=config.backend)[1].cpu().numpy()
+            row = np.concatenate([scene.images[i], img, np.repeat(opacity[..., None], 3, 2)], 1)
+            write_png(Path(args.pictures) / f"{name}_photo_grid_opacity.png", row)
     return 0
 
 

@@ -4,7 +4,7 @@
 #   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
 #
 # NAMEs (default: all, in this order): kernels kernel_tuning gradient_conditioning maxflow mvs_features selection
-# fit_fern fit_ablation real_statue real_dtu corrections.
+# fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections.
 # Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
 #   BACKENDS  kernel backends timed beside the torch twin (default taichi,warp; Warp is optional)
 #   DATA      the shared data folder (default ../shared/data): fern, statue, DTU scan 24, the MVSNeRF weights
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 backends=${BACKENDS:-taichi,warp}
 data=${DATA:-../shared/data}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation real_statue real_dtu corrections)
+[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections)
 
 command_of() {
   case $1 in
@@ -35,6 +35,9 @@ command_of() {
     # each fit change on fern at 1008x756 and flower, the LLFF protocol (every 8th view held out), 120 s a fit
     fit_ablation) echo benchmarks/fit_ablation.py --paper --device cuda --data "$data" --scenes fern,flower \
                        --steps 100000 --time-limit 120 --out "$out/fit" ;;
+    # the dense grid fit (nvos fit --volume grid) on DTU scan 24 at 800x600, its test view held out, 180 s
+    fit_grid_dtu) echo benchmarks/fit_grid.py --scene "$data/dtu/scan24" --scale 0.5 --preset paper --device cuda \
+                       --holdout test --time-limit 180 --steps 1000000 --pictures "$out/fit_grid" ;;
     # selections on fitted volumes, every scribble style and method (fits cached under OUT_DIR/real/cache)
     real_statue) echo benchmarks/real_eval.py --paper --device cuda --data "$data" --scenes statue --out "$out/real" ;;
     real_dtu) echo benchmarks/real_eval.py --paper --device cuda --data "$data" --scenes dtu_scan24 --out "$out/real" ;;
@@ -48,7 +51,7 @@ command_of() {
 failed=0
 for name in "${names[@]}"; do
   if ! cmd=$(command_of "$name"); then
-    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation real_statue real_dtu corrections)" >&2
+    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections)" >&2
     failed=$((failed + 1))
     continue
   fi
