@@ -319,15 +319,30 @@ def refine(selection: Selection, lifted: Lifted, config: PostprocessConfig | Non
     return _minimise(terms, lifted, 1 - p, p, p, fixed_bg, selection.info)
 
 
-def connected_to_seeds(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
-    """(D, H, W) bool: ``labels`` restricted to their 6-connected components that hold a seed voxel
-    (``seeds`` (N, 3) indices (d, y, x), e.g. the foreground strokes'): a part of the selection that
-    no stroke reaches through selected voxels — a look-alike elsewhere in the scene — is dropped.
-    Labelled on the CPU within the selection's bounding box."""
+def connected_to_seeds(labels: torch.Tensor, seeds: torch.Tensor, solid: torch.Tensor | None = None,
+                       grow: int = 0) -> torch.Tensor:
+    """(*shape) bool: ``labels`` restricted to their 6-connected components that hold a seed voxel
+    (``seeds`` (N, 3) indices, e.g. the foreground strokes'): a part of the selection that no stroke
+    reaches through selected voxels — a look-alike elsewhere in the scene — is dropped. Labelled on the
+    CPU within the selection's bounding box.
+
+    ``solid`` (*shape) bool, optional: only these voxels join parts (a fitted volume's content, not the
+    faint fog it leaves between objects, which would join everything): the components are those of the
+    selected solid voxels, and a selected voxel that is not solid stays when it lies within ``grow``
+    6-steps (through selected voxels) of a kept component. When no seed is solid, ``solid`` is ignored.
+    """
     from scipy import ndimage
 
     if not labels.any() or len(seeds) == 0:
         return torch.zeros_like(labels)
+    if solid is not None:
+        core = connected_to_seeds(labels & solid, seeds)
+        if core.any():
+            if grow <= 0:
+                return core
+            six = ndimage.generate_binary_structure(3, 1)
+            kept = ndimage.binary_dilation(core.cpu().numpy(), six, iterations=grow, mask=labels.cpu().numpy())
+            return torch.from_numpy(kept).to(labels.device)
     nz = [torch.nonzero(labels.any(dim=dims)).flatten() for dims in ((1, 2), (0, 2), (0, 1))]
     box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in nz)
     components, _ = ndimage.label(labels[box].cpu().numpy())

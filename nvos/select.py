@@ -8,7 +8,9 @@
 3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
    are background: nothing there renders.
-5. Optional post-processing (graph cut), when available.
+5. Post-processing: the exact graph cut, then only the parts 6-connected to the foreground strokes'
+   voxels — through voxels of α ≥ ``connected_alpha``, so the faint fog a fit leaves between
+   objects joins nothing (fog within ``connected_grow`` steps of a kept part stays with it).
 6. With the capture's photos: multi-view refinement (:mod:`nvos.multiview`): the selection
    rendered into every stroked capture view and the views nearest them, refined against each
    photo (strokes definite), voted back into the voxels, and cut again.
@@ -70,6 +72,12 @@ class SelectConfig:
     cuda_graph: bool = option(True, "classifier training on a GPU: replay each step as one captured CUDA graph")
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
     connected: bool = option(True, "keep only the parts of the selection 6-connected to a foreground stroke's voxels")
+    connected_alpha: float = option(0.1, "connectivity after the first cut joins parts only through voxels of at "
+                                         "least this alpha (a fit's faint fog between objects does not; after the "
+                                         "multi-view refinement, through every selected voxel); 0: always through "
+                                         "every selected voxel")
+    connected_grow: int = option(2, "connectivity: selected voxels below connected_alpha stay within this many "
+                                    "6-steps of a kept part")
     refine_views: int = option(8, "multi-view refinement: capture views (the stroked ones and the nearest others) "
                                   "whose photos refine the selection when photos are given; 0: off")
     refine_band: float = option(0.15, "multi-view refinement: beyond this share of the image's short side around "
@@ -218,6 +226,7 @@ class Selector:
         self.terms = EnergyTerms(volume, self.postprocess_config, backend=self.config.backend)
         self.empty = volume.alpha < self.config.min_alpha  # empty voxels stay background: nothing there renders
         self.occupied = torch.nonzero(~self.empty.reshape(-1)).flatten()
+        self.solid = volume.alpha >= self.config.connected_alpha if self.config.connected_alpha > 0 else None
         self._surfaces: list[tuple[Camera, torch.Tensor]] = []
         self._operators: list[tuple[Camera, RenderingOperator]] = []
         self._last: tuple[list[tuple[Camera, Scribbles]], VoxelMLP] | None = None
@@ -304,14 +313,15 @@ class Selector:
         )
         selection = Selection(volume, probability, probability > 0.5, info, strokes=strokes)
 
-        def clean() -> None:  # the graph cut, then only what the foreground strokes reach
+        def clean(solid: torch.Tensor | None) -> None:  # the graph cut, then only what the fg strokes reach
             if config.postprocess:
                 selection.labels = refine(selection, lifted, fixed_bg=self.empty, terms=self.terms)
             if config.connected:
-                selection.labels = connected_to_seeds(selection.labels, lifted.foreground)
+                selection.labels = connected_to_seeds(selection.labels, lifted.foreground, solid,
+                                                      config.connected_grow)
 
         if cleans:
-            clean()
+            clean(self.solid)
             t = stage("postprocess", t)
         if config.postprocess:
             info["postprocess"] = asdict(self.postprocess_config)
@@ -327,7 +337,7 @@ class Selector:
             info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum())}
             t = stage("multiview", t)
             if cleans:
-                clean()
+                clean(None)  # the votes put the label where the photos show it: through any voxel
                 t = stage("postprocess_multiview", t)
         stages.close()
         info["selected_voxels"] = int(selection.labels.sum())

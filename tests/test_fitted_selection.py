@@ -164,3 +164,20 @@ def test_select_refines_with_the_nearest_photos_and_says_so(scene, fitted):
     assert refined.info["multiview"]["views"] == 3 and "multiview" in refined.info["timings"]
     plain = select(fitted, strokes, camera, SelectConfig(progress=False))  # no photos: no refinement
     assert "multiview" not in plain.info and "multiview" not in plain.info["timings"]
+
+
+@pytest.mark.parametrize("preset", ["occlusion", "camouflage"])
+def test_fog_between_objects_does_not_carry_the_selection(preset):
+    """The exact volume with the faint fog a fit leaves in empty space (α = 0.02 everywhere): one short stroke
+    of each kind. Joined through the fog, the classifier's guess spreads to the other objects (measured: test
+    IoU 0.31 / 0.38); joined only through voxels of α ≥ 0.1, the stroked object alone (0.91 / 0.93)."""
+    from nvos.volumes import MPI
+
+    scene = make_scene(preset, "tiny")
+    gt = scene.gt_volume
+    foggy = MPI(torch.where(gt.alpha < 1e-3, torch.full_like(gt.alpha, 0.02), gt.alpha), gt.color, gt.depths,
+                gt.camera, gt.offset)
+    strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference, style="sparse")
+    through_fog = test_iou(scene, foggy, strokes, SelectConfig(progress=False, connected_alpha=0.0))
+    solid = test_iou(scene, foggy, strokes, SelectConfig(progress=False))
+    assert through_fog < 0.5 and solid >= 0.85, (through_fog, solid)

@@ -148,3 +148,24 @@ def test_connected_to_seeds_keeps_only_what_the_strokes_reach():
     assert kept[1:3, 2:5, 2:5].all() and int(kept.sum()) == 18
     assert not connected_to_seeds(labels, torch.tensor([[0, 0, 0]])).any()
     assert not connected_to_seeds(torch.zeros_like(labels), seeds).any()
+
+
+def test_connectivity_through_solid_voxels_only_is_not_fooled_by_fog():
+    """A fitted volume's faint fog between two objects joins them voxel by voxel; joining only through
+    voxels of real opacity keeps the stroked object, with the fog right around it."""
+    from nvos.postprocess import connected_to_seeds
+
+    alpha = torch.zeros((6, 10, 16))
+    alpha[1:4, 2:6, 1:5] = 0.8  # the stroked object
+    alpha[1:4, 2:6, 11:15] = 0.8  # another object
+    alpha[2, 3, 5:11] = 0.03  # fog between them
+    labels = alpha > 0
+    seeds = torch.tensor([[2, 3, 2]])
+    assert int(connected_to_seeds(labels, seeds).sum()) == int(labels.sum())  # through the fog: both objects
+    solid = alpha >= 0.1
+    for grow, fog_kept in ((0, 0), (2, 2)):
+        kept = connected_to_seeds(labels, seeds, solid, grow)
+        assert kept[1:4, 2:6, 1:5].all() and not kept[:, :, 11:].any()
+        assert int(kept[2, 3, 5:11].sum()) == fog_kept  # fog voxels within `grow` steps of the object stay
+    # a seed on fog alone: the plain rule
+    assert torch.equal(connected_to_seeds(labels, torch.tensor([[2, 3, 7]]), solid, 2), labels)
