@@ -96,8 +96,9 @@ def colour_distance_to_clusters(pixels: np.ndarray, samples: np.ndarray, cluster
 
 
 def lazy_snapping(image: np.ndarray, scribbles: Scribbles, config: BaselineConfig | None = None, *,
-                  backend: str | None = None) -> np.ndarray:
-    """(H, W) bool LazySnapping mask of an (H, W, 3) float image in [0, 1] (module docstring)."""
+                  backend: str | None = None, device: str | torch.device = "cpu") -> np.ndarray:
+    """(H, W) bool LazySnapping mask of an (H, W, 3) float image in [0, 1] (module docstring); the cut runs on
+    ``device`` (the volume's: a process's Taichi runs on one device)."""
     config = config or BaselineConfig()
     scribbles.check(image.shape[:2])
     h, w = image.shape[:2]
@@ -115,8 +116,8 @@ def lazy_snapping(image: np.ndarray, scribbles: Scribbles, config: BaselineConfi
         diff = img.diff(dim=axis)
         weight = config.smoothness * torch.exp(-(diff**2).sum(-1) / (2 * config.sigma**2))
         edges[axis + 1, 0].narrow(axis, 0, weight.shape[axis]).copy_(weight)
-    as_grid = lambda c: torch.from_numpy(c.reshape(1, h, w)).float()  # noqa: E731
-    labels, _, _ = solve(as_grid(cost_fg), as_grid(cost_bg), edges, backend=backend)
+    as_grid = lambda c: torch.from_numpy(c.reshape(1, h, w)).float().to(device)  # noqa: E731
+    labels, _, _ = solve(as_grid(cost_fg), as_grid(cost_bg), edges.to(device), backend=backend)
     return labels[0].cpu().numpy()
 
 
@@ -159,7 +160,7 @@ def run_baseline(name: str, volume: Volume, image: np.ndarray, scribbles: Scribb
     t0 = time.perf_counter()
     two_d: dict[str, Callable[[], np.ndarray]] = {
         "projected_scribbles": lambda: scribbles.positive,
-        "graph_cut_2d": lambda: lazy_snapping(image, scribbles, config, backend=backend),
+        "graph_cut_2d": lambda: lazy_snapping(image, scribbles, config, backend=backend, device=volume.device),
         "grabcut": lambda: grabcut(image, scribbles, config),
     }
     if name in two_d:
