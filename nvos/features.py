@@ -2,10 +2,11 @@
 
 - ``v_IBR``: the volume's own values ``[α, colour coefficients]`` (4 for an RGB MPI).
 - ``v_XYZ``: positional encoding of the voxel's normalised grid position
-  (:meth:`~nvos.volumes.Volume.normalised_positions`: grid axes 0, 1, 2 as z, y, x), 40 dims for
-  (x, y) (10 frequencies, sin and cos) and 16 for z (8 frequencies), as in the paper:
-  ``γ(p) = (sin(2⁰πp), cos(2⁰πp), …, sin(2^{L−1}πp), cos(2^{L−1}πp))``; for an MPI
-  ``x = u'/(W'−1)``, ``y = v'/(H'−1)``, ``z = d/(D−1)`` (plane index: uniform in disparity).
+  (:meth:`~nvos.volumes.Volume.normalised_positions`: grid axes 0, 1, 2 as z, y, x),
+  ``γ(p) = (sin(2⁰πp), cos(2⁰πp), …, sin(2^{L−1}πp), cos(2^{L−1}πp))`` with the volume's
+  :attr:`~nvos.volumes.Volume.position_frequencies` ``L``: for an MPI as in the paper, 40 dims for
+  (x, y) (10 frequencies, sin and cos) and 16 for z (8), ``x = u'/(W'−1)``, ``y = v'/(H'−1)``,
+  ``z = d/(D−1)`` (plane index: uniform in disparity).
 - ``v_MVS``: multi-view image features (a separate module; absent here means not used).
 
 Features are computed on the fly for any set of voxels, so inference over the whole volume
@@ -22,8 +23,6 @@ import torch
 from .volumes import Volume
 
 FEATURE_NAMES = ("mvs", "ibr", "xyz")
-XY_FREQUENCIES = 10
-Z_FREQUENCIES = 8
 
 
 def parse_features(spec: str | Sequence[str]) -> tuple[str, ...]:
@@ -72,7 +71,8 @@ class VoxelFeatures:
         if "ibr" in self.use:
             n += 1 + self.volume.color.shape[0]
         if "xyz" in self.use:
-            n += 4 * XY_FREQUENCIES + 2 * Z_FREQUENCIES
+            along, across = self.volume.position_frequencies
+            n += 2 * along + 4 * across
         return n
 
     def at(self, index: torch.Tensor) -> torch.Tensor:
@@ -90,8 +90,9 @@ class VoxelFeatures:
             parts.append(self.volume.color[:, d, y, x].T.float())
         if "xyz" in self.use:
             p = self.volume.normalised_positions(index)  # (N, 3) in [0, 1] per grid axis
-            parts.append(positional_encoding(p[:, [2, 1]], XY_FREQUENCIES))
-            parts.append(positional_encoding(p[:, :1], Z_FREQUENCIES))
+            along, across = self.volume.position_frequencies
+            parts.append(positional_encoding(p[:, [2, 1]], across))
+            parts.append(positional_encoding(p[:, :1], along))
         return torch.cat(parts, dim=1)
 
     def flat(self, flat_index: torch.Tensor) -> torch.Tensor:

@@ -43,6 +43,8 @@ class Volume(ABC):
 
     #: the ``volume`` tag of this kind's arrays (files, selections)
     kind: str = ""
+    #: frequencies of the classifier's positional encoding (``v_XYZ``) along grid axis 0 and along axes 1 and 2
+    position_frequencies: tuple[int, int] = (8, 10)
     alpha: torch.Tensor
     color: torch.Tensor
     camera: Camera

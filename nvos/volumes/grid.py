@@ -134,16 +134,34 @@ class Grid(Volume):
 
     def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
                        *, backend: str | None = None) -> torch.Tensor:
-        """:meth:`Volume.surface_voxels`: the voxel holding the ray's sample of largest weight (``weight``) or
-        the first sample after which ``T < gamma`` (``first-surface``)."""
+        """:meth:`Volume.surface_voxels`: ``weight``, the voxel carrying the largest share of the ray's rendering
+        weight (its samples' weights times their trilinear coefficients on it, summed: where the pixel's colour
+        comes from; the voxel around the sample of largest weight would often be the empty one just in front of
+        a crisp surface, where the interpolated density starts to rise); ``first-surface``, the voxel holding the
+        first sample after which ``T < gamma``."""
         if rule not in LIFT_RULES:
             raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
         origins, directions = self.rays(camera)
         march = nk.grid_march(self.density, self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
                               gamma=gamma, backend=backend)
-        depth = march.max_weight_depth if rule == "weight" else march.first_depth
-        hit = torch.isfinite(depth) & ((march.opacity >= min_opacity) if rule == "weight" else True)
-        voxel = self.voxel_of(origins + depth.nan_to_num(posinf=0.0)[:, None] * directions)
+        if rule == "first-surface":
+            depth = march.first_depth
+            voxel = self.voxel_of(origins + depth.nan_to_num(posinf=0.0)[:, None] * directions)
+            voxel[~torch.isfinite(depth)] = -1
+            return voxel.view(*camera.size, 3).cpu()
+        pixel, flat, weight, _ = self.samples(camera, min_weight=1e-4 * min_opacity)
+        n = int(np.prod(self.shape))
+        pairs, inverse = torch.unique(pixel * n + flat, return_inverse=True)  # (pixel, voxel) keys, sorted
+        total = torch.zeros(len(pairs), dtype=weight.dtype, device=weight.device).index_add_(0, inverse, weight)
+        ray = pairs // n
+        most = torch.zeros(len(origins), dtype=total.dtype, device=total.device).scatter_reduce(
+            0, ray, total, "amax", include_self=False)
+        top = total == most[ray]  # each ray's voxel of most weight (on an exact tie, either)
+        best = torch.full((len(origins),), -1, dtype=torch.long, device=weight.device)
+        best[ray[top]] = pairs[top] % n
+        hit = (march.opacity >= min_opacity) & (best >= 0)
+        h, w = self.shape[1:]
+        voxel = torch.stack([best // (h * w), best // w % h, best % w], dim=1)
         voxel[~hit] = -1
         return voxel.view(*camera.size, 3).cpu()
 
