@@ -20,9 +20,12 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    transparent, so no early surface hides what lies behind it).
 3. **Steps**: ``rays_per_step`` random pixels of all the training photos (drawn on the device:
    no host round trip a step), composited with jittered sample offsets, over the background;
-   loss = mean squared error + ``tv_density · TV(d) + tv_color · TV(k)`` on the whole grid every
-   step (:func:`total_variation`: Huber on neighbour differences, scaled by the grid size so
-   that a weight means the same prior at every resolution; its gradient added directly). Adam with a learning rate per
+   loss = mean squared error + ``opacity_entropy ·`` the rays' opacity entropy
+   (:func:`binary_entropy`, DVGO's ``weight_entropy_last``: a ray ends in the box or shows the
+   background, not a fog blended with it) + ``tv_density · TV(d) + tv_color · TV(k)`` on the
+   whole grid every step (:func:`total_variation`: Huber on neighbour differences, scaled by the
+   grid size so that a weight means the same prior at every resolution; its gradient added
+   directly). Adam with a learning rate per
    parameter, decayed exponentially to ``lr_decay`` × over the budget.
 4. **Coarse to fine**: the grid starts ``2^len(upsample_at)`` times coarser and doubles when the
    budget's progress (steps or seconds, whichever is further along) passes each fraction of
@@ -99,6 +102,8 @@ class GridFitConfig:
     tv_density: float = option(1e-5, "weight of the total-variation prior on the raw density (Huber of neighbour "
                                      "differences times the squared grid size: the same prior at every resolution)")
     tv_color: float = option(1e-6, "weight of the total-variation prior on the colour logits (as --tv-density)")
+    opacity_entropy: float = option(0.01, "weight of the binary entropy of each ray's opacity (DVGO's "
+                                          "weight_entropy_last): rays either end in the box or show the background")
     activation: str = option("softplus", "density activation of the raw density: 'softplus' (shifted, DVGO) or 'exp'")
     init_opacity: float = option(0.1, "opacity of a ray across the whole box at the start (DVGO's alpha_init)")
     prune_below: float = option(0.001, "voxels whose opacity over one voxel is below this are emptied for good at "
@@ -128,7 +133,7 @@ class GridFitConfig:
         if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
             raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
                              f"{self.time_limit}")
-        for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color"):
+        for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.lr_decay <= 1:
@@ -266,6 +271,13 @@ def voxel_centres(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int], d
             for a, n in enumerate(shape)]
 
 
+def binary_entropy(opacity: torch.Tensor) -> torch.Tensor:
+    """Mean binary entropy of ray opacities, ``−o log o − (1 − o) log(1 − o)``: 0 for rays that are fully
+    transparent or opaque, largest for half-transparent ones (a fog blending the background in)."""
+    o = opacity.clamp(1e-6, 1 - 1e-6)
+    return -(o * torch.log(o) + (1 - o) * torch.log1p(-o)).mean()
+
+
 def seen_voxels(cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int],
                 min_views: int = 1, device: str | torch.device = "cpu") -> torch.Tensor:
     """(X, Y, Z) bool: voxels whose centre at least ``min_views`` cameras see (in front of the camera, inside its
@@ -364,13 +376,11 @@ class _GridModel:
         self.color_logit = up(self.color_logit).requires_grad_()
         self.keep = up(self.keep.float()) > 0
 
-    def render_rays(self, origins, directions, near, backend) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(N, 3) RGB over the background, (N,) opacity, and the density rendered (for the priors)."""
-        density = self.density()
-        image, opacity = nk.grid_composite(density, self.color(), self.lo, self.hi, origins, directions, near,
+    def render_rays(self, origins, directions, near, backend) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, 3) RGB of the rays over the background and (N,) their opacity, differentiable in every parameter."""
+        image, opacity = nk.grid_composite(self.density(), self.color(), self.lo, self.hi, origins, directions, near,
                                            math.inf, self.step, occupancy=self.occupancy, backend=backend)
-        rgb = image.T + (1 - opacity)[:, None] * self.background()
-        return rgb, opacity, density
+        return image.T + (1 - opacity)[:, None] * self.background(), opacity
 
     @torch.no_grad()
     def grid(self, camera: Camera, prune: float = 0.0) -> Grid:
@@ -488,9 +498,12 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
         for group, lr in zip(opt.param_groups, _rates(config), strict=True):
             group["lr"] = lr * config.lr_decay ** progress
         origins, directions, near, target = rays.draw(n_rays, model.step if config.jitter else 0.0)
-        rgb, _, _ = model.render_rays(origins, directions, near, config.backend)
+        rgb, opacity = model.render_rays(origins, directions, near, config.backend)
+        loss = F.mse_loss(rgb, target)
+        if config.opacity_entropy:
+            loss = loss + config.opacity_entropy * binary_entropy(opacity)
         opt.zero_grad(set_to_none=True)
-        F.mse_loss(rgb, target).backward()
+        loss.backward()
         add_total_variation_grad(model.raw, config.tv_density)
         add_total_variation_grad(model.color_logit, config.tv_color)
         opt.step()
@@ -567,6 +580,6 @@ def grid_options() -> list[str]:
     return [f.name for f in fields(GridFitConfig) if f.name not in shared]
 
 
-__all__ = ["GridFitConfig", "add_total_variation_grad", "border_colour", "camera_box", "empty_below", "fit_box",
-           "fit_grid", "grid_options", "grid_shape", "parse_box", "seen_voxels", "total_variation",
+__all__ = ["GridFitConfig", "add_total_variation_grad", "binary_entropy", "border_colour", "camera_box", "empty_below",
+           "fit_box", "fit_grid", "grid_options", "grid_shape", "parse_box", "seen_voxels", "total_variation",
            "upsample_fractions"]

@@ -2,9 +2,9 @@
 :class:`Grid`, fitted back; priors, pruning, the box, clear errors, the CLI.
 
 Measured on the 2-core dev CPU (Taichi CPU), the ball scene below (12 views of 24×32, one held out), the fit
-:data:`FAST` (16³ on the box [-1, 1]³, 1024 rays a step, 100 steps, ~3 s): held-out PSNR 19.9 dB at the start (the
+:data:`FAST` (16³ on the box [-1, 1]³, 1024 rays a step, 100 steps, ~5 s): held-out PSNR 19.9 dB at the start (the
 background colour started at the photos' border colour), 19.7 dB for the training photos' mean colour,
-24.5 dB fitted; voxels inside the ball 9× as opaque as those outside. The bounds leave ~1.5 dB and 3.6× of
+24.2 dB fitted; voxels inside the ball 26× as opaque as those outside. The bounds leave ~1.3 dB and 10× of
 slack.
 """
 
@@ -20,6 +20,7 @@ from nvos.fit import FitConfig, budget_line, resolve_budget
 from nvos.fit_grid import (
     GridFitConfig,
     add_total_variation_grad,
+    binary_entropy,
     border_colour,
     camera_box,
     empty_below,
@@ -53,8 +54,7 @@ def ball_grid(n: int = 24) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.
     return lo, hi, torch.from_numpy(density), torch.from_numpy(color)
 
 
-@pytest.fixture(scope="module")
-def ball():
+def ball_scene() -> tuple[Scene, Grid]:
     """(scene, ground-truth grid): 12 cameras on a wavy ring of radius 3 looking at the ball, 24×32 pixels."""
     lo, hi, density, color = ball_grid()
     h, w = 24, 32
@@ -68,6 +68,11 @@ def ball():
     gt = Grid(density, color, lo, hi, cams[0], background=BACKGROUND)
     images = np.stack([gt.render(c)[0].clamp(0, 1).numpy().transpose(1, 2, 0) for c in cams]).astype(np.float32)
     return Scene(images, cams, 2.0, 4.0, reference=0, test=5), gt
+
+
+@pytest.fixture(scope="module")
+def ball():
+    return ball_scene()
 
 
 @pytest.fixture(scope="module")
@@ -98,11 +103,11 @@ def test_fit_improves_on_the_start_and_on_a_flat_colour(ball, fitted):
 
 
 def test_fitted_density_sits_on_the_ball(ball, fitted):
-    """The fit puts its opacity into the true ball: voxels inside are several times as opaque as those outside."""
+    """The fit puts its opacity into the true ball: voxels inside are many times as opaque as those outside."""
     _, gt = ball
     grid = fitted.volume
     truth = torch.nn.functional.interpolate(gt.density[None, None], size=grid.shape, mode="trilinear")[0, 0] > 1
-    assert float(grid.alpha[truth].mean()) > 2.5 * float(grid.alpha[~truth].mean())
+    assert float(grid.alpha[truth].mean()) > 2.5 * float(grid.alpha[~truth].mean())  # measured: 26x
 
 
 def test_total_variation_lowers_a_noise_measure(ball):
@@ -110,11 +115,11 @@ def test_total_variation_lowers_a_noise_measure(ball):
     config = dict(FAST, steps=60, upsample_at="")
     plain = fit_grid(scene, None, GridFitConfig(**config, tv_density=0.0, tv_color=0.0))
     smooth = fit_grid(scene, None, GridFitConfig(**config, tv_density=1e-4, tv_color=1e-4))
-    for name in ("color", "density"):  # measured: 4.90 -> 0.35 and 2.34 -> 0.82
+    for name in ("color", "density"):  # measured: 4.73 -> 0.27 and 2.91 -> 0.75
         assert float(total_variation(getattr(smooth.volume, name))) < 0.5 * float(total_variation(
             getattr(plain.volume, name)))
     view = scene.names[scene.test]
-    assert smooth.heldout_psnr[view] > plain.heldout_psnr[view] - 1.5  # measured: 24.1 -> 23.6 dB
+    assert smooth.heldout_psnr[view] > plain.heldout_psnr[view] - 1.5  # measured: 24.2 -> 23.3 dB
 
 
 def test_total_variation_gradient_is_added_as_autograd_would():
@@ -159,7 +164,7 @@ def test_pruning_in_the_fit_empties_space_and_keeps_the_picture(ball):
     config = dict(FAST, steps=80)
     keep_all = fit_grid(scene, None, GridFitConfig(**config, prune_below=0.0))
     pruned = fit_grid(scene, None, GridFitConfig(**config, prune_below=0.01))
-    assert pruned.info["kept"] < 0.7 * keep_all.info["kept"]
+    assert pruned.info["kept"] < 0.5 * keep_all.info["kept"]  # measured: 1.0 -> 0.20, 24.4 -> 23.9 dB
     name = scene.names[scene.test]
     assert pruned.heldout_psnr[name] > keep_all.heldout_psnr[name] - 1.5
 
@@ -178,6 +183,12 @@ def test_box_from_the_cameras_holds_all_the_content(ball):
     assert np.allclose(fit_box(scene, [0], "-1,-2,-3,1,2,3"), (np.array([-1.0, -2, -3]), np.array([1.0, 2, 3])))
 
 
+def test_binary_entropy_is_zero_for_clear_rays_and_largest_for_half_opaque_ones():
+    assert float(binary_entropy(torch.tensor([0.0, 1.0]))) < 1e-4
+    assert float(binary_entropy(torch.tensor([0.5]))) == pytest.approx(np.log(2))
+    assert float(binary_entropy(torch.tensor([0.1]))) < float(binary_entropy(torch.tensor([0.4])))
+
+
 def test_background_starts_at_the_photos_border_colour(ball):
     assert np.allclose(border_colour(ball[0].images), BACKGROUND, atol=0.02)
 
@@ -189,7 +200,7 @@ def test_grid_shape_keeps_voxels_cubic():
 def test_fit_runs_with_exp_activation_and_every8_holdout(ball):
     scene, _ = ball
     result = fit_grid(scene, 1, GridFitConfig(**{**FAST, "steps": 20, "activation": "exp", "holdout": "every8",
-                                                 "jitter": False}))
+                                                 "jitter": False, "opacity_entropy": 0.01}))
     assert list(result.heldout_psnr) == [scene.names[0], scene.names[8]]
     assert result.info["reference"] == scene.names[1]
 
