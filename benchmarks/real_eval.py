@@ -123,6 +123,7 @@ def main() -> int:
                 except ValueError as e:  # the method cannot select on this volume (e.g. no stroke reaches T < γ)
                     rows.append(dict(scene=name, style=style, method=variant, iou=None, error=str(e)))
                     print(f"{name} {style} {variant}: fails: {e}")
+                    write_json(path, {"rows": rows, **environment(args.device)})
                     continue
                 mpi = result["_run"]["volume"]
                 for method, m in result.items():
