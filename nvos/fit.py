@@ -214,6 +214,25 @@ def budget_line(config: Any) -> str:
 # ----------------------------------------------------------------------------- geometry
 
 
+def fit_views(scene: Scene, reference: int | str | None, config) -> tuple[int, list[int], list[int], torch.device]:
+    """What any fit starts from: the reference view, the held-out and training views (``config.holdout``), and the
+    device (``config.device``), each checked with a clear error (fewer than two training views, an unknown device,
+    CUDA asked for where there is none)."""
+    ref = scene.reference if reference is None else scene.view(reference)
+    held = holdout_views(scene, ref, config.holdout)
+    train = [i for i in range(len(scene)) if i not in held]
+    if len(train) < 2:
+        raise ValueError(f"fitting needs at least two training views, got {len(train)} of {len(scene)} "
+                         f"({len(held)} held out)")
+    try:
+        device = torch.device(config.device)
+    except RuntimeError as e:
+        raise ValueError(f"unknown device {config.device!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' asked for, but torch sees no CUDA GPU here")
+    return ref, held, train, device
+
+
 def holdout_views(scene: Scene, reference: int, spec: str) -> list[int]:
     """Indices of the held-out views named by ``spec`` (see :attr:`FitConfig.holdout`)."""
     spec = spec.strip()
@@ -474,18 +493,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
     config = config or FitConfig()
     config.check()
     config = resolve_budget(config)
-    ref = scene.reference if reference is None else scene.view(reference)
-    held = holdout_views(scene, ref, config.holdout)
-    train = [i for i in range(len(scene)) if i not in held]
-    if len(train) < 2:
-        raise ValueError(f"fitting needs at least two training views, got {len(train)} of {len(scene)} "
-                         f"({len(held)} held out)")
-    try:
-        device = torch.device(config.device)
-    except RuntimeError as e:
-        raise ValueError(f"unknown device {config.device!r}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' asked for, but torch sees no CUDA GPU here")
+    ref, held, train, device = fit_views(scene, reference, config)
     rng = np.random.default_rng(config.seed)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()

@@ -57,7 +57,7 @@ import nvos_kernels as nk
 
 from .camera import Camera
 from .config import option
-from .fit import AUTO, AUTO_TIME_LIMIT, FitResult, holdout_views, resolve_budget, score_views
+from .fit import AUTO, AUTO_TIME_LIMIT, FitResult, fit_views, resolve_budget, score_views
 from .metrics import psnr
 from .scene import Scene
 from .volumes import Grid
@@ -446,18 +446,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     config = config or GridFitConfig()
     config.check()
     config = resolve_budget(config)
-    ref = scene.reference if reference is None else scene.view(reference)
-    held = holdout_views(scene, ref, config.holdout)
-    train = [i for i in range(len(scene)) if i not in held]
-    if len(train) < 2:
-        raise ValueError(f"fitting needs at least two training views, got {len(train)} of {len(scene)} "
-                         f"({len(held)} held out)")
-    try:
-        device = torch.device(config.device)
-    except RuntimeError as e:
-        raise ValueError(f"unknown device {config.device!r}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' asked for, but torch sees no CUDA GPU here")
+    ref, held, train, device = fit_views(scene, reference, config)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     timings: dict[str, float] = {}

@@ -230,6 +230,19 @@ def load_volume(path: str | os.PathLike, device: str | torch.device = "cpu") -> 
     return _KINDS[_FORMATS[tag]]({"volume": np.array(_FORMATS[tag]), **f}, path, device)
 
 
+def reference_camera(f: dict[str, np.ndarray], path: str | os.PathLike, kind: str, keys: list[str]) -> Camera:
+    """The reference camera of a volume's arrays (``K``, ``R``, ``t``, ``image_size``), after checking that every one
+    of ``keys`` is there; errors name the file."""
+    missing = [k for k in keys if k not in f]
+    if missing:
+        raise ValueError(f"{path}: {kind} arrays {missing} are missing")
+    try:
+        h, w = (int(v) for v in f["image_size"])
+        return Camera(f["K"], f["R"], f["t"], w, h)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: not a valid nvos {kind}: {e}") from None
+
+
 def volume_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device: str | torch.device) -> Volume:
     """The volume stored in the arrays of an nvos file (arrays without a ``volume`` tag are an MPI: files
     written before the tag), naming the file in any error."""

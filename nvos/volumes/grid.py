@@ -27,7 +27,7 @@ import torch
 import nvos_kernels as nk
 
 from ..camera import Camera, look_at
-from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, register, save_npz
+from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, reference_camera, register, save_npz
 
 FORMAT = "nvos-grid"
 FORMAT_VERSION = 1
@@ -259,12 +259,8 @@ class Grid(Volume):
 
 def grid_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> Grid:
     """Build a grid from the arrays of an nvos file, naming the file in any error."""
-    missing = [k for k in GRID_ARRAYS if k not in f]
-    if missing:
-        raise ValueError(f"{path}: grid arrays {missing} are missing")
+    camera = reference_camera(f, path, "grid", GRID_ARRAYS)
     try:
-        h, w = (int(v) for v in f["image_size"])
-        camera = Camera(f["K"], f["R"], f["t"], w, h)
         density, color = f["density"].astype(np.float32), f["color"].astype(np.float32)
         if not (np.isfinite(density).all() and np.isfinite(color).all()) or (density < 0).any():
             raise ValueError("density/color hold non-finite values or negative density")

@@ -23,7 +23,7 @@ import torch
 import nvos_kernels as nk
 
 from ..camera import Camera, look_at, plane_homography
-from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, register, save_npz
+from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, reference_camera, register, save_npz
 
 FORMAT = "nvos-mpi"
 FORMAT_VERSION = 1
@@ -305,12 +305,8 @@ class MPI(Volume):
 
 def mpi_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> MPI:
     """Build an MPI from the arrays of an nvos file, naming the file in any error."""
-    missing = [k for k in MPI_ARRAYS if k not in f]
-    if missing:
-        raise ValueError(f"{path}: MPI arrays {missing} are missing")
+    camera = reference_camera(f, path, "MPI", MPI_ARRAYS)
     try:
-        h, w = (int(v) for v in f["image_size"])
-        camera = Camera(f["K"], f["R"], f["t"], w, h)
         alpha, color = f["alpha"].astype(np.float32), f["color"].astype(np.float32)
         if not (np.isfinite(alpha).all() and np.isfinite(color).all()):
             raise ValueError("alpha/color hold non-finite values")
