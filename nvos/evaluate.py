@@ -335,7 +335,7 @@ def register(subparsers) -> None:
                     "IDR / NeuS; transforms.json: NeRF) or synthetic:PRESET[:SIZE]. Writes metrics.json and PNGs "
                     "to --out; a fitted MPI is cached and reused.")
     p.add_argument("scene", metavar="SCENE", help="capture folder or synthetic:PRESET[:SIZE] "
-                                                  "(presets easy, occlusion, camouflage; sizes tiny, small, default)")
+                                                  "(presets easy, occlusion, camouflage, orbit; sizes tiny, small, default)")
     add_options(p, EvalConfig)
     add_options(p, SelectConfig)
     add_options(p, MVSConfig)
