@@ -333,9 +333,9 @@ def register(subparsers) -> None:
                     "given), a selection by every method, scored in a held-out test view (IoU, Acc, cut-out PSNR "
                     "and SSIM). SCENE is a capture folder (poses_bounds.npy: LLFF / SPIn-NeRF; cameras_sphere.npz: "
                     "IDR / NeuS; transforms.json: NeRF) or synthetic:PRESET[:SIZE]. Writes metrics.json and PNGs "
-                    "to --out; a fitted MPI is cached and reused.")
-    p.add_argument("scene", metavar="SCENE", help="capture folder or synthetic:PRESET[:SIZE] "
-                                                  "(presets easy, occlusion, camouflage, orbit; sizes tiny, small, default)")
+                    "to --out; a fitted volume is cached and reused.")
+    p.add_argument("scene", metavar="SCENE", help="capture folder or synthetic:PRESET[:SIZE] (presets easy, "
+                                                  "occlusion, camouflage, orbit; sizes tiny, small, default)")
     add_options(p, EvalConfig)
     add_options(p, SelectConfig)
     add_options(p, MVSConfig)
