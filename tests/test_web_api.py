@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from nvos.scribbles import dilate
 from nvos.select import SelectConfig
 from nvos.synthetic import make_scene
 from nvos.volumes import MPI
@@ -290,3 +291,32 @@ def test_serve_help_runs():
                          check=True).stdout
     for flag in ("--host", "--port", "--device", "--max-steps"):
         assert flag in out
+
+
+def test_select_and_export_in_a_grid():
+    """The page's API on a dense grid (the orbit preset): select from strokes, the mask, a novel view, the exports."""
+    orbit = make_scene("orbit", "tiny")
+    srv = serve_in_thread(App(load_served_scene("synthetic:orbit", _tiny()), FAST))
+    try:
+        sid = new_session(srv)
+        mask = orbit.object_mask(orbit.reference)
+        ys, xs = np.nonzero(mask)
+        cy, cx = int(ys.mean()), int(xs.mean())
+        _, opacity = orbit.gt_volume.render(orbit.cameras[orbit.reference])
+        table = (opacity.numpy() > 0.9) & ~dilate(mask, 3)  # the table and the other objects, not the target
+        ty, tx = np.nonzero(table)
+        far = np.argsort(-np.hypot(ty - cy, tx - cx))[:3]  # three pixels of it far from the target
+        strokes = [{"label": "fg", "radius": 1, "points": [[cx - 2, cy], [cx + 2, cy]]},
+                   *({"label": "bg", "radius": 1, "points": [[int(tx[i]), int(ty[i])]]} for i in far)]
+        status, s = request(srv, "POST", f"/api/sessions/{sid}/select", {"strokes": strokes, "wait": True})
+        assert status == 200 and s["state"] == "done" and s["selected_voxels"] > 0, s
+        status, png = request(srv, "GET", f"/api/sessions/{sid}/mask.png")
+        got = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED) >= 128
+        assert status == 200 and got.shape == orbit.size and got[mask].mean() > 0.5
+        assert request(srv, "GET", f"/api/sessions/{sid}/view.png?t=0.5")[0] == 200
+        for name in ("object.npz", "points.ply", "selection.npz"):
+            status, data = request(srv, "GET", f"/api/sessions/{sid}/export/{name}")
+            assert status == 200 and len(data) > 100, name
+    finally:
+        srv.shutdown()
+        srv.server_close()
