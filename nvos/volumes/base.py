@@ -217,17 +217,11 @@ def volume_kinds() -> list[str]:
 def load_volume(path: str | os.PathLike, device: str | torch.device = "cpu") -> Volume:
     """Read a volume file of any kind (what :meth:`Volume.save` writes); a wrong or corrupt file is a clear error."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file (expected a volume .npz: {', '.join(sorted(_FORMATS))})")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            tag = str(z["format"]) if "format" in z.files else None
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
-        raise ValueError(f"{path}: corrupt or unreadable volume file ({e})") from None
+    f = _read_npz(path, "volume", f"a volume .npz: {', '.join(sorted(_FORMATS))}")
+    tag = str(f["format"]) if "format" in f else None
     if tag not in _FORMATS:
         raise ValueError(f"{path}: not a volume file (format tag {tag!r}; expected one of {sorted(_FORMATS)})")
-    f = load_npz(path, tag, [])
-    return _KINDS[_FORMATS[tag]]({"volume": np.array(_FORMATS[tag]), **f}, path, device)
+    return _KINDS[_FORMATS[tag]](f, path, device)
 
 
 def reference_camera(f: dict[str, np.ndarray], path: str | os.PathLike, kind: str, keys: list[str]) -> Camera:
@@ -252,6 +246,18 @@ def volume_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device
     return _KINDS[kind](f, path, device)
 
 
+def _read_npz(path: Path, kind: str, expected: str) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` without pickle; a missing file names what was ``expected``, a corrupt one ``kind``."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (expected {expected})")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        # np.load raises ValueError for anything that would need pickle: refuse it as corrupt.
+        raise ValueError(f"{path}: corrupt or unreadable {kind} file ({e})") from None
+
+
 def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
     """``np.savez_compressed``, atomically (never a half-written file at ``path``)."""
 
@@ -265,14 +271,7 @@ def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
 def load_npz(path: str | os.PathLike, kind: str, keys: list[str]) -> dict[str, np.ndarray]:
     """Read an nvos ``.npz`` of the given kind without pickle; clear errors for wrong files."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file (expected an {kind} .npz)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
-        # np.load raises ValueError for anything that would need pickle: refuse it as corrupt.
-        raise ValueError(f"{path}: corrupt or unreadable {kind} file ({e})") from None
+    arrays = _read_npz(path, kind, f"an {kind} .npz")
     if "format" not in arrays or str(arrays["format"]) != kind:
         tag = arrays.get("format")
         raise ValueError(f"{path}: not an {kind} file (format tag {None if tag is None else str(tag)!r})")

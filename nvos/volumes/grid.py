@@ -86,8 +86,8 @@ class Grid(Volume):
                     self.background)
 
     def with_alpha(self, alpha: torch.Tensor) -> Grid:
-        density = -torch.log1p(-alpha.clamp(0, MAX_ALPHA)) / float(self.edge.min())
-        return Grid(density.contiguous(), self.color, self.lo, self.hi, self.camera, self.step, self.background)
+        return Grid(self._density_of(alpha).contiguous(), self.color, self.lo, self.hi, self.camera, self.step,
+                    self.background)
 
     # ---------------------------------------------------------------- rays
 
