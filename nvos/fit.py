@@ -75,19 +75,37 @@ AUTO_TIME_LIMIT = {"cpu": 300.0, "cuda": 0.0}
 
 
 @dataclass
-class FitConfig:
-    """Settings of one MPI fit (each field is also a CLI option of ``nvos fit``)."""
+class FitBudget:
+    """The settings every fit has, whatever volume it fits (each a CLI option of ``nvos fit``, one flag for every
+    kind): which views are held out, how long the fit may run, where, and how it reports."""
 
-    planes: int = option(64, "number of MPI planes, uniform in disparity between the scene's near and far bounds")
-    margin: int = option(-1, "MPI margin in pixels on every side; -1: just enough to cover the training views "
-                             "(capped at --max-margin)")
-    max_margin: int = option(200, "largest automatic margin in pixels (NeX uses 200 at 1008x756)")
     holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
                                   "'test' = the scene's test view, 'every8' = every 8th view from the first (the "
                                   "LLFF protocol; any 'everyN'), 'none' = fit every view")
     steps: int = option(3000, "most optimisation steps in total (over all levels)")
     time_limit: float = option(AUTO, "stop after this many seconds of optimisation (0: no limit; -1: by device, "
                                      f"{AUTO_TIME_LIMIT['cpu']:.0f} s on the CPU, no limit on CUDA)")
+    eval_every: int = option(100, "steps between held-out PSNR evaluations on the progress bar")
+    seed: int = option(0, "seed of the fit's random draws (views, crops, rays, jitter)")
+    device: str = option("cpu", "torch device: cpu or cuda")
+    backend: str | None = option(None, "kernel backend: taichi or torch (default: $NVOS_BACKEND, else taichi)")
+    progress: bool = option(True, "show a progress bar")
+
+    def check_budget(self) -> None:
+        """Raise ``ValueError`` for a negative step count or time limit (-1: by device)."""
+        if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
+            raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
+                             f"{self.time_limit}")
+
+
+@dataclass
+class FitConfig(FitBudget):
+    """Settings of one MPI fit (each field is also a CLI option of ``nvos fit``)."""
+
+    planes: int = option(64, "number of MPI planes, uniform in disparity between the scene's near and far bounds")
+    margin: int = option(-1, "MPI margin in pixels on every side; -1: just enough to cover the training views "
+                             "(capped at --max-margin)")
+    max_margin: int = option(200, "largest automatic margin in pixels (NeX uses 200 at 1008x756)")
     levels: int = option(2, "coarse-to-fine levels (1: fit at full size only; each coarser level halves the size)")
     coarse_fraction: float = option(0.3, "share of the steps and time spent on the coarser levels")
     views_per_step: int = option(4, "training views rendered per step")
@@ -112,11 +130,6 @@ class FitConfig:
     cost_window: int = option(5, "plane sweep: box filter size (pixels) of the matching cost")
     init_max_alpha: float = option(0.9, "plane sweep: largest starting alpha (0.999, the earlier default, starts "
                                         "crisper and renders 5-6 dB worse on the synthetic presets)")
-    eval_every: int = option(100, "steps between held-out PSNR evaluations on the progress bar")
-    seed: int = option(0, "seed of the random views and crops")
-    device: str = option("cpu", "torch device: cpu or cuda")
-    backend: str | None = option(None, "kernel backend: taichi or torch (default: $NVOS_BACKEND, else taichi)")
-    progress: bool = option(True, "show a progress bar")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first bad setting."""
@@ -126,9 +139,7 @@ class FitConfig:
             raise ValueError(f"margin must be >= 0 (or -1 for automatic), got {self.margin}")
         if self.max_margin < 0:
             raise ValueError(f"max_margin must be >= 0, got {self.max_margin}")
-        if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
-            raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
-                             f"{self.time_limit}")
+        self.check_budget()
         if self.levels < 1:
             raise ValueError(f"levels must be >= 1, got {self.levels}")
         if not 0 <= self.coarse_fraction < 1:

@@ -57,7 +57,7 @@ import nvos_kernels as nk
 
 from .camera import Camera
 from .config import option
-from .fit import AUTO, AUTO_TIME_LIMIT, FitResult, fit_views, resolve_budget, score_views
+from .fit import FitBudget, FitResult, fit_views, resolve_budget, score_views
 from .metrics import psnr
 from .scene import Scene
 from .volumes import Grid
@@ -72,12 +72,12 @@ TRAIN_SCORE_VIEWS = 8
 
 
 @dataclass
-class GridFitConfig:
+class GridFitConfig(FitBudget):
     """Settings of one grid fit (each field is also a CLI option of ``nvos fit --volume grid``).
 
-    Fields named as :class:`nvos.fit.FitConfig`'s (``holdout``, ``steps``, ``time_limit``, ``lr_color``,
-    ``eval_every``, ``seed``, ``device``, ``backend``, ``progress``) mean the same and have the same defaults:
-    ``nvos fit`` gives both kinds one flag for each.
+    The settings every fit has (:class:`nvos.fit.FitBudget`: ``holdout``, ``steps``, ``time_limit``, ``eval_every``,
+    ``seed``, ``device``, ``backend``, ``progress``) and ``lr_color`` mean what :class:`nvos.fit.FitConfig`'s do, with
+    the same defaults: ``nvos fit`` gives both kinds one flag for each.
     """
 
     preset: str = option("default", "sizes: 'default' (160 voxels along the box's longest edge, 4096 rays a step: "
@@ -89,12 +89,6 @@ class GridFitConfig:
     upsample_at: str = option("0.1,0.2", "coarse to fine: the grid doubles its resolution when this share of the "
                                          "budget is spent, at each of these comma-separated fractions (it starts "
                                          "2^count times coarser; empty: fit at the final resolution only)")
-    holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
-                                  "'test' = the scene's test view, 'every8' = every 8th view from the first (the "
-                                  "LLFF protocol; any 'everyN'), 'none' = fit every view")
-    steps: int = option(3000, "most optimisation steps in total (over all levels)")
-    time_limit: float = option(AUTO, "stop after this many seconds of optimisation (0: no limit; -1: by device, "
-                                     f"{AUTO_TIME_LIMIT['cpu']:.0f} s on the CPU, no limit on CUDA)")
     lr_density: float = option(0.1, "Adam learning rate of the raw density")
     lr_color: float = option(0.1, "Adam learning rate of the colour logits")
     lr_background: float = option(0.05, "Adam learning rate of the background colour's logits")
@@ -110,11 +104,6 @@ class GridFitConfig:
                                        "each up-sampling and in the saved grid (their blocks skipped in the march)")
     min_views: int = option(1, "voxels seen by fewer training cameras are emptied at the start (0: keep all)")
     jitter: bool = option(True, "jitter each training ray's sample offsets (stratified sampling)")
-    eval_every: int = option(100, "steps between held-out PSNR evaluations on the progress bar")
-    seed: int = option(0, "seed of the random rays and their jitter")
-    device: str = option("cpu", "torch device: cpu or cuda")
-    backend: str | None = option(None, "kernel backend: taichi or torch (default: $NVOS_BACKEND, else taichi)")
-    progress: bool = option(True, "show a progress bar")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first bad setting."""
@@ -130,9 +119,7 @@ class GridFitConfig:
         if self.final_resolution() >> len(fractions) < 2:
             raise ValueError(f"resolution {self.final_resolution()} cannot be halved {len(fractions)} times "
                              f"(upsample_at {self.upsample_at!r}) and keep 2 voxels")
-        if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
-            raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
-                             f"{self.time_limit}")
+        self.check_budget()
         for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
