@@ -283,6 +283,23 @@ def test_serve_cli_loads_mpi_and_selection_files(scene, tmp_path):
         load_served_scene(str(tmp_path / "missing"))
 
 
+def test_serve_cli_loads_a_grid_file(tmp_path):
+    """A bare grid file is served as a grid (the kind its file names), its scene info says so."""
+    from nvos.volumes import Grid
+
+    orbit = make_scene("orbit", "tiny")
+    orbit.gt_volume.save(tmp_path / "grid.npz")
+    served = load_served_scene(str(tmp_path / "grid.npz"))
+    assert isinstance(served.volume, Grid) and served.image.shape == (*orbit.size, 3)
+    srv = serve_in_thread(App(served, FAST))
+    try:
+        status, info = request(srv, "GET", "/api/scene")
+        assert status == 200 and info["volume"] == {"kind": "grid", "shape": list(orbit.gt_volume.shape)}
+    finally:
+        srv.shutdown()
+        srv.server_close()
+
+
 def test_serve_help_runs():
     import subprocess
     import sys

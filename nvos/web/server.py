@@ -55,7 +55,7 @@ from ..config import option
 from ..io_utils import to_uint8
 from ..scribbles import Scribbles, _draw
 from ..select import SELECTION_FORMAT, SelectConfig, Selection, Selector, select
-from ..volumes import MPI
+from ..volumes import Volume, load_volume
 
 MAX_BODY = 1 << 20  #: largest request body accepted, bytes
 MAX_STROKES = 512  #: strokes per selection request
@@ -71,8 +71,8 @@ _SESSION_ID = re.compile(r"^[A-Za-z0-9_-]{22}$")  # secrets.token_urlsafe(16)
 _LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
 EXPORTS = {  # download name -> (content type, description)
     "masks.zip": ("application/zip", "per-view mask PNGs (capture cameras, or reference + camera path)"),
-    "object.npz": ("application/octet-stream", "MPI with only the selected object (nvos-mpi .npz)"),
-    "removed.npz": ("application/octet-stream", "MPI with the selected object removed (nvos-mpi .npz)"),
+    "object.npz": ("application/octet-stream", "the volume with only the selected object (its kind's .npz)"),
+    "removed.npz": ("application/octet-stream", "the volume with the selected object removed (its kind's .npz)"),
     "points.ply": ("application/octet-stream", "coloured point cloud of the selected voxels (binary PLY)"),
     "mesh.ply": ("application/octet-stream", "marching-cubes mesh of the selection (binary PLY, world coords)"),
     "mesh.obj": ("text/plain; charset=utf-8", "marching-cubes mesh of the selection (Wavefront OBJ)"),
@@ -94,8 +94,9 @@ class ServeConfig:
     port: int = option(8000, "TCP port (0: any free port, printed at start)")
     device: str = option("cpu", "torch device: cpu or cuda")
     size: str = option("default", "synthetic scenes: size tiny, small or default")
-    mpi: str | None = option(None, "capture folders: the MPI .npz fitted to it (default: FOLDER/mpi.npz)")
-    path_views: int = option(12, "novel-view path length when the scene has no cameras of its own (MPI files)")
+    mpi: str | None = option(None, "capture folders: the volume .npz (an MPI or a grid) fitted to it (default: "
+                                          "FOLDER/mpi.npz)")
+    path_views: int = option(12, "novel-view path length when the scene has no cameras of its own (volume files)")
     quiet: bool = option(False, "do not log requests")
 
 
@@ -113,21 +114,21 @@ class ApiError(Exception):
 
 @dataclass
 class ServedScene:
-    """What the app shows: the MPI, the reference image, the novel-view path, capture cameras.
+    """What the app shows: the volume, the reference image, the novel-view path, capture cameras.
 
     Attributes:
         name: shown on the page.
-        mpi: the volume selections are made in.
-        image: (H, W, 3) float32 reference view (the photo when there is one, else the MPI's render).
+        volume: the volume selections are made in (an MPI or a grid).
+        image: (H, W, 3) float32 reference view (the photo when there is one, else the volume's render).
         path: closed loop of cameras for the novel-view slider.
         cameras, camera_names: the capture's cameras (recorded with selections for per-view
-            masks), or ``None`` for a bare MPI.
+            masks), or ``None`` for a bare volume file.
         photos: the capture's views as (camera, photo) for the selection's multi-view refinement,
             or ``None`` when only the volume is known.
     """
 
     name: str
-    mpi: MPI
+    volume: Volume
     image: np.ndarray
     path: list[Camera]
     cameras: list[Camera] | None = None
@@ -136,8 +137,8 @@ class ServedScene:
 
 
 def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedScene:
-    """Open SCENE for serving: ``synthetic:PRESET`` / ``PRESET``, an MPI or selection ``.npz``,
-    or a capture folder (read by ``nvos.io.load_scene``, with its fitted MPI)."""
+    """Open SCENE for serving: ``synthetic:PRESET`` / ``PRESET``, a volume (MPI or grid) or
+    selection ``.npz``, or a capture folder (read by ``nvos.io.load_scene``, with its fitted volume)."""
     from ..synthetic import PRESETS, make_scene
 
     config = config or ServeConfig()
@@ -156,22 +157,23 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         cameras = names = None
         if tag == SELECTION_FORMAT:
             selection = Selection.load(path, config.device)
-            mpi, cameras, names = selection.volume, selection.cameras, selection.camera_names
+            volume, cameras, names = selection.volume, selection.cameras, selection.camera_names
         else:
-            mpi = MPI.load(path, config.device)
-        return _mpi_scene(path.name, mpi, cameras, names, config)
+            volume = load_volume(path, config.device)
+        return _volume_scene(path.name, volume, cameras, names, config)
     if path.is_dir():
         try:
             from ..io import load_scene
         except ImportError:
             raise ValueError(f"{spec}: reading capture folders needs nvos.io.load_scene, not in this version") from None
         scene = load_scene(path)
-        mpi_path = Path(config.mpi) if config.mpi else path / "mpi.npz"
-        if not mpi_path.is_file():
-            raise FileNotFoundError(f"{spec}: no MPI for this capture at {mpi_path}; fit one and pass --mpi PATH")
-        mpi = MPI.load(mpi_path, config.device)
-        served = _mpi_scene(path.name, mpi, list(scene.cameras), list(scene.names), config)
-        match = [i for i, c in enumerate(scene.cameras) if mpi.is_reference(c)]
+        volume_path = Path(config.mpi) if config.mpi else path / "mpi.npz"
+        if not volume_path.is_file():
+            raise FileNotFoundError(f"{spec}: no fitted volume for this capture at {volume_path}; fit one "
+                                    f"(nvos fit) and pass --mpi PATH")
+        volume = load_volume(volume_path, config.device)
+        served = _volume_scene(path.name, volume, list(scene.cameras), list(scene.names), config)
+        match = [i for i, c in enumerate(scene.cameras) if volume.is_reference(c)]
         if match:
             served.image = scene.images[match[0]].astype(np.float32)
         served.photos = scene.photos()
@@ -179,14 +181,14 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
     raise FileNotFoundError(f"{spec}: not a synthetic preset ({', '.join(PRESETS)}), an .npz file or a folder")
 
 
-def _mpi_scene(name: str, mpi: MPI, cameras, names, config: ServeConfig) -> ServedScene:
-    image, _ = mpi.render(mpi.camera)
+def _volume_scene(name: str, volume: Volume, cameras, names, config: ServeConfig) -> ServedScene:
+    image, _ = volume.render(volume.camera)
     image = np.clip(image.cpu().numpy().transpose(1, 2, 0), 0, 1).astype(np.float32)
     if cameras:
-        path = [cameras[i] for i in ex.order_cameras(cameras, mpi.camera)]
+        path = [cameras[i] for i in ex.order_cameras(cameras, volume.camera)]
     else:
-        path = mpi.camera_path(config.path_views)
-    return ServedScene(name, mpi, image, path, cameras, names)
+        path = volume.camera_path(config.path_views)
+    return ServedScene(name, volume, image, path, cameras, names)
 
 
 # ---------------------------------------------------------------- strokes
@@ -298,23 +300,24 @@ class App:
 
     @property
     def size(self) -> tuple[int, int]:
-        return self.scene.mpi.camera.size
+        return self.scene.volume.camera.size
 
     def warm_up(self) -> threading.Thread:
         """Compile the kernels a selection uses (Taichi compiles per signature, not per size) with a
-        throw-away selection on a tiny synthetic scene, on a worker thread holding the compute lock,
-        so the first user's Select is as fast as later ones."""
+        throw-away selection on a tiny synthetic scene of the served volume's kind (``easy``: an MPI,
+        ``orbit``: a grid), on a worker thread holding the compute lock, so the first user's Select is as
+        fast as later ones."""
         def run() -> None:
             from ..scribbles import generate_scribbles
             from ..synthetic import make_scene
 
             with self._compute:
                 try:
-                    tiny = make_scene("easy", "tiny")
-                    mpi = tiny.gt_volume.to(self.scene.mpi.device)
+                    tiny = make_scene("orbit" if self.scene.volume.kind == "grid" else "easy", "tiny")
+                    volume = tiny.gt_volume.to(self.scene.volume.device)
                     scribbles = generate_scribbles(tiny.object_mask(tiny.reference), view=tiny.reference)
-                    selection = select(mpi, scribbles, mpi.camera, replace(self.select_config, max_steps=5))
-                    selection.render(mpi.camera_path(1)[0], backend=self.select_config.backend)
+                    selection = select(volume, scribbles, volume.camera, replace(self.select_config, max_steps=5))
+                    selection.render(volume.camera_path(1)[0], backend=self.select_config.backend)
                 except Exception:  # noqa: BLE001 - warming up is an optimisation only
                     traceback.print_exc(file=sys.stderr)
 
@@ -351,13 +354,13 @@ class App:
 
     @property
     def view_names(self) -> list[str]:
-        """The capture views strokes may be drawn on, by name (a bare MPI: its reference view only)."""
+        """The capture views strokes may be drawn on, by name (a bare volume file: its reference view only)."""
         return list(self.scene.camera_names) if self.scene.cameras and self.scene.camera_names else ["reference"]
 
     @property
     def reference_name(self) -> str:
         cameras = self.scene.cameras or []
-        match = [i for i, c in enumerate(cameras) if self.scene.mpi.is_reference(c)]
+        match = [i for i, c in enumerate(cameras) if self.scene.volume.is_reference(c)]
         return self.view_names[match[0]] if match and self.scene.camera_names else "reference"
 
     def camera(self, view: dict) -> Camera:
@@ -370,22 +373,22 @@ class App:
             return ex.interpolate_cameras(self.scene.path, float(t))
         name = view.get("view", self.reference_name)
         if name == self.reference_name:
-            return self.scene.mpi.camera
+            return self.scene.volume.camera
         if not isinstance(name, str) or name not in self.view_names:
             raise ApiError(422, f"unknown view {str(name)[:40]!r}; views: {', '.join(self.view_names[:8])}"
                                 f"{' …' if len(self.view_names) > 8 else ''}")
         return self.scene.cameras[self.view_names.index(name)]
 
     def view_image(self, view: dict) -> bytes:
-        """PNG of the image a view's strokes are drawn on: its photo, else the MPI rendered into it."""
+        """PNG of the image a view's strokes are drawn on: its photo, else the volume rendered into it."""
         camera = self.camera(view)
         for c, photo in self.scene.photos or []:
             if c.same_as(camera):
                 return _png(photo)
-        if camera.same_as(self.scene.mpi.camera):
+        if camera.same_as(self.scene.volume.camera):
             return self._reference_png
         with self._compute:
-            image, _ = self.scene.mpi.render(camera, backend=self.select_config.backend)
+            image, _ = self.scene.volume.render(camera, backend=self.select_config.backend)
         return _png(np.clip(image.cpu().numpy().transpose(1, 2, 0), 0, 1))
 
     def parse_views(self, req: dict) -> list[dict]:
@@ -460,11 +463,11 @@ class App:
                     session.stage, session.done, session.total = name, done, total
 
                 if session.selector is None:
-                    session.selector = Selector(self.scene.mpi, self.select_config, photos=self.scene.photos)
+                    session.selector = Selector(self.scene.volume, self.select_config, photos=self.scene.photos)
                 selection = session.selector.select(strokes, on_stage=on_stage)
                 selection.cameras, selection.camera_names = self.scene.cameras, self.scene.camera_names
                 # Render the reference mask now, inside the job: the overlay then costs nothing.
-                mask, _ = selection.render(self.scene.mpi.camera, backend=self.select_config.backend)
+                mask, _ = selection.render(self.scene.volume.camera, backend=self.select_config.backend)
             session.selection, session.mask_png = selection, _png(mask)
             session.seconds = time.perf_counter() - t0
             session.version += 1
@@ -533,7 +536,8 @@ class App:
             h, w = self.size
             return _json(200, dict(name=self.scene.name, width=w, height=h, path_views=len(self.scene.path),
                                    views=self.view_names, reference_view=self.reference_name,
-                                   labels=list(LABELS), max_radius=MAX_RADIUS, planes=self.scene.mpi.shape[0],
+                                   labels=list(LABELS), max_radius=MAX_RADIUS,
+                                   volume=dict(kind=self.scene.volume.kind, shape=list(self.scene.volume.shape)),
                                    config=asdict(self.select_config)))
         if path == "/api/scene/reference.png" and method == "GET":
             return 200, "image/png", self._reference_png, {}
@@ -765,9 +769,10 @@ _VIEW_QUERY = [{"name": "view", "in": "query", "required": False, "schema": {"ty
 OPENAPI: dict[str, Any] = {
     "openapi": "3.1.0",
     "info": {"title": "nvos serve", "version": "1",
-             "description": "Scribble-based object selection in an MPI. Create a session, POST strokes drawn on the "
-                            "reference view to /select, poll /selection, then fetch the mask, novel views and "
-                            "exports. Pixel coordinates: x = column, y = row, pixel centres at integers."},
+             "description": "Scribble-based object selection in a volume (an MPI or a grid). Create a session, POST "
+                            "strokes drawn on the reference view to /select, poll /selection, then fetch the mask, "
+                            "novel views and exports. Pixel "
+                            "coordinates: x = column, y = row, pixel centres at integers."},
     "paths": {
         "/api/scene": {"get": {"summary": "The scene: name, reference view size, path length, limits",
                                "responses": {"200": _resp("scene", {"type": "object"})}}},
@@ -867,8 +872,8 @@ def register(subparsers) -> None:
         description="Serve a web page on which you paint foreground (blue) and background (red) strokes on the "
                     "reference view, press Select, see the mask and the cut-out from novel viewpoints, and download "
                     "masks, masked volumes, a point cloud and a mesh. SCENE: a synthetic preset (synthetic:easy or "
-                    "easy), an MPI or selection .npz, or a capture folder with its MPI. The JSON API is described at "
-                    "/openapi.json.")
+                    "easy), a volume (MPI or grid) or selection .npz, or a capture folder with its fitted volume. "
+                    "The JSON API is described at /openapi.json.")
     p.add_argument("scene", metavar="SCENE", help="synthetic:PRESET, PRESET, FILE.npz or a capture folder")
     add_options(p, ServeConfig)
     add_options(p, SelectConfig, skip=("max_steps",))
