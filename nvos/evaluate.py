@@ -36,7 +36,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -302,27 +302,24 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def add_fit_options(parser) -> None:
-    """`nvos fit`'s settings as flags, less those the command sets itself (device, seed, backend, progress)."""
+    """The fits' settings as flags (:func:`nvos.fit.add_fit_flags`: the MPI fit's, the grid fit's own in a group),
+    less those the command sets itself (device, seed, backend, progress, holdout)."""
     try:
-        from .fit import FitConfig
+        from .fit import add_fit_flags
     except ImportError:
         return
-    add_options(parser, FitConfig, skip=("device", "seed", "backend", "progress", "holdout"))
+    add_fit_flags(parser, skip=("device", "seed", "backend", "progress", "holdout"))
 
 
 def fit_config_from_args(args):
-    """The fit settings of the flags, for the volume kind of ``--volume``: the MPI fit's every flag; the grid fit
-    takes its budget (``--time-limit``) from them and its other settings at their defaults (``nvos fit --volume
-    grid`` sets them all; pass its file with ``--mpi``)."""
+    """The fit settings of the flags for the volume kind of ``--volume`` (:func:`nvos.fit.fit_config_from_flags`:
+    a flag of the other kind is a ValueError), on the command's device and progress setting."""
     try:
-        config_class = fitter(getattr(args, "volume", "mpi"))[0]
-    except ValueError:
+        from .fit import fit_config_from_flags
+    except ImportError:
         return None
-    names = {f.name for f in fields(config_class)}
-    if getattr(args, "volume", "mpi") == "mpi":
-        return replace(from_args(config_class, args), device=args.device, progress=args.progress)
-    shared = {k: getattr(args, k) for k in ("time_limit",) if k in names and hasattr(args, k)}
-    return replace(config_class(**shared), device=args.device, progress=args.progress)
+    return replace(fit_config_from_flags(args, getattr(args, "volume", "mpi")), device=args.device,
+                   progress=args.progress)
 
 
 def register(subparsers) -> None:

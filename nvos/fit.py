@@ -672,10 +672,45 @@ def load_fit_scene(spec: str, scale: float = 1.0) -> Scene:
     return open_scene(spec, scale)
 
 
+def add_fit_flags(parser, skip: tuple[str, ...] = ()) -> None:
+    """Both fits' settings as flags, less ``skip``: every :class:`FitConfig` field, then the grid fit's own
+    (:class:`~nvos.fit_grid.GridFitConfig` fields the MPI fit lacks) in a group; a field of both is one flag
+    (their defaults agree)."""
+    from .config import add_options
+    from .fit_grid import GridFitConfig, grid_options
+
+    add_options(parser, FitConfig, skip=skip)
+    grid_only = grid_options()
+    add_options(parser.add_argument_group("grid fit (with --volume grid; the fit options above named in both apply "
+                                          "to both)"),
+                GridFitConfig, skip=tuple(f.name for f in fields(GridFitConfig) if f.name not in grid_only))
+
+
+def fit_config_from_flags(args, kind: str):
+    """The fit settings of volume ``kind`` (``mpi``: :class:`FitConfig`, ``grid``: ``GridFitConfig``) from the
+    flags of :func:`add_fit_flags` (fields a command set itself, absent from ``args``, keep their defaults).
+
+    Raises:
+        ValueError: a flag of the other kind was set away from its default (a mistake, not something to
+            ignore).
+    """
+    from .config import from_args
+    from .fit_grid import GridFitConfig
+
+    config_class, other_class, other = (GridFitConfig, FitConfig, "mpi") if kind == "grid" else (
+        FitConfig, GridFitConfig, "grid")
+    own = {f.name for f in fields(config_class)}
+    defaults = {f.name: f.default for f in fields(other_class) if f.name not in own}
+    given = [n for n, d in defaults.items() if getattr(args, n, d) != d]
+    if given:
+        flags = ", ".join("--" + n.replace("_", "-") for n in given)
+        raise ValueError(f"{flags} apply only to --volume {other}, not --volume {kind}")
+    return from_args(config_class, args)
+
+
 def register(subparsers) -> None:
     """Add ``nvos fit`` to the CLI (``--volume mpi``, the default, or ``grid``: :mod:`nvos.fit_grid`)."""
-    from .config import add_options, from_args
-    from .fit_grid import GridFitConfig, fit_grid, grid_options
+    from .fit_grid import fit_grid
 
     p = subparsers.add_parser(
         "fit", help="fit an MPI (or, --volume grid, a dense grid) to a capture's photos",
@@ -691,31 +726,12 @@ def register(subparsers) -> None:
     p.add_argument("--ref", default=None, help="reference view, index or name (default: the scene's reference)")
     p.add_argument("--scale", type=float, default=1.0, help="image scale for loading the capture (default: 1.0)")
     p.add_argument("--out", default=None, help="output volume file (default: mpi.npz; grid.npz with --volume grid)")
-    add_options(p, FitConfig)
-    grid_only = grid_options()
-    add_options(p.add_argument_group("grid options (with --volume grid; the options above named in both apply "
-                                     "to both)"), GridFitConfig, skip=tuple(f.name for f in fields(GridFitConfig)
-                                                                            if f.name not in grid_only))
-    mpi_only = [f.name for f in fields(FitConfig) if f.name not in {g.name for g in fields(GridFitConfig)}]
-
-    def stray(args, names: list[str], cls: type, kind: str) -> None:
-        """A flag of the other kind set away from its default is a mistake, not something to ignore."""
-        defaults = {f.name: f.default for f in fields(cls)}
-        given = [n for n in names if getattr(args, n) != defaults[n]]
-        if given:
-            flags = ", ".join("--" + n.replace("_", "-") for n in given)
-            raise ValueError(f"{flags} apply only to --volume {kind}, not --volume {args.volume}")
+    add_fit_flags(p)
 
     def run(args) -> int:
         out = args.out or f"{args.volume}.npz"
-        if args.volume == "grid":
-            stray(args, mpi_only, FitConfig, "mpi")
-            config = from_args(GridFitConfig, args)
-            fit_fn = fit_grid
-        else:
-            stray(args, grid_only, GridFitConfig, "grid")
-            config = from_args(FitConfig, args)
-            fit_fn = fit
+        config = fit_config_from_flags(args, args.volume)
+        fit_fn = fit_grid if args.volume == "grid" else fit
         config.check()
         scene = load_fit_scene(args.scene, args.scale)
         print(budget_line(config), flush=True)

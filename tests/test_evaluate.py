@@ -197,3 +197,21 @@ def test_select_bad_scribbles_are_one_line_errors(tmp_path, synth, capsys):
     assert main(["select", "synthetic:easy:tiny", *empty, "--out", str(tmp_path / "s"), *TINY]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "foreground scribbles are empty" in err
+
+
+def test_eval_flags_set_the_grid_fit():
+    """`nvos eval --volume grid` passes the grid fit's own flags and the shared budget to the grid fit; a flag of
+    the MPI fit there is a clear error."""
+    from nvos.cli import build_parser
+    from nvos.evaluate import fit_config_from_args
+    from nvos.fit_grid import GridFitConfig
+
+    parse = build_parser().parse_args
+    config = fit_config_from_args(parse(["eval", "synthetic:orbit:tiny", "--volume", "grid", "--resolution", "16",
+                                         "--tv-density", "0.001", "--time-limit", "5", "--steps", "7"]))
+    assert isinstance(config, GridFitConfig)
+    assert (config.resolution, config.tv_density, config.time_limit, config.steps) == (16, 0.001, 5.0, 7)
+    with pytest.raises(ValueError, match="--planes apply only to --volume mpi"):
+        fit_config_from_args(parse(["eval", "synthetic:orbit:tiny", "--volume", "grid", "--planes", "8"]))
+    with pytest.raises(ValueError, match="--resolution apply only to --volume grid"):
+        fit_config_from_args(parse(["select", "synthetic:easy:tiny", "--resolution", "16"]))
