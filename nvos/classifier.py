@@ -27,8 +27,8 @@ class VoxelMLP(nn.Module):
 
     def __init__(self, in_dim: int, hidden: int = 128):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 1))
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                                 nn.ReLU(inplace=True), nn.Linear(hidden, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).squeeze(-1)
@@ -241,10 +241,11 @@ def predict(net: VoxelMLP, feature_fn: Callable[[torch.Tensor], torch.Tensor], f
             precision: str = "float32") -> torch.Tensor:
     """Foreground probability of the voxels at ``flat_index``, features built chunk by chunk.
 
-    ``chunk``: voxels per pass (default 2^18 on the CPU, 2^21 on a GPU).
+    ``chunk``: voxels per pass (default 2^13 on the CPU, where a pass's activations then stay in the cache:
+    2.0x faster than 2^18 passes on the 2-core VM, ``benchmarks/RESULTS.md`` ``## corrections``; 2^21 on a GPU).
     ``precision``: ``float32``, or ``bfloat16`` / ``float16`` to run the MLP under autocast.
     """
-    chunk = chunk or (1 << 21 if flat_index.device.type == "cuda" else 1 << 18)
+    chunk = chunk or (1 << 21 if flat_index.device.type == "cuda" else 1 << 13)
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     dtype = PRECISIONS[precision]

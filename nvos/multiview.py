@@ -132,10 +132,8 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
     with ThreadPoolExecutor(max_workers=max(1, min(len(views), os.cpu_count() or 1))) as pool:
         refined = list(pool.map(refine, range(len(views))))
     for op, mask in zip(operators, refined, strict=True):
-        pixels = torch.stack([torch.from_numpy(mask), torch.ones(mask.shape, dtype=torch.bool)])
-        splat = op.splat(pixels.to(volume.device))
-        votes += splat[0]
-        weight += splat[1]
+        votes += op.splat(torch.from_numpy(mask)[None].to(volume.device))[0]
+        weight += op.coverage()
     vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)
     return vote, weight, refined
 

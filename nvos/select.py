@@ -199,6 +199,11 @@ def _contains(strokes: Strokes, earlier: Strokes) -> bool:
     return all(covered(c, s) for c, s in earlier)
 
 
+#: largest feature matrix of the occupied voxels a :class:`Selector` keeps between selections (bytes): the
+#: ``default`` synthetic presets' fitted MPIs need ~100 MB (400K voxels x 63 floats), the paper's size far more
+FEATURE_CACHE_BYTES = 512 << 20
+
+
 class Selector:
     """Selections of one volume from strokes on any number of views; each :meth:`select` reuses the work of
     the ones before (module docstring, "Corrections").
@@ -230,6 +235,19 @@ class Selector:
         self._surfaces: list[tuple[Camera, torch.Tensor]] = []
         self._operators: list[tuple[Camera, RenderingOperator]] = []
         self._last: tuple[list[tuple[Camera, Scribbles]], VoxelMLP] | None = None
+        self._features: torch.Tensor | None = None  # the occupied voxels' features (occupied_features)
+
+    def occupied_features(self) -> tuple[Callable[[torch.Tensor], torch.Tensor], torch.Tensor]:
+        """``(feature function, rows)`` for :func:`~nvos.classifier.predict` over the occupied voxels: their
+        features kept from the first selection when they fit :data:`FEATURE_CACHE_BYTES` (a correction then
+        only runs the classifier), else built chunk by chunk from the flat voxel indices."""
+        if self._features is None:
+            dim = self.features.at(torch.zeros((1, 3), dtype=torch.long)).shape[1]
+            if len(self.occupied) * dim * 4 > FEATURE_CACHE_BYTES:
+                return self.features.flat, self.occupied
+            self._features = self.features.flat(self.occupied)
+        features = self._features
+        return (lambda rows: features[rows]), torch.arange(len(self.occupied), device=self.occupied.device)
 
     def surface(self, camera: Camera) -> torch.Tensor:
         """:meth:`Volume.surface_voxels` of ``camera`` by the configured rule, computed once per camera."""
@@ -299,7 +317,8 @@ class Selector:
         probability = torch.zeros(volume.shape, dtype=torch.float32, device=volume.device)
         with tqdm(total=len(occupied), desc="classify voxels", unit="vox", unit_scale=True,
                   disable=not config.progress, leave=False) as bar:
-            probability.view(-1)[occupied] = predict(net, self.features.flat, occupied, progress=bar.update,
+            features, rows = self.occupied_features()
+            probability.view(-1)[occupied] = predict(net, features, rows, progress=bar.update,
                                                      precision=config.precision)
         t = stage("inference", t)
 

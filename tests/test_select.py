@@ -143,3 +143,22 @@ def test_select_works_from_a_non_reference_view(scene):
     mask, _ = sel.render(scene.cameras[scene.reference], backend="torch")
     assert mask_metrics(mask, scene.object_mask(scene.reference))["iou"] > 0.5
     assert isinstance(cam, Camera)
+
+
+def test_kept_features_give_the_same_selection(scene, scribbles, monkeypatch):
+    """A Selector keeps the occupied voxels' features between selections when they fit its budget; built
+    chunk by chunk instead (budget 0), the probabilities are the same."""
+    import importlib
+
+    S = importlib.import_module("nvos.select")  # the module (nvos.select, the attribute, is the function)
+
+    config = SelectConfig(backend="torch", progress=False, max_steps=50, refine_views=0)
+    kept = S.Selector(scene.gt_volume, config)
+    features, rows = kept.occupied_features()
+    assert torch.equal(features(rows), kept.features.flat(kept.occupied)) and kept._features is not None
+    first = kept.select(scribbles).probability
+    monkeypatch.setattr(S, "FEATURE_CACHE_BYTES", 0)
+    built = S.Selector(scene.gt_volume, config)
+    assert built.occupied_features()[0] == built.features.flat and built._features is None
+    torch.manual_seed(0)
+    assert torch.allclose(built.select(scribbles).probability, first, atol=1e-6)

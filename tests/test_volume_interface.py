@@ -82,6 +82,8 @@ def test_splat_is_the_adjoint_of_render(volume_and_camera):
         assert lhs == pytest.approx(rhs, rel=1e-4)
         op = volume.operator(camera, min_weight=0.0, backend="torch")
         assert torch.allclose(op.splat(pixels), splat, atol=1e-4)
+        ones = volume.splat(camera, torch.ones(1, *camera.size), backend="torch")[0]
+        assert torch.allclose(op.coverage(), ones, atol=1e-4) and op.coverage() is op.coverage()  # kept
         assert 0.0 <= volume.fog_share(camera, backend="torch") <= 1.0
 
 

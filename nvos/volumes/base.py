@@ -19,7 +19,7 @@ import os
 import zipfile
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -177,6 +177,7 @@ class RenderingOperator:
     pixel: torch.Tensor
     voxel: torch.Tensor
     weight: torch.Tensor
+    _coverage: torch.Tensor | None = field(default=None, init=False, repr=False)
 
     def render(self, values: torch.Tensor) -> torch.Tensor:
         """(C, H, W) image of per-voxel ``values`` (C, *shape)."""
@@ -193,6 +194,13 @@ class RenderingOperator:
         out = self.weight.new_zeros((c, int(np.prod(self.shape))))
         out.index_add_(1, self.voxel, flat[:, self.pixel] * self.weight)
         return out.view(c, *self.shape)
+
+    def coverage(self) -> torch.Tensor:
+        """``shape``: the splat of an all-ones image, each voxel's rendering weight summed over the camera's
+        pixels (what a vote of the view is normalised by); computed once."""
+        if self._coverage is None:
+            self._coverage = self.splat(self.weight.new_ones((1, *self.camera.size)))[0]
+        return self._coverage
 
 
 # ---------------------------------------------------------------- kinds and files
