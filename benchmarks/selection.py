@@ -92,7 +92,7 @@ def main() -> None:
     scene = make_scene(args.preset, args.size, device=device)
     build_s = time.perf_counter() - t
     d, h, w = scene.gt_volume.shape
-    print(f"scene {args.preset}/{args.size}: MPI {d}×{h}×{w} = {d * h * w / 1e6:.1f}M voxels, "
+    print(f"scene {args.preset}/{args.size}: {scene.gt_volume.kind} {d}×{h}×{w} = {d * h * w / 1e6:.1f}M voxels, "
           f"{int((scene.gt_volume.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied; built in {build_s:.1f} s on {device}")
     base = dict(progress=False, backend=args.backend, max_steps=args.max_steps)
     paths = {
