@@ -27,9 +27,12 @@ Grid rows march a camera's rays (3 units from a box [-1, 1]³ that fills most of
 n³ grid, one sample per voxel length, σ·step drawn in [0, 0.02] for the same reason; bytes count
 one voxel read per sample inside the box (perfect reuse of the trilinear taps) for the density and
 each channel, the rays and the outputs. grid_march's depths are compared as sample indices (a
-near-tie between two weights may flip a handful of rays). The sparse rows keep the density of a
-ball of radius 0.4 only (3 % of the box) and march it without and with empty-space skipping
-(``grid_occupancy``, blocks of 8³); they report times, not bandwidth.
+near-tie between two weights may flip a handful of rays); grid_samples' entries (no ray opaque:
+every sample's taps above ``min_weight``, 24 B each) by what they render of random values per ray
+and their opacity (an entry within rounding of ``min_weight`` may be kept by one backend only), and
+timed without bandwidth. The sparse rows keep the density of a ball of radius 0.4 only (3 % of the
+box) and march it without and with empty-space skipping (``grid_occupancy``, blocks of 8³); they
+report times, not bandwidth.
 
 Sizes:
     small  CPU-sized: 96×128 images, 32 planes, 16-px margin (MPI 128×160×32); cost volume
@@ -225,10 +228,22 @@ def cases(size: str, device: str):
         """Depths as sample indices (-1: none), for the check."""
         return torch.where(torch.isinf(depth), -1, torch.round(depth / step - 0.5)).long()
 
+    def rendered(values, rays):
+        """The check of grid_samples' entries: what they render of random ``values`` and their opacity, per ray
+        (entry counts may differ by those within rounding of ``min_weight``; the order is the same)."""
+        def view(entries):
+            ray, voxel, weight, _ = entries
+            image = weight.new_zeros(rays).index_add_(0, ray, values[voxel] * weight)
+            return image, weight.new_zeros(rays).index_add_(0, ray, weight)
+
+        return view
+
     def grid(kind, c=3, grad=False, sparse=False, skip=False):
         def make():
             density = grid_density(sparse)
             values = None if kind == "march" else torch.rand((c, n, n, n), generator=g, device=device)
+            if kind == "samples":
+                values = torch.rand((1, n, n, n), generator=g, device=device)  # for the check only
             occupancy = K.grid_occupancy(density, 0.0, 8) if skip else None
             scale = cfg["grid_grad_scale"] if grad else 1
             origins, directions = grid_rays((ih // scale, iw // scale), device)
@@ -238,6 +253,11 @@ def cases(size: str, device: str):
             samples = box_samples(origins, directions, step)
             nbytes = None if sparse else (channels * samples + rays * (8 + outputs)) * F32
             args = (lo, hi, origins, directions, 0.0, 10.0, step)
+            if kind == "samples":
+                def entries(b):
+                    return K.grid_samples(density, *args, min_weight=1e-5, occupancy=occupancy, backend=b)
+
+                return entries, None, False, RTOL, rendered(values[0].reshape(-1), rays)
             if kind == "march":
                 def call(b):
                     r = K.grid_march(density, *args, occupancy=occupancy, backend=b)
@@ -282,6 +302,7 @@ def cases(size: str, device: str):
         ("grid_march", f"camera {ih}×{iw}, grid {n}³", grid("march")),
         ("grid_composite", f"camera {ih}×{iw}, C=3, grid {n}³", grid("composite")),
         ("grid_composite fwd+bwd", f"camera {gh}×{gw}, C=3, grid {n}³", grid("composite", grad=True)),
+        ("grid_samples", f"camera {ih}×{iw}, grid {n}³, min_weight 1e-5", grid("samples")),
         ("grid_composite", f"sparse ball, camera {ih}×{iw}, C=3, grid {n}³", grid("composite", sparse=True)),
         ("grid_composite", f"sparse ball, occupancy 8³, camera {ih}×{iw}, C=3, grid {n}³",
          grid("composite", sparse=True, skip=True)),
@@ -334,12 +355,13 @@ def compare(got, want, rtol: float = RTOL) -> tuple[bool, float]:
 def run_case(name, what, make, device, bandwidth, args, queued_bandwidth=None) -> dict:
     """Check each backend against the twin, then time them and the twin (and their peak memory)."""
     call, nbytes, measure_mem, *tolerance = make()
+    view = tolerance.pop(1) if len(tolerance) > 1 else (lambda out: out)  # what the check compares of an output
     fast = [b for b in args.backends if b != "torch"]
-    want = call("torch")
+    want = view(call("torch"))
     row = {"kernel": name, "case": what, "matches_twin": True, "max_diff": 0.0, "bytes": nbytes}
     for b in fast:
         got = call(b)
-        ok, diff = compare(got, want, *tolerance)
+        ok, diff = compare(view(got), want, *tolerance)
         row["matches_twin"] &= ok
         row["max_diff"] = max(row["max_diff"], diff)
         row[f"{b}_matches_twin"], row[f"{b}_max_diff"] = ok, diff

@@ -319,43 +319,46 @@ def grid_samples(
     *,
     min_weight: float = 1e-5,
     occupancy: GridOccupancy | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The composite along rays as sparse entries: what :func:`grid_composite` sums, written out.
 
     One entry per (sample, trilinear tap) whose ``w_k · b`` (rendering weight × tap coefficient)
     exceeds ``min_weight``, so ``image[c, n] = Σ_{entries of ray n} weight · values[c].flat[voxel]``
-    up to the dropped entries (a rendering operator built once per camera). Computed by the torch
-    twin, chunk by chunk (no fast-backend kernel: the entries are a one-off per camera).
+    up to the dropped entries (a rendering operator built once per camera).
+
+    Entries come ray-major (ray 0's first), each ray's front to back (by sample), a sample's taps in
+    the order x, y, z, low then high along each (as the twin's ``taps``); every backend writes
+    this order, but entries within rounding of ``min_weight`` may be kept by one and not another.
+    The fast backends march each ray twice (count its entries, then write them at its offset in
+    the exclusive prefix sum of the counts) and stop a ray once ``T ≤ min_weight``: no later entry
+    can exceed it, so, unlike :func:`grid_composite`, the result has no early-termination error.
 
     Args:
         density, lo, hi, origins, directions, near, far, step, occupancy: as in :func:`grid_march`.
-        min_weight: entries of at most this weight are left out (≥ 0).
+        min_weight: entries of at most this weight are left out (a number ≥ 0).
 
     Returns:
         ray (M,) int64, voxel (M,) int64 flat index into (X, Y, Z), weight (M,), depth (M,) ``t_k``
-        of the entry's sample.
-    """
-    from ._torch import grid as twin
-    from ._torch.march import exclusive_transmittance
+        of the entry's sample (the density's dtype).
 
-    if min_weight < 0:
-        raise ValueError(f"min_weight must be >= 0, got {min_weight}")
+    Example:
+        >>> d = torch.full((2, 1, 1), 2.0)
+        >>> ray, voxel, weight, depth = grid_samples(d, (0, 0, 0), (1, 1, 1), torch.tensor([[-1.0, 0.5, 0.5]]),
+        ...                                          torch.tensor([[1.0, 0.0, 0.0]]), 0.0, 3.0, 0.5,
+        ...                                          backend="torch")
+        >>> voxel.tolist(), depth.tolist()  # samples at x = 0.25 (voxel 0) and 0.75 (voxel 1)
+        ([0, 1], [1.25, 1.75])
+    """
+    if isinstance(min_weight, bool) or not isinstance(min_weight, (int, float)) or not (
+        math.isfinite(min_weight) and min_weight >= 0
+    ):
+        raise ValueError(f"min_weight must be a finite number >= 0, got {min_weight!r}")
     density, lo, hi, origins, directions, near, far, step, occupancy = _rays(
         density, lo, hi, origins, directions, near, far, step, occupancy
     )
-    parts = []
-    longest = twin.longest(lo, hi, origins, directions, near, far, step)
-    for s in twin.chunks(origins.shape[0], 8 * longest, origins.device):
-        t, alpha, index, weight, _ = twin.march_samples(
-            density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy
-        )
-        w = (exclusive_transmittance(alpha.T).T * alpha)[..., None] * weight  # (R, K, 8)
-        ray, k, tap = torch.nonzero(w > min_weight, as_tuple=True)
-        parts.append((ray + s.start, index[ray, k, tap], w[ray, k, tap], t[ray, k]))
-    if not parts:
-        empty = origins.new_zeros(0)
-        return empty.long(), empty.long(), empty, empty
-    return tuple(torch.cat(p) for p in zip(*parts, strict=True))  # type: ignore[return-value]
+    fn = dispatch("grid", "grid_samples", backend, empty=_no_samples(density, origins))
+    return fn(density, lo, hi, origins, directions, near, far, step, float(min_weight), occupancy)
 
 
 __all__ = ["GridMarch", "GridOccupancy", "grid_composite", "grid_march", "grid_occupancy", "grid_samples"]

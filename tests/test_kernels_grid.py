@@ -4,8 +4,10 @@
 point probes that pin the conventions; (b) against the torch twin on seeded random, asymmetric,
 empty and degenerate inputs (rays that miss the box, start inside it, ``near >= far``, run along
 an axis); (c) gradients against the twin's autograd, and ``torch.autograd.gradcheck`` in float64
-of each backend's own backward; (d) empty-space skipping; (e) bad inputs. Values are drawn in
-[-1, 1] so that early termination (T < 1e-6) stays inside ``TOL``.
+of each backend's own backward; (d) empty-space skipping; (e) bad inputs; (f) ``grid_samples``, the
+composite's sparse entries: against a per-ray loop and the twin (as sets of entries), ``min_weight``,
+skipping, empty and missing rays, its bad inputs. Values are drawn in [-1, 1] so that early termination
+(T < 1e-6) stays inside ``TOL``.
 """
 
 from __future__ import annotations
@@ -14,9 +16,9 @@ import math
 
 import pytest
 import torch
-from conftest import assert_close, requires, seeded
+from conftest import TOL, assert_close, requires, seeded
 
-from nvos_kernels import GridOccupancy, grid_composite, grid_march, grid_occupancy
+from nvos_kernels import GridOccupancy, grid_composite, grid_march, grid_occupancy, grid_samples
 from nvos_kernels._torch.grid import march_samples
 from nvos_kernels._torch.march import exclusive_transmittance
 
@@ -528,6 +530,8 @@ def test_bad_inputs(backend, over, error, match):
     with pytest.raises(error, match=match):
         grid_march(*args.values(), occupancy=occupancy, backend=backend)
     with pytest.raises(error, match=match):
+        grid_samples(*args.values(), occupancy=occupancy, backend=backend)
+    with pytest.raises(error, match=match):
         grid_composite(args["density"], torch.rand(1, 4, 3, 2), *list(args.values())[1:], occupancy=occupancy,
                        backend=backend)
 
@@ -544,3 +548,183 @@ def test_bad_values_gamma_and_occupancy_arguments(backend):
         grid_occupancy(args[0], -1.0)
     with pytest.raises(ValueError, match=r"block must be an int >= 1"):
         grid_occupancy(args[0], 0.0, 0)
+
+
+# ----------------------------------------------------------------------------------------
+# (f) grid_samples: the composite's entries
+
+
+def loop_entries(density, lo, hi, origins, directions, near, far, step, min_weight):
+    """Per-ray Python loop (no box clipping, no early stop): ``{(ray, voxel, k): (weight, t_k)}`` of every
+    sample's tap with ``T_k α_k b > min_weight``."""
+    shape = density.shape
+    out = {}
+    for r in range(origins.shape[0]):
+        o, d = origins[r].tolist(), directions[r].tolist()
+        length = math.sqrt(sum(c * c for c in d))
+        d = [c / length for c in d]
+        t_left, k = 1.0, 0
+        while (t := float(near[r]) + (k + 0.5) * step) < float(far[r]):
+            x = [o[a] + t * d[a] for a in range(3)]
+            alpha = 1 - math.exp(-trilinear_at(density, lo, hi, x) * step)
+            w = t_left * alpha
+            if all(a <= c <= b for a, c, b in zip(lo, x, hi, strict=True)):
+                axes = []
+                for a in range(3):
+                    f = min(max((x[a] - lo[a]) * shape[a] / (hi[a] - lo[a]) - 0.5, 0.0), shape[a] - 1.0)
+                    i0 = int(math.floor(f))
+                    axes.append(((i0, 1 - (f - i0)), (min(i0 + 1, shape[a] - 1), f - i0)))
+                for ix, wx in axes[0]:
+                    for iy, wy in axes[1]:
+                        for iz, wz in axes[2]:
+                            if w * wx * wy * wz > min_weight:
+                                out[(r, (ix * shape[1] + iy) * shape[2] + iz, k)] = (w * wx * wy * wz, t)
+            t_left *= 1 - alpha
+            k += 1
+    return out
+
+
+def sorted_entries(entries):
+    """Entries sorted by (ray, depth, voxel): a canonical order whatever order a backend wrote."""
+    ray, voxel, weight, depth = entries
+    order = torch.argsort(voxel, stable=True)
+    order = order[torch.argsort(depth[order], stable=True)]
+    order = order[torch.argsort(ray[order], stable=True)]
+    return ray[order], voxel[order], weight[order], depth[order]
+
+
+def assert_same_entries(got, want, min_weight):
+    """``got`` and ``want`` hold the same entries (ray, voxel exactly; weight, depth within ``TOL``), but for
+    entries whose weight lies within rounding of ``min_weight`` (kept by one side only)."""
+    got, want = sorted_entries(got), sorted_entries(want)
+    if got[0].shape != want[0].shape or not (torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])):
+        tol = TOL[want[2].dtype]["rtol"] * max(min_weight, 1e-30) + 1e-3 * TOL[want[2].dtype]["atol"]
+        got, want = ([x[(e[2] - min_weight).abs() > tol] for x in e] for e in (got, want))
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), "entries differ"
+    assert_close(got[2], want[2])
+    assert_close(got[3], want[3])
+
+
+def test_samples_equal_python_loop(backend):
+    g = seeded(30)
+    density = 3 * torch.rand(6, 5, 4, generator=g, dtype=torch.float64)
+    density[:, :2] = 0  # a sample in the empty part reads nothing
+    origins, directions, near, far = make_rays(12, g)
+    for min_weight in (0.0, 1e-3):
+        want = loop_entries(density, LO, HI, origins, directions, near, far, 0.1, min_weight)
+        ray, voxel, weight, depth = grid_samples(density, LO, HI, origins, directions, near, far, 0.1,
+                                                 min_weight=min_weight, backend=backend)
+        assert len(ray) == len(want) > 50
+        k = torch.round((depth - near[ray]) / 0.1 - 0.5).long()
+        got = {(r, v, kk): (w, t) for r, v, kk, w, t in zip(ray.tolist(), voxel.tolist(), k.tolist(),
+                                                            weight.tolist(), depth.tolist(), strict=True)}
+        assert got.keys() == want.keys()
+        keys = sorted(want)
+        assert_close(torch.tensor([got[e] for e in keys]), torch.tensor([want[e] for e in keys]))
+
+
+def test_samples_constant_box(backend):
+    """Along x through a box of constant σ over voxel centres: one tap per sample (frac 0), weights
+    ``e^{-σ step k} (1 − e^{-σ step})``, depths ``near + (k + 0.5) step`` of the samples inside."""
+    sigma, step = 2.0, 0.5
+    density = torch.full((4, 1, 1), sigma, dtype=torch.float64)
+    origins = torch.tensor([[-1.0, 0.5, 0.5]], dtype=torch.float64)
+    directions = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+    ray, voxel, weight, depth = grid_samples(density, (0, 0, 0), (2, 1, 1), origins, directions, 0.0, 10.0, step,
+                                             backend=backend)
+    k = torch.arange(4, dtype=torch.float64)
+    assert ray.tolist() == [0] * 4 and voxel.tolist() == [0, 1, 2, 3]
+    assert_close(weight, torch.exp(-sigma * step * k) * (1 - math.exp(-sigma * step)))
+    assert_close(depth, 1.25 + step * k)
+    assert ray.dtype == voxel.dtype == torch.int64 and weight.dtype == depth.dtype == torch.float64
+
+
+@pytest.mark.parametrize("min_weight", [0.0, 1e-5, 0.02])
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", list(CASES))
+def test_grid_samples_match_twin(backend, case, dtype, min_weight):
+    density, _, origins, directions, near, far, occupancy = make_case(case, dtype)
+    args = (density, LO, HI, origins, directions, near, far, STEP)
+    got = grid_samples(*args, min_weight=min_weight, occupancy=occupancy, backend=backend)
+    want = grid_samples(*args, min_weight=min_weight, occupancy=occupancy, backend="torch")
+    for a, b in zip(got, want, strict=True):
+        assert a.ndim == 1 and a.dtype == b.dtype and a.device == b.device
+    assert got[0].dtype == got[1].dtype == torch.int64 and got[2].dtype == got[3].dtype == dtype
+    assert_same_entries(got, want, min_weight)
+    ray, voxel, weight, depth = got
+    assert (weight > min_weight).all()
+    # the documented order: ray-major, each ray's samples front to back
+    same = ray[1:] == ray[:-1]
+    assert (ray[1:] >= ray[:-1]).all() and (depth[1:][same] >= depth[:-1][same]).all()
+    if case in ("miss", "N=0", "X=0"):
+        assert len(ray) == 0
+    if case in ("random", "random-occupancy", "dense", "inside", "axis-aligned"):
+        assert len(ray) > 50
+    if len(ray):
+        assert 0 <= int(voxel.min()) and int(voxel.max()) < density.numel()
+        assert int(ray.max()) < origins.shape[0]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", ["random", "random-occupancy", "inside", "dense", "thin"])
+def test_samples_sum_to_the_composite(backend, case, dtype):
+    """With ``min_weight = 0`` the entries are the composite, written out: ``Σ weight · values[voxel]`` per ray is
+    ``grid_composite``'s image and ``Σ weight`` its opacity; raising ``min_weight`` keeps exactly the entries
+    above it."""
+    density, values, origins, directions, near, far, occupancy = make_case(case, dtype)
+    args = (density, LO, HI, origins, directions, near, far, STEP)
+    ray, voxel, weight, depth = grid_samples(*args, min_weight=0.0, occupancy=occupancy, backend=backend)
+    image, opacity = grid_composite(density, values, *args[1:], occupancy=occupancy, backend="torch")
+    n = origins.shape[0]
+    got = torch.zeros_like(image).index_add_(1, ray, values.reshape(values.shape[0], -1)[:, voxel] * weight)
+    assert_close(got, image)
+    assert_close(torch.zeros_like(opacity).index_add_(0, ray, weight), opacity)
+    assert len(ray) > 0 and n > 0
+    high = sorted_entries(grid_samples(*args, min_weight=0.01, occupancy=occupancy, backend=backend))
+    kept = sorted_entries([x[weight > 0.01] for x in (ray, voxel, weight, depth)])
+    assert 0 < len(high[0]) < len(ray)
+    assert all(torch.equal(a, b) for a, b in zip(high, kept, strict=True))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_samples_skipping_with_threshold_zero_changes_nothing(backend, dtype):
+    g = seeded(23)
+    density, _ = blocky(dtype, g)
+    origins, directions, near, far = (t.to(dtype) for t in make_rays(64, g))
+    occupancy = grid_occupancy(density, 0.0, 2)
+    assert 0.2 < occupancy.occupied.float().mean() < 0.8
+    args = (density, LO, HI, origins, directions, near, far, STEP)
+    skipped = grid_samples(*args, occupancy=occupancy, backend=backend)
+    full = grid_samples(*args, backend=backend)
+    assert len(full[0]) > 100
+    for a, b in zip(skipped, full, strict=True):
+        assert torch.equal(a, b)  # skipped samples have α = 0 exactly: same entries, same order
+    thresholded = grid_occupancy(density + 0.01, 0.05, 2)  # the faint background skipped
+    fewer = grid_samples(density + 0.01, *args[1:], occupancy=thresholded, backend=backend)
+    assert_same_entries(fewer, grid_samples(density + 0.01, *args[1:], occupancy=thresholded, backend="torch"), 1e-5)
+    assert len(fewer[0]) < len(grid_samples(density + 0.01, *args[1:], backend=backend)[0])
+
+
+def test_samples_of_empty_and_missing_rays(backend):
+    density, _, origins, directions, near, far, _ = make_case("random", torch.float32)
+    ray, *_ = grid_samples(density, LO, HI, origins, directions, near, far, STEP, backend=backend)
+    empty = near >= far
+    assert empty.sum() >= 10 and not torch.isin(ray, torch.nonzero(empty).flatten()).any()
+    assert torch.isin(torch.nonzero(~empty).flatten(), ray).any()
+    miss = make_case("miss", torch.float32)
+    out = grid_samples(miss[0], LO, HI, *miss[2:6], STEP, backend=backend)
+    assert [tuple(x.shape) for x in out] == [(0,)] * 4  # rays, but no entry at all
+    assert [x.dtype for x in out] == [torch.int64, torch.int64, torch.float32, torch.float32]
+    none = torch.zeros((0, 3))
+    out = grid_samples(density, LO, HI, none, none, 0.0, 1.0, 0.1, backend=backend)
+    assert [tuple(x.shape) for x in out] == [(0,)] * 4
+    assert [x.dtype for x in out] == [torch.int64, torch.int64, torch.float32, torch.float32]
+    out = grid_samples(torch.zeros(0, 3, 2), LO, HI, origins, directions, near, far, STEP, backend=backend)
+    assert [tuple(x.shape) for x in out] == [(0,)] * 4
+
+
+@pytest.mark.parametrize("min_weight", [-1e-3, float("nan"), float("inf"), "0", True, None])
+def test_samples_bad_min_weight(backend, min_weight):
+    args = list(_call().values())
+    with pytest.raises(ValueError, match=r"min_weight must be a finite number >= 0, got"):
+        grid_samples(*args, min_weight=min_weight, backend=backend)

@@ -119,17 +119,18 @@ class Grid(Volume):
             image = image + torch.from_numpy(self.background).to(image).view(3, 1) * (1 - opacity)
         return image.view(-1, h, w), opacity.view(h, w)
 
-    def samples(self, camera: Camera, min_weight: float = 1e-5) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                                                           torch.Tensor]:
-        """``camera``'s ray samples as sparse entries: flat pixel, flat voxel, rendering weight × trilinear
-        coefficient (entries above ``min_weight``), and each entry's depth along its ray."""
+    def samples(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``camera``'s ray samples as sparse entries (:func:`nvos_kernels.grid_samples`): flat pixel, flat voxel,
+        rendering weight × trilinear coefficient (entries above ``min_weight``), and each entry's depth along its
+        ray; pixel-major, each pixel's front to back."""
         origins, directions = self.rays(camera)
         return nk.grid_samples(self.density, self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
-                               min_weight=min_weight)
+                               min_weight=min_weight, backend=backend)
 
     def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
                  ) -> RenderingOperator:
-        pixel, voxel, weight, _ = self.samples(camera, min_weight)
+        pixel, voxel, weight, _ = self.samples(camera, min_weight, backend=backend)
         return RenderingOperator(camera, self.shape, pixel, voxel, weight)
 
     def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
@@ -149,7 +150,7 @@ class Grid(Volume):
             voxel = self.voxel_of(origins + depth.nan_to_num(posinf=0.0)[:, None] * directions)
             voxel[~torch.isfinite(depth)] = -1
             return voxel.view(*camera.size, 3).cpu()
-        pixel, flat, weight, _ = self.samples(camera, min_weight=1e-4 * min_opacity)
+        pixel, flat, weight, _ = self.samples(camera, min_weight=1e-4 * min_opacity, backend=backend)
         n = int(np.prod(self.shape))
         pairs, inverse = torch.unique(pixel * n + flat, return_inverse=True)  # (pixel, voxel) keys, sorted
         total = torch.zeros(len(pairs), dtype=weight.dtype, device=weight.device).index_add_(0, inverse, weight)

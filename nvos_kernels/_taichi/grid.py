@@ -17,6 +17,12 @@ samples twice: once for the total ``Σ_k w_k gv_k``, then again subtracting the 
 walks add the same terms in the same order, so ``R`` ends at 0). Both walks stop where the
 forward does: what lies behind contributes ``< T_STOP`` to any gradient (in density form an
 opaque sample's gradient carries its own ``T_{k+1}``).
+
+``grid_samples`` (the composite's sparse entries) is one kernel compiled twice: pass 1 walks each
+ray and counts its taps of ``w_k · b > min_weight``, pass 2 walks it again and writes them from the
+ray's offset (the exclusive prefix sum of the counts, ``torch.cumsum``), so entries come ray-major,
+front to back, without atomics or scratch. A ray stops once ``T ≤ min_weight`` (no later entry can
+exceed it: exact, unlike ``T_STOP``).
 """
 
 import taichi as ti
@@ -285,7 +291,67 @@ def _kernels(dt):
             walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block,
                  use_occ, g_image, g_opacity, total, g_density, g_values, True, n)
 
-    return march, forward, backward
+    @ti.kernel
+    def samples(
+        density: ti.types.ndarray(dtype=dt, ndim=4),
+        lo: vec3,
+        hi: vec3,
+        scale: vec3,
+        origins: ti.types.ndarray(dtype=dt, ndim=2),
+        directions: ti.types.ndarray(dtype=dt, ndim=2),
+        near: ti.types.ndarray(dtype=dt, ndim=1),
+        far: ti.types.ndarray(dtype=dt, ndim=1),
+        step: dt,
+        min_weight: dt,
+        occ: ti.types.ndarray(dtype=ti.u8, ndim=3),
+        block: ti.i32,
+        use_occ: ti.template(),
+        write: ti.template(),
+        counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        offsets: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        ray_out: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        voxel_out: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        weight_out: ti.types.ndarray(dtype=dt, ndim=1),
+        depth_out: ti.types.ndarray(dtype=dt, ndim=1),
+    ):
+        """Pass 1 (``write`` False): each ray's number of entries into ``counts``. Pass 2: its entries from
+        ``offsets[n]`` on (the outputs of pass 1 are 1-element stand-ins, never written)."""
+        for n in range(origins.shape[0]):
+            o, d = ray(origins, directions, n)
+            k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
+            t_left = ti.cast(1, dt)
+            m = ti.cast(0, ti.i64)
+            at = ti.cast(0, ti.i64)
+            if ti.static(write):
+                at = offsets[n]
+            for i in range(count):
+                t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ,
+                                                       block, use_occ, k0 + i)
+                if t >= far[n]:
+                    break
+                if seen:
+                    w = t_left * alpha
+                    for dx in ti.static(range(2)):
+                        for dy in ti.static(range(2)):
+                            for dz in ti.static(range(2)):
+                                e = w * (weight[0, dx] * weight[1, dy] * weight[2, dz])
+                                if e > min_weight:
+                                    if ti.static(write):
+                                        ix = ti.cast(index[0, dx], ti.i64)
+                                        iy = ti.cast(index[1, dy], ti.i64)
+                                        iz = ti.cast(index[2, dz], ti.i64)
+                                        ray_out[at + m] = n
+                                        voxel_out[at + m] = (ix * density.shape[2] + iy) * density.shape[3] + iz
+                                        weight_out[at + m] = e
+                                        depth_out[at + m] = t
+                                    m += 1
+                    t_left *= 1 - alpha
+                    if t_left <= min_weight:  # every later entry weighs at most T: none is kept
+                        break
+            if ti.static(not write):
+                counts[n] = ti.cast(m, ti.i32)
+
+    return march, forward, backward, samples
 
 
 def _box(dt, lo, hi, shape):
@@ -351,3 +417,24 @@ def _backward(density, values, lo, hi, origins, directions, near, far, step, occ
 GridCompositeFunction, grid_composite = _autograd.differentiable(
     "Taichi", "grid_composite", COMPOSITE_ARGS, common.init, _forward, _backward
 )
+
+
+def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weight, occupancy):
+    common.init(density.device)
+    dt = common.ti_dtype(density)
+    occ, block, use_occ = _occupancy(occupancy, density)
+    args = [density.unsqueeze(0), *_box(dt, lo, hi, density.shape), origins, directions, near, far, step,
+            min_weight, occ, block, use_occ]
+    kernel = _kernels(dt)[3]
+    counts = torch.empty(origins.shape[0], dtype=torch.int32, device=density.device)  # the kernel writes every ray
+    index, value = torch.zeros(1, dtype=torch.int64, device=density.device), density.new_zeros(1)  # stand-ins
+    kernel(*args, False, counts, index, index, index, value, value)
+    ends = torch.cumsum(counts, 0)  # int64
+    total = int(ends[-1])
+    ray = torch.empty(total, dtype=torch.int64, device=density.device)
+    voxel = torch.empty_like(ray)
+    weight = density.new_empty(total)
+    depth = density.new_empty(total)
+    if total:  # Taichi cannot take zero-size ndarrays
+        kernel(*args, True, counts, ends - counts, ray, voxel, weight, depth)
+    return ray, voxel, weight, depth

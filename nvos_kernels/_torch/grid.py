@@ -181,4 +181,21 @@ def grid_composite(density, values, lo, hi, origins, directions, near, far, step
     return torch.cat(images, dim=1), torch.cat(opacities)
 
 
-__all__ = ["grid_composite", "grid_march", "ray_box", "sample_range", "taps", "trilinear"]
+def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weight, occupancy):
+    """Every (sample, tap) entry of weight ``T_k α_k · b > min_weight``: ray-major, front to back, the taps
+    in :func:`taps`' order (that of ``torch.nonzero`` over rays × samples × taps)."""
+    parts = []
+    for s in chunks(origins.shape[0], 8 * longest(lo, hi, origins, directions, near, far, step), origins.device):
+        t, alpha, index, weight, _ = march_samples(
+            density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy
+        )
+        w = (exclusive_transmittance(alpha.T).T * alpha)[..., None] * weight  # (R, K, 8)
+        ray, k, tap = torch.nonzero(w > min_weight, as_tuple=True)
+        parts.append((ray + s.start, index[ray, k, tap], w[ray, k, tap], t[ray, k]))
+    if not parts:
+        empty = origins.new_zeros(0)
+        return empty.long(), empty.long(), empty, empty
+    return tuple(torch.cat(p) for p in zip(*parts, strict=True))
+
+
+__all__ = ["grid_composite", "grid_march", "grid_samples", "ray_box", "sample_range", "taps", "trilinear"]

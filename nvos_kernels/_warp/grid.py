@@ -8,7 +8,9 @@ Same signatures and results as :mod:`nvos_kernels._torch.grid` (conventions:
 grid read nothing. The composite's backward (behind :class:`GridCompositeFunction`) walks each
 ray twice: the total ``Σ_k w_k gv_k``, then ``∂L/∂σ_k = step · (T_{k+1} gv_k − (total − Σ_{m<=k}
 w_m gv_m))`` and ``∂L/∂v_c(x_k) = w_k g_image[c]``, scattered to the eight trilinear taps with
-atomic adds.
+atomic adds. ``grid_samples`` runs one kernel twice, as Taichi's: count each ray's entries, then
+write them from its offset in the exclusive prefix sum of the counts (a ray stops once
+``T ≤ min_weight``: exact).
 """
 
 from __future__ import annotations
@@ -300,6 +302,67 @@ def _backward(
          g_image, g_opacity, total, g_density, g_values, 1, n)
 
 
+@wp.kernel
+def _samples(
+    density: wp.array4d(dtype=Any),
+    lo: Any,
+    hi: Any,
+    scale: Any,
+    origins: wp.array2d(dtype=Any),
+    directions: wp.array2d(dtype=Any),
+    near: wp.array(dtype=Any),
+    far: wp.array(dtype=Any),
+    step: Any,
+    min_weight: Any,
+    occ: wp.array3d(dtype=wp.uint8),
+    block: int,
+    use_occ: int,
+    write: int,
+    counts: wp.array(dtype=wp.int32),
+    offsets: wp.array(dtype=wp.int64),
+    ray_out: wp.array(dtype=wp.int64),
+    voxel_out: wp.array(dtype=wp.int64),
+    weight_out: wp.array(dtype=Any),
+    depth_out: wp.array(dtype=Any),
+):
+    """Pass 1 (``write`` 0): ray ``n``'s number of entries into ``counts``. Pass 2: its entries from
+    ``offsets[n]`` on (the outputs of pass 1 are 1-element stand-ins, never written)."""
+    n = wp.tid()
+    one = density.dtype(1.0)
+    k0, count = sample_range(origins, directions, near, far, lo, hi, step, n)
+    t_left = one
+    m = wp.int64(0)
+    at = wp.int64(0)
+    if write != 0:
+        at = offsets[n]
+    ny = wp.int64(density.shape[2])
+    nz = wp.int64(density.shape[3])
+    for i in range(count):
+        t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
+                                              block, use_occ, n, k0 + i)
+        if t >= far[n]:
+            break
+        if seen:
+            w = t_left * alpha
+            for dx in range(2):
+                for dy in range(2):
+                    for dz in range(2):
+                        v, b = tap(i0, i1, frac, one, dx, dy, dz)
+                        e = w * b
+                        if e > min_weight:
+                            if write != 0:
+                                ray_out[at + m] = wp.int64(n)
+                                voxel_out[at + m] = (wp.int64(v[0]) * ny + wp.int64(v[1])) * nz + wp.int64(v[2])
+                                weight_out[at + m] = e
+                                depth_out[at + m] = t
+                            m += wp.int64(1)
+            t_left *= one - alpha
+            if t_left <= min_weight:  # every later entry weighs at most T: none is kept
+                break
+    if write == 0:
+        counts[n] = wp.int32(m)
+
+
 def _declare():
     """float32 and float64 overloads: the box vectors and scalars take the arrays' float type."""
     for dt in (wp.float32, wp.float64):
@@ -313,6 +376,8 @@ def _declare():
         wp.overload(_backward, {**grids, **box, **rays, "g_image": wp.array2d(dtype=dt),
                                 "g_opacity": wp.array(dtype=dt), "g_density": wp.array4d(dtype=dt),
                                 "g_values": wp.array4d(dtype=dt)})
+        wp.overload(_samples, {"density": grids["density"], **box, **rays, "min_weight": dt,
+                               "weight_out": wp.array(dtype=dt), "depth_out": wp.array(dtype=dt)})
 
 
 _declare()
@@ -370,3 +435,23 @@ def _composite_backward(density, values, lo, hi, origins, directions, near, far,
 GridCompositeFunction, grid_composite = _autograd.differentiable(
     "Warp", "grid_composite", COMPOSITE_ARGS, common.init, _composite, _composite_backward
 )
+
+
+def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weight, occupancy):
+    common.init(density.device)
+    f = common.WP_FLOAT[density.dtype]
+    n = origins.shape[0]
+    args = [density.unsqueeze(0), *_box(density, lo, hi), origins, directions, near, far, f(step), f(min_weight),
+            *_occupancy(occupancy, density)]
+    counts = torch.empty(n, dtype=torch.int32, device=density.device)  # the kernel writes every ray
+    index, value = torch.zeros(1, dtype=torch.int64, device=density.device), density.new_zeros(1)  # stand-ins
+    common.launch(_samples, (n,), [*args, 0, counts, index, index, index, value, value], density.device)
+    ends = torch.cumsum(counts, 0)  # int64
+    total = int(ends[-1])
+    ray = torch.empty(total, dtype=torch.int64, device=density.device)
+    voxel = torch.empty_like(ray)
+    weight = density.new_empty(total)
+    depth = density.new_empty(total)
+    if total:
+        common.launch(_samples, (n,), [*args, 1, counts, ends - counts, ray, voxel, weight, depth], density.device)
+    return ray, voxel, weight, depth
