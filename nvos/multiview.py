@@ -4,7 +4,8 @@ A volume fitted from photos puts some of an object's opacity in the wrong place 
 it, a shell behind it), and the classifier extrapolates far from the strokes; so a selection that
 is right where the strokes are can leak into the backdrop or miss parts of the object in other
 views. The photos still show where the object's edges are. For each capture view (the scribbled
-one and those nearest to it; never a view held out for scoring):
+one and those nearest to it, or for a volume that renders every side faithfully, a grid, views
+spread all around it: :func:`refinement_photos`; never a view held out for scoring):
 
 1. render the selection's mask into the view (``Σ_d T_d α_d m_d``);
 2. refine it against that view's photo with GrabCut initialised by the rendered mask: probable
@@ -76,18 +77,31 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
     return (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
 
 
-def nearest_photos(views: list[tuple[Camera, np.ndarray]], cameras: Camera | list[Camera],
-                   k: int) -> list[tuple[Camera, np.ndarray]]:
-    """The views to refine for strokes on ``cameras`` (one camera or several): every view that is one of
-    ``cameras`` (a stroked view: its strokes are definite there), then the views nearest to any of them,
-    ``k`` in all (more when more views are stroked)."""
+def refinement_photos(views: list[tuple[Camera, np.ndarray]], cameras: Camera | list[Camera], k: int,
+                      spread: bool = False) -> list[tuple[Camera, np.ndarray]]:
+    """The views to refine for strokes on ``cameras`` (one camera or several), ``k`` in all (more when more
+    views are stroked): every view that is one of ``cameras`` (a stroked view: its strokes are definite
+    there), then the views nearest to any of them, or with ``spread`` the views farthest from every one
+    chosen so far (farthest-point sampling of the camera centres: views all around the object, for a volume
+    that renders every side faithfully, :attr:`Volume.any_viewpoint`)."""
     cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
     own = [c for c, _ in views]
     stroked = [i for i, c in enumerate(own) if any(c.same_as(s) for s in cameras)]
     rank = {i: r for r, i in enumerate(by_distance(own, cameras[0].center))}
-    others = sorted((i for i in range(len(views)) if i not in stroked),
-                    key=lambda i: (min(float(np.linalg.norm(own[i].center - s.center)) for s in cameras), rank[i]))
-    return [views[i] for i in (stroked + others)[:max(k, len(stroked))]]
+    centres = np.stack([c.center for c in own]) if own else np.zeros((0, 3))
+    # distance of each view to the nearest stroked camera (ties: by distance to the first one)
+    gap = np.array([min(float(np.linalg.norm(c.center - s.center)) for s in cameras) for c in own])
+    if not spread:
+        others = sorted((i for i in range(len(views)) if i not in stroked), key=lambda i: (gap[i], rank[i]))
+        return [views[i] for i in (stroked + others)[:max(k, len(stroked))]]
+    chosen = list(stroked)
+    gap[chosen] = -1.0
+    while len(chosen) < min(max(k, len(stroked)), len(views)):
+        far = max((i for i in range(len(views)) if i not in chosen), key=lambda i: (gap[i], -rank[i]))
+        chosen.append(far)
+        gap = np.minimum(gap, np.linalg.norm(centres - centres[far], axis=1))
+        gap[chosen] = -1.0
+    return [views[i] for i in chosen]
 
 
 def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],

@@ -40,7 +40,7 @@ from .camera import Camera
 from .classifier import VoxelMLP, predict, train_classifier
 from .config import option
 from .features import VoxelFeatures, parse_features
-from .multiview import multiview_votes, nearest_photos
+from .multiview import multiview_votes, refinement_photos
 from .postprocess import EnergyTerms, PostprocessConfig, connected_to_seeds, refine
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
@@ -78,8 +78,9 @@ class SelectConfig:
                                          "every selected voxel")
     connected_grow: int = option(2, "connectivity: selected voxels below connected_alpha stay within this many "
                                     "6-steps of a kept part")
-    refine_views: int = option(8, "multi-view refinement: capture views (the stroked ones and the nearest others) "
-                                  "whose photos refine the selection when photos are given; 0: off")
+    refine_views: int = option(8, "multi-view refinement: capture views (the stroked ones and the nearest others; "
+                                  "in a grid, others spread around the object) whose photos refine the selection "
+                                  "when photos are given; 0: off")
     refine_band: float = option(0.15, "multi-view refinement: beyond this share of the image's short side around "
                                       "the rendered mask, pixels are definite background")
     refine_core: float = option(0.03, "multi-view refinement: the rendered mask eroded by this share of the "
@@ -268,8 +269,8 @@ class Selector:
         """
         strokes = as_strokes(strokes, camera, self.volume)
         config, volume = self.config, self.volume
-        photos = nearest_photos(self.photos, [c for c, _ in strokes], config.refine_views) \
-            if self.photos and config.refine_views > 0 else []
+        photos = refinement_photos(self.photos, [c for c, _ in strokes], config.refine_views,
+                                   spread=volume.any_viewpoint) if self.photos and config.refine_views > 0 else []
         timings: dict[str, float] = {}
         cleans = config.postprocess or config.connected
         total = 4 + int(cleans) + (1 + int(cleans)) * bool(photos)

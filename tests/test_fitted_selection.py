@@ -13,7 +13,7 @@ import torch
 
 from nvos import SelectConfig, generate_scribbles, lift, mask_metrics, select
 from nvos.fit import FitConfig, fit
-from nvos.multiview import multiview_votes, nearest_photos, refine_mask
+from nvos.multiview import multiview_votes, refine_mask, refinement_photos
 from nvos.scribbles import Scribbles
 from nvos.synthetic import make_scene
 
@@ -114,7 +114,7 @@ def test_votes_are_shares_of_rendering_weight(scene):
     """Every voxel's vote lies in [0, 1]; the selection's own voxels, refined in views that see them, vote fg."""
     mpi = scene.gt_volume
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
-    views = nearest_photos(photos(scene), scene.cameras[scene.reference], 4)
+    views = refinement_photos(photos(scene), scene.cameras[scene.reference], 4)
     assert views[0][0] is scene.cameras[scene.reference]
     vote, weight, refined = multiview_votes(mpi, labels, views, None)
     assert len(refined) == 4 and float(vote.min()) >= 0 and float(vote.max()) <= 1 + 1e-6
@@ -127,7 +127,7 @@ def test_a_view_whose_refinement_overturns_the_selection_keeps_its_rendered_mask
 
     mpi = scene.gt_volume
     labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
-    views = nearest_photos(photos(scene), scene.cameras[scene.reference], 3)
+    views = refinement_photos(photos(scene), scene.cameras[scene.reference], 3)
     monkeypatch.setattr(mv, "refine_mask", lambda image, mask, *a, **k: np.zeros(mask.shape, bool))  # overturns all
     seen = labels & (multiview_votes(mpi, labels, views, None)[1] > 0.5)
     overturned, _, _ = multiview_votes(mpi, labels, views, None, agreement=0.0)
@@ -157,13 +157,33 @@ def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
 def test_select_refines_with_the_nearest_photos_and_says_so(scene, fitted):
     strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference)
     camera = scene.cameras[scene.reference]
-    chosen = nearest_photos(photos(scene), camera, 3)
+    chosen = refinement_photos(photos(scene), camera, 3)
     distances = [float(np.linalg.norm(c.center - camera.center)) for c, _ in chosen]
     assert distances == sorted(distances) and distances[0] == 0  # the scribbled view first, then the nearest
     refined = select(fitted, strokes, camera, SelectConfig(refine_views=3, progress=False), photos=photos(scene))
     assert refined.info["multiview"]["views"] == 3 and "multiview" in refined.info["timings"]
     plain = select(fitted, strokes, camera, SelectConfig(progress=False))  # no photos: no refinement
     assert "multiview" not in plain.info and "multiview" not in plain.info["timings"]
+
+
+def test_a_grid_refines_with_views_spread_around_the_object():
+    """Farthest-point sampling of the camera centres: after the stroked view, each view is the one farthest from
+    every view chosen so far; a grid (any viewpoint) selects with such views, an MPI with the nearest."""
+    orbit = make_scene("orbit", "tiny")
+    views = orbit.photos(without=orbit.test)
+    centres = np.stack([c.center for c, _ in views])
+    stroked = orbit.cameras[orbit.reference]
+    chosen = refinement_photos(views, stroked, 4, spread=True)
+    assert len(chosen) == 4 and chosen[0][0].same_as(stroked)
+    for k in range(1, 4):
+        gap = np.min(np.linalg.norm(centres[:, None] - np.stack([c.center for c, _ in chosen[:k]])[None], axis=2), 1)
+        assert np.linalg.norm(chosen[k][0].center - centres, axis=1).min() == 0
+        assert float(np.min(np.linalg.norm(chosen[k][0].center - np.stack([c.center for c, _ in chosen[:k]]), axis=1))
+                     ) == pytest.approx(gap.max())
+    nearest = refinement_photos(views, stroked, 4)
+    assert max(np.linalg.norm(c.center - stroked.center) for c, _ in nearest) < \
+        max(np.linalg.norm(c.center - stroked.center) for c, _ in chosen)
+    assert orbit.gt_volume.any_viewpoint and not make_scene("easy", "tiny").gt_volume.any_viewpoint
 
 
 @pytest.mark.parametrize("preset", ["occlusion", "camouflage"])

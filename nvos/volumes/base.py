@@ -43,6 +43,10 @@ class Volume(ABC):
 
     #: the ``volume`` tag of this kind's arrays (files, selections)
     kind: str = ""
+    #: whether it renders the scene faithfully from any viewpoint around it (a world grid fitted to views all
+    #: around), not only near one reference camera (an MPI): the multi-view refinement then takes views spread
+    #: around the object instead of the nearest (:func:`nvos.multiview.refinement_photos`)
+    any_viewpoint: bool = False
     #: frequencies of the classifier's positional encoding (``v_XYZ``) along grid axis 0 and along axes 1 and 2
     position_frequencies: tuple[int, int] = (8, 10)
     alpha: torch.Tensor

@@ -58,6 +58,7 @@ class Grid(Volume):
     step: float = 0.0
     background: np.ndarray = field(default_factory=lambda: np.zeros(3))
     kind = "grid"
+    any_viewpoint = True
 
     def __post_init__(self) -> None:
         self.lo = np.asarray(self.lo, dtype=np.float64).reshape(-1)
