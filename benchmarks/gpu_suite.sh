@@ -4,7 +4,7 @@
 #   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
 #
 # NAMEs (default: all, in this order): kernels kernel_tuning gradient_conditioning maxflow mvs_features selection
-# fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections.
+# fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections correction_time selection_grid.
 # Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
 #   BACKENDS  kernel backends timed beside the torch twin (default taichi,warp; Warp is optional)
 #   DATA      the shared data folder (default ../shared/data): fern, statue, DTU scan 24, the MVSNeRF weights
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 backends=${BACKENDS:-taichi,warp}
 data=${DATA:-../shared/data}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections)
+[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections correction_time selection_grid)
 
 command_of() {
   case $1 in
@@ -44,6 +44,11 @@ command_of() {
     # rounds of simulated corrections on the same fits (run real_statue / real_dtu first: they fit and cache them)
     corrections) echo benchmarks/corrections.py --paper --device cuda --data "$data" --styles generated,outline \
                       --methods ours --rounds 10 --out "$out/real" ;;
+    # one correction (strokes in -> the corrected view's mask) on the paper-size MPI, 1408x1156x192, per stage
+    correction_time) echo benchmarks/correction_time.py --size paper --device cuda --corrections 5 ;;
+    # selection updates on the exact 512^3 grid of the orbit preset (march, exact cut, update)
+    selection_grid) echo benchmarks/selection.py --preset orbit --size paper --device cuda --updates 3 \
+                         --fast-max-steps 400 ;;
     *) return 1 ;;
   esac
 }
@@ -51,7 +56,7 @@ command_of() {
 failed=0
 for name in "${names[@]}"; do
   if ! cmd=$(command_of "$name"); then
-    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections)" >&2
+    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections correction_time selection_grid)" >&2
     failed=$((failed + 1))
     continue
   fi
