@@ -88,8 +88,10 @@ class SelectConfig:
     refine_iterations: int = option(5, "multi-view refinement: GrabCut iterations per view")
     refine_size: int = option(320, "multi-view refinement: views larger than this (longer side, pixels) are refined "
                                    "at this size (GrabCut's time grows with the pixels); 0: full size")
-    refine_agreement: float = option(0.7, "multi-view refinement: a view whose refined mask overlaps the rendered "
-                                          "one by less than this IoU keeps the rendered mask; 0: every view votes")
+    refine_agreement: float = option(-1.0, "multi-view refinement: a view whose refined mask overlaps the rendered "
+                                           "one by less than this IoU keeps the rendered mask; 0: every view votes; "
+                                           "-1: by volume, 0.7 in an MPI (views near the stroked one), 0.5 in a grid "
+                                           "(views all around, which see what no stroke reached)")
     refine_min_weight: float = option(0.05, "multi-view refinement: voxels with less rendering weight, summed over "
                                             "the views, keep the classifier's probability")
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
@@ -348,13 +350,14 @@ class Selector:
         if photos:
             vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
-                                              agreement=config.refine_agreement, size=config.refine_size,
+                                              agreement=refine_agreement(config, volume), size=config.refine_size,
                                               seed=config.seed, backend=config.backend,
                                               operators=[self.operator(c) for c, _ in photos])
             seen = weight >= config.refine_min_weight
             selection.probability = torch.where(seen & ~self.empty, vote.float(), probability)
             selection.labels = (selection.probability > 0.5) & ~self.empty
-            info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum())}
+            info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()),
+                                 "agreement": refine_agreement(config, volume)}
             t = stage("multiview", t)
             if cleans:
                 clean(None)  # the votes put the label where the photos show it: through any voxel
@@ -363,6 +366,21 @@ class Selector:
         info["selected_voxels"] = int(selection.labels.sum())
         self._last = (strokes, net)
         return selection
+
+
+#: the multi-view refinement's agreement guard when ``refine_agreement`` is -1: with the views nearest the stroked
+#: one (an MPI), a refined mask that overturns the rendered one is a GrabCut mistake more often than not; with views
+#: spread around a grid, a far view shows parts of the object no stroke reached, where the rendered mask is
+#: rightly incomplete and its refinement must be free to add more (measured: ``benchmarks/RESULTS.md``, grid volumes)
+AGREEMENT_NEARBY, AGREEMENT_AROUND = 0.7, 0.5
+
+
+def refine_agreement(config: SelectConfig, volume: Volume) -> float:
+    """The agreement guard of the multi-view refinement for ``volume`` (``config.refine_agreement``, -1: by
+    volume, :data:`AGREEMENT_NEARBY` or :data:`AGREEMENT_AROUND`)."""
+    if config.refine_agreement >= 0:
+        return config.refine_agreement
+    return AGREEMENT_AROUND if volume.any_viewpoint else AGREEMENT_NEARBY
 
 
 def _cached(cache: list, camera: Camera, make: Callable[[], Any]) -> Any:

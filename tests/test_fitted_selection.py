@@ -15,6 +15,7 @@ from nvos import SelectConfig, generate_scribbles, lift, mask_metrics, select
 from nvos.fit import FitConfig, fit
 from nvos.multiview import multiview_votes, refine_mask, refinement_photos
 from nvos.scribbles import Scribbles
+from nvos.select import refine_agreement
 from nvos.synthetic import make_scene
 
 FAST = dict(planes=24, steps=60, views_per_step=2, lr_alpha=0.3, lr_color=0.15, levels=1, progress=False,
@@ -183,7 +184,11 @@ def test_a_grid_refines_with_views_spread_around_the_object():
     nearest = refinement_photos(views, stroked, 4)
     assert max(np.linalg.norm(c.center - stroked.center) for c, _ in nearest) < \
         max(np.linalg.norm(c.center - stroked.center) for c, _ in chosen)
-    assert orbit.gt_volume.any_viewpoint and not make_scene("easy", "tiny").gt_volume.any_viewpoint
+    easy = make_scene("easy", "tiny").gt_volume
+    assert orbit.gt_volume.any_viewpoint and not easy.any_viewpoint
+    # the agreement guard by volume: freer with views all around (a grid) than with the nearest (an MPI)
+    assert (refine_agreement(SelectConfig(), orbit.gt_volume), refine_agreement(SelectConfig(), easy)) == (0.5, 0.7)
+    assert refine_agreement(SelectConfig(refine_agreement=0.3), orbit.gt_volume) == 0.3
 
 
 @pytest.mark.parametrize("preset", ["occlusion", "camouflage"])
