@@ -29,7 +29,7 @@ import taichi as ti
 import torch
 
 from .. import _autograd
-from .._torch.grid import COMPOSITE_ARGS, MAX_SAMPLES, cell_scale
+from .._torch.grid import COMPOSITE_ARGS, MAX_SAMPLES, cell_scale, counted_entries
 from . import common
 from .common import T_STOP
 
@@ -426,15 +426,4 @@ def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weig
     args = [density.unsqueeze(0), *_box(dt, lo, hi, density.shape), origins, directions, near, far, step,
             min_weight, occ, block, use_occ]
     kernel = _kernels(dt)[3]
-    counts = torch.empty(origins.shape[0], dtype=torch.int32, device=density.device)  # the kernel writes every ray
-    index, value = torch.zeros(1, dtype=torch.int64, device=density.device), density.new_zeros(1)  # stand-ins
-    kernel(*args, False, counts, index, index, index, value, value)
-    ends = torch.cumsum(counts, 0)  # int64
-    total = int(ends[-1])
-    ray = torch.empty(total, dtype=torch.int64, device=density.device)
-    voxel = torch.empty_like(ray)
-    weight = density.new_empty(total)
-    depth = density.new_empty(total)
-    if total:  # Taichi cannot take zero-size ndarrays
-        kernel(*args, True, counts, ends - counts, ray, voxel, weight, depth)
-    return ray, voxel, weight, depth
+    return counted_entries(density, origins.shape[0], lambda write, *out: kernel(*args, write, *out))

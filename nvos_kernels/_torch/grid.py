@@ -198,4 +198,25 @@ def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weig
     return tuple(torch.cat(p) for p in zip(*parts, strict=True))
 
 
+def counted_entries(density: torch.Tensor, rays: int, run) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                                   torch.Tensor]:
+    """The fast backends' :func:`grid_samples` around their kernel: ``run(write, counts, offsets, ray, voxel,
+    weight, depth)`` launches its counting pass (``write`` False: each of the ``rays`` rays' number of entries
+    into ``counts``, the other outputs 1-element stand-ins, never written) or its writing pass (each ray's
+    entries from ``offsets[n]`` on, the exclusive prefix sum of the counts); the outputs are allocated
+    between the two."""
+    counts = torch.empty(rays, dtype=torch.int32, device=density.device)  # the kernel writes every ray
+    index, value = torch.zeros(1, dtype=torch.int64, device=density.device), density.new_zeros(1)  # stand-ins
+    run(False, counts, index, index, index, value, value)
+    ends = torch.cumsum(counts, 0)  # int64
+    total = int(ends[-1])
+    ray = torch.empty(total, dtype=torch.int64, device=density.device)
+    voxel = torch.empty_like(ray)
+    weight = density.new_empty(total)
+    depth = density.new_empty(total)
+    if total:  # Taichi cannot take zero-size ndarrays
+        run(True, counts, ends - counts, ray, voxel, weight, depth)
+    return ray, voxel, weight, depth
+
+
 __all__ = ["grid_composite", "grid_march", "grid_samples", "ray_box", "sample_range", "taps", "trilinear"]

@@ -21,7 +21,7 @@ import torch
 import warp as wp
 
 from .. import _autograd
-from .._torch.grid import COMPOSITE_ARGS, MAX_SAMPLES, cell_scale
+from .._torch.grid import COMPOSITE_ARGS, MAX_SAMPLES, cell_scale, counted_entries
 from . import common
 
 #: Channels per thread in the composite's forward pass (accumulators held in registers).
@@ -443,15 +443,5 @@ def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weig
     n = origins.shape[0]
     args = [density.unsqueeze(0), *_box(density, lo, hi), origins, directions, near, far, f(step), f(min_weight),
             *_occupancy(occupancy, density)]
-    counts = torch.empty(n, dtype=torch.int32, device=density.device)  # the kernel writes every ray
-    index, value = torch.zeros(1, dtype=torch.int64, device=density.device), density.new_zeros(1)  # stand-ins
-    common.launch(_samples, (n,), [*args, 0, counts, index, index, index, value, value], density.device)
-    ends = torch.cumsum(counts, 0)  # int64
-    total = int(ends[-1])
-    ray = torch.empty(total, dtype=torch.int64, device=density.device)
-    voxel = torch.empty_like(ray)
-    weight = density.new_empty(total)
-    depth = density.new_empty(total)
-    if total:
-        common.launch(_samples, (n,), [*args, 1, counts, ends - counts, ray, voxel, weight, depth], density.device)
-    return ray, voxel, weight, depth
+    return counted_entries(density, n, lambda write, *out: common.launch(_samples, (n,), [*args, int(write), *out],
+                                                                          density.device))
