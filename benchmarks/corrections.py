@@ -82,10 +82,11 @@ def main() -> int:
         args.scenes = "-"
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     rows = []
-    for name, spec, scale, fit, fitted in runs(args):
+    for name, spec, scale, fit, fitted, kind in runs(args):
         for style in args.styles.split(","):
             out = Path(args.out) / name / style
-            config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted, scribble_style=style,
+            config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted, volume=kind,
+                                scribble_style=style,
                                 scribble_seed=args.seed, methods=args.methods, cache_dir=cache, rounds=args.rounds)
             result = run_eval(spec, config, SelectConfig(progress=False), fit_config=fit)
             for method, entry in result.items():

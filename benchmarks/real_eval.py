@@ -10,9 +10,10 @@ rows are ours with parts switched off:
 - ``ours_paper``: the paper's lift (first voxel after which T < γ), no multi-view refinement;
 - ``ours_no_multiview``: the rendering-weight lift, no multi-view refinement.
 
-Scenes: the real masked captures in ``../shared/data`` (SPIn-NeRF statue, DTU scan 24; absent
-ones are skipped and named) and, with ``--synthetic``, the synthetic presets on their exact MPI
-and on an MPI fitted to their photos (``--fit``), so a fitted row stands beside its exact one.
+Scenes: the real masked captures in ``../shared/data`` (SPIn-NeRF statue; DTU scan 24 in an MPI
+and, as ``dtu_scan24_grid``, in a dense grid; absent ones are skipped and named) and, with
+``--synthetic``, the synthetic presets on their exact MPI and on an MPI fitted to their photos
+(``--fit``), so a fitted row stands beside its exact one.
 
     python benchmarks/real_eval.py --out bench-real                       # CPU sizes, ~30 min on 2 cores
     python benchmarks/real_eval.py --synthetic --styles generated --out bench-real
@@ -40,14 +41,18 @@ from _common import ROOT, environment, print_table, write_json
 from nvos.baselines import BASELINES
 from nvos.evaluate import EvalConfig, run_eval
 from nvos.fit import FitConfig
+from nvos.fit_grid import GridFitConfig
 from nvos.scribbles import SCRIBBLE_STYLES
 from nvos.select import SelectConfig
 
-#: name -> (folder under --data, CPU scale, paper scale, extra fit settings). The statue's masks are 504x378
-#: (``images_2/label``): its "paper" size is that, the largest with ground truth.
+#: name -> (folder under --data, CPU scale, paper scale, extra fit settings, volume kind). The statue's masks are
+#: 504x378 (``images_2/label``): its "paper" size is that, the largest with ground truth. DTU is an object-centric
+#: capture (cameras on an arc around the object): it runs in an MPI, as the paper's LLFF branch would, and in a
+#: dense grid (``nvos fit --volume grid``), the representation for such captures.
 REAL_SCENES = {
-    "statue": ("spinnerf/statue", 0.25, 1.0, {}),
-    "dtu_scan24": ("dtu/scan24", 0.125, 0.5, {"max_margin": 48}),
+    "statue": ("spinnerf/statue", 0.25, 1.0, {}, "mpi"),
+    "dtu_scan24": ("dtu/scan24", 0.125, 0.5, {"max_margin": 48}, "mpi"),
+    "dtu_scan24_grid": ("dtu/scan24", 0.125, 0.5, {}, "grid"),
 }
 SYNTHETIC = ("easy", "occlusion", "camouflage")
 #: ablation rows: name -> changes to the selection's settings
@@ -58,27 +63,37 @@ OURS_VARIANTS = {
 }
 
 
-def runs(args) -> list[tuple[str, str, float, FitConfig | None, bool]]:
-    """(scene name, spec, scale, fit settings, fit?) for every scene asked for."""
+def runs(args) -> list[tuple[str, str, float, FitConfig | GridFitConfig | None, bool, str]]:
+    """(scene name, spec, scale, fit settings, fit?, volume kind) for every scene asked for.
+
+    The scenes in :data:`REAL_SCENES` run unless ``--scenes`` names others; ``--volume`` keeps those of one kind.
+    MPI fits: 32 planes, 300 steps or ``--time-limit`` s on the CPU; 64 planes, 3000 steps or ``--paper-time-limit``
+    s at the paper's size. Grid fits: the ``default`` preset in ``--grid-time-limit`` s on the CPU, the ``paper``
+    preset (512 voxels) in ``--paper-time-limit`` s.
+    """
     out = []
-    cpu_fit = FitConfig(planes=32, steps=300, time_limit=args.time_limit)
-    paper_fit = FitConfig(planes=64, steps=3000, time_limit=args.paper_time_limit)
-    for name, (folder, cpu_scale, paper_scale, extra) in REAL_SCENES.items():
+    mpi_fit = (FitConfig(planes=64, steps=3000, time_limit=args.paper_time_limit) if args.paper
+               else FitConfig(planes=32, steps=300, time_limit=args.time_limit))
+    grid_fit = (GridFitConfig(preset="paper", time_limit=args.paper_time_limit) if args.paper
+                else GridFitConfig(time_limit=args.grid_time_limit))
+    for name, (folder, cpu_scale, paper_scale, extra, kind) in REAL_SCENES.items():
         if args.scenes and name not in args.scenes.split(","):
+            continue
+        if args.volume and kind != args.volume:
             continue
         folder = Path(args.data) / folder
         if not folder.is_dir():
             print(f"skipped {name}: {folder} is absent")
             continue
-        fit = replace(paper_fit if args.paper else cpu_fit, **extra)
-        out.append((name, str(folder), paper_scale if args.paper else cpu_scale, fit, True))
+        fit = replace(grid_fit if kind == "grid" else mpi_fit, **extra)
+        out.append((name, str(folder), paper_scale if args.paper else cpu_scale, fit, True, kind))
     if args.synthetic:
         named = [n for n in args.scenes.split(",") if n.split("_")[0] in SYNTHETIC]  # e.g. easy_fitted: only those
         for preset in SYNTHETIC:
             for name, fit, fitted in ((f"{preset}_exact", None, False),
                                       (f"{preset}_fitted", FitConfig(time_limit=args.synthetic_time_limit), True)):
-                if not named or name in named:
-                    out.append((name, f"synthetic:{preset}", 1.0, fit, fitted))
+                if (not named or name in named) and args.volume in ("", "mpi"):
+                    out.append((name, f"synthetic:{preset}", 1.0, fit, fitted, "mpi"))
     return out
 
 
@@ -97,6 +112,9 @@ def scene_options(p: argparse.ArgumentParser, out: str) -> None:
     p.add_argument("--time-limit", type=float, default=150.0, help="seconds of fitting per real capture (CPU)")
     p.add_argument("--paper-time-limit", type=float, default=240.0, help="seconds of fitting per capture, --paper")
     p.add_argument("--synthetic-time-limit", type=float, default=120.0, help="seconds of fitting per preset")
+    p.add_argument("--grid-time-limit", type=float, default=300.0, help="seconds of fitting per grid (CPU)")
+    p.add_argument("--volume", default="", choices=("", "mpi", "grid"),
+                   help="only the scenes selected in this kind of volume (default: both)")
     p.add_argument("--seed", type=int, default=0, help="scribble seed")
 
 
@@ -110,12 +128,12 @@ def main() -> int:
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "real_eval.json")
     rows = []
-    for name, spec, scale, fit, fitted in runs(args):
+    for name, spec, scale, fit, fitted, kind in runs(args):
         for style in args.styles.split(","):
             for variant, changes in OURS_VARIANTS.items():
                 methods = ",".join(["ours", *BASELINES]) if variant == "ours" else "ours"
                 out = Path(args.out) / name / style / variant
-                config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted,
+                config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted, volume=kind,
                                     scribble_style=style, scribble_seed=args.seed, methods=methods, cache_dir=cache)
                 select_config = SelectConfig(progress=False, **changes)
                 try:

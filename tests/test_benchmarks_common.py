@@ -33,3 +33,41 @@ def test_nothing_left_or_unknown_is_a_clear_error(no_warp):
     with pytest.raises(SystemExit, match=r"--backend 'taichi,cuda': expected a comma list of taichi, warp, torch "
                                          r"\(unknown: cuda\)"):
         _common.installed_backends("taichi,cuda")
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_real_eval_runs_dtu_in_an_mpi_and_in_a_grid(tmp_path):
+    """``real_eval.py`` / ``corrections.py`` scenes: DTU in both kinds of volume, each with its kind's fit; ``--volume``
+    keeps one kind; the synthetic presets are MPIs."""
+    import argparse
+
+    from nvos.fit import FitConfig
+    from nvos.fit_grid import GridFitConfig
+
+    real_eval = _load("real_eval")
+    for folder in ("spinnerf/statue", "dtu/scan24"):
+        (tmp_path / folder).mkdir(parents=True)
+    p = argparse.ArgumentParser()
+    real_eval.scene_options(p, "out")
+
+    def runs(*argv):
+        return {name: (scale, fit, kind) for name, _, scale, fit, _, kind in
+                real_eval.runs(p.parse_args(["--data", str(tmp_path), *argv]))}
+
+    every = runs()
+    assert set(every) == {"statue", "dtu_scan24", "dtu_scan24_grid"}
+    scale, fit, kind = every["dtu_scan24_grid"]
+    assert kind == "grid" and isinstance(fit, GridFitConfig) and scale == 0.125 and fit.time_limit == 300
+    assert every["dtu_scan24"][2] == "mpi" and isinstance(every["dtu_scan24"][1], FitConfig)
+    assert set(runs("--volume", "grid", "--synthetic")) == {"dtu_scan24_grid"}
+    paper = runs("--paper", "--volume", "grid", "--paper-time-limit", "180")["dtu_scan24_grid"]
+    assert paper[0] == 0.5 and paper[1].preset == "paper" and paper[1].time_limit == 180
+    mpis = runs("--volume", "mpi", "--synthetic")
+    assert "dtu_scan24_grid" not in mpis and set(mpis) >= {"statue", "dtu_scan24", "easy_exact", "easy_fitted"}
+    assert {kind for _, _, kind in mpis.values()} == {"mpi"}
