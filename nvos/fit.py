@@ -304,10 +304,10 @@ def ray_basis(ref: Camera, cam: Camera, terms: int) -> torch.Tensor:
 
 
 def render_fitted(volume: Volume, camera: Camera, *, backend: str | None = None) -> torch.Tensor:
-    """Render a fitted volume into ``camera``: (3, H, W) in [0, 1]. A volume of base colour alone (any kind) is its
-    :meth:`Volume.render`; an MPI with view-dependent coefficients combines them per pixel (module docstring)."""
+    """Render a fitted volume into ``camera``: (3, H, W) in [0, 1]: its :meth:`Volume.render` (a grid's includes its
+    spherical harmonics); an MPI with view-dependent coefficients combines them per pixel (module docstring)."""
     terms = (volume.color.shape[0] - 3) // 3
-    if terms == 0:
+    if terms == 0 or volume.kind != "mpi":
         return volume.render(camera, backend=backend)[0].clamp(0, 1)
     image, _ = volume.render(camera, volume.color, backend=backend)
     basis = ray_basis(volume.camera, camera, terms).to(image)

@@ -10,7 +10,9 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    captures the loader's near and far are those of the unit sphere that holds the object).
    Voxels are cubes: ``resolution`` voxels along the box's longest edge, the other edges in
    proportion.
-2. **Parameters**: raw density ``d``, colour logits ``k`` (3, X, Y, Z), one background colour
+2. **Parameters**: raw density ``d``, colour logits ``k`` (3, X, Y, Z) (with ``sh_degree`` 1 or 2 also the
+   spherical harmonics' coefficients of the view-dependent colour, :mod:`nvos.volumes.grid`, started at 0
+   and stepped at a quarter of the colour's rate; TV as the colour's), one background colour
    logit ``b`` (3,) for everything outside the box, started at the median colour of the photos'
    borders (:func:`border_colour`; a grey start left a fog of background colour in the box).
    Density ``σ = act(d + shift) / u · keep`` (``act`` softplus or exp; ``u`` the final voxel
@@ -61,6 +63,7 @@ from .fit import FitBudget, FitResult, fit_views, resolve_budget, score_views
 from .metrics import psnr
 from .scene import Scene
 from .volumes import Grid
+from .volumes.grid import view_colour
 
 #: Sizes of ``--preset`` (resolution: voxels along the box's longest edge; random rays per step).
 PRESETS = {"default": dict(resolution=160, rays_per_step=4096), "paper": dict(resolution=512, rays_per_step=8192)}
@@ -104,6 +107,8 @@ class GridFitConfig(FitBudget):
                                        "each up-sampling and in the saved grid (their blocks skipped in the march)")
     min_views: int = option(1, "voxels seen by fewer training cameras are emptied at the start (0: keep all)")
     jitter: bool = option(True, "jitter each training ray's sample offsets (stratified sampling)")
+    sh_degree: int = option(0, "view-dependent colour: spherical harmonics of this degree (0: RGB only; 1 or 2: "
+                               "Plenoxels' colour, 4 or 9 coefficients per channel, started view-independent)")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first bad setting."""
@@ -131,6 +136,8 @@ class GridFitConfig(FitBudget):
             raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
         if not 0 <= self.prune_below < 1:
             raise ValueError(f"prune_below must be in [0, 1), got {self.prune_below}")
+        if self.sh_degree not in (0, 1, 2):
+            raise ValueError(f"sh_degree must be 0, 1 or 2, got {self.sh_degree}")
         if self.min_views < 0 or self.eval_every < 0:
             raise ValueError(f"min_views and eval_every must be >= 0, got {self.min_views}, {self.eval_every}")
 
@@ -313,10 +320,12 @@ class _GridModel:
     """The fitted parameters: raw density, colour logits, background logit, and the pruning mask."""
 
     def __init__(self, shape, lo, hi, unit: float, shift: float, activation: str, background: np.ndarray,
-                 device: torch.device):
+                 device: torch.device, sh_degree: int = 0):
         self.lo, self.hi, self.unit, self.shift, self.activation = lo, hi, unit, shift, activation
         self.raw = torch.zeros(shape, device=device, requires_grad=True)
         self.color_logit = torch.zeros((3, *shape), device=device, requires_grad=True)
+        # the spherical harmonics' coefficients after the constant one (Grid's colour channels 3:), started at 0
+        self.sh = torch.zeros((3 * ((sh_degree + 1) ** 2 - 1), *shape), device=device, requires_grad=True)
         start = torch.tensor(np.clip(background, 0.01, 0.99), dtype=torch.float32, device=device)
         self.background_logit = torch.logit(start).requires_grad_()
         self.keep = torch.ones(shape, dtype=torch.bool, device=device)
@@ -336,7 +345,13 @@ class _GridModel:
         return act(self.raw + self.shift) / self.unit * self.keep
 
     def color(self) -> torch.Tensor:
-        return torch.sigmoid(self.color_logit)
+        """The :class:`Grid`'s colour channels: the base RGB, then the spherical harmonics' coefficients."""
+        return torch.cat([torch.sigmoid(self.color_logit), self.sh]) if len(self.sh) else torch.sigmoid(
+            self.color_logit)
+
+    def parameters(self) -> tuple[torch.Tensor, ...]:
+        """What Adam steps: raw density, colour logits, background logits and the spherical harmonics (if any)."""
+        return (self.raw, self.color_logit, self.background_logit) + ((self.sh,) if len(self.sh) else ())
 
     def background(self) -> torch.Tensor:
         return torch.sigmoid(self.background_logit)
@@ -355,19 +370,22 @@ class _GridModel:
         ``align_corners=False``); a fine voxel is kept where any coarse voxel it interpolates is."""
         def up(x: torch.Tensor) -> torch.Tensor:
             lead = x.shape[:-3]
+            if not x.numel():  # no spherical harmonics
+                return x.detach().new_zeros((*lead, *shape))
             flat = x.detach().reshape(1, -1, *x.shape[-3:])
             out = F.interpolate(flat, size=shape, mode="trilinear", align_corners=False)
             return out.reshape(*lead, *shape).contiguous()
 
         self.raw = up(self.raw).requires_grad_()
         self.color_logit = up(self.color_logit).requires_grad_()
+        self.sh = up(self.sh).requires_grad_()
         self.keep = up(self.keep.float()) > 0
 
     def render_rays(self, origins, directions, near, backend) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 3) RGB of the rays over the background and (N,) their opacity, differentiable in every parameter."""
         image, opacity = nk.grid_composite(self.density(), self.color(), self.lo, self.hi, origins, directions, near,
                                            math.inf, self.step, occupancy=self.occupancy, backend=backend)
-        return image.T + (1 - opacity)[:, None] * self.background(), opacity
+        return view_colour(image, directions).T + (1 - opacity)[:, None] * self.background(), opacity
 
     @torch.no_grad()
     def grid(self, camera: Camera, prune: float = 0.0) -> Grid:
@@ -447,7 +465,8 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     # A ray across the longest edge crosses `final` voxels of edge `unit`: optical depth τ = act(shift)·final.
     depth = -math.log1p(-config.init_opacity) / final
     shift = math.log(math.expm1(depth)) if config.activation == "softplus" else math.log(depth)
-    model = _GridModel(shapes[0], lo, hi, unit, shift, config.activation, border_colour(scene.images[train]), device)
+    model = _GridModel(shapes[0], lo, hi, unit, shift, config.activation, border_colour(scene.images[train]), device,
+                       config.sh_degree)
     train_cams = [scene.cameras[i] for i in train]
     model.prune(seen_voxels(train_cams, lo, hi, shapes[0], config.min_views, device), 0.0)
     if not bool(model.keep.any()):
@@ -482,6 +501,8 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
         loss.backward()
         add_total_variation_grad(model.raw, config.tv_density)
         add_total_variation_grad(model.color_logit, config.tv_color)
+        if len(model.sh):
+            add_total_variation_grad(model.sh, config.tv_color)
         opt.step()
         step += 1
         bar.update(1)
@@ -519,13 +540,15 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     return FitResult(grid, heldout, train_psnr, heldout_ssim, heldout_fog, history, timings, info)
 
 
-def _rates(config: GridFitConfig) -> tuple[float, float, float]:
-    return config.lr_density, config.lr_color, config.lr_background
+def _rates(config: GridFitConfig) -> tuple[float, ...]:
+    """The learning rate of each of :meth:`_GridModel.parameters`: the spherical harmonics' coefficients (colour
+    units) take a quarter of the colour logits' (the sigmoid's steepest slope: the same step in colour)."""
+    return (config.lr_density, config.lr_color, config.lr_background) + ((config.lr_color / 4,) if config.sh_degree
+                                                                         else ())
 
 
 def _optimizer(model: _GridModel, config: GridFitConfig, device: torch.device) -> torch.optim.Adam:
-    params = [{"params": [p], "lr": lr}
-              for p, lr in zip((model.raw, model.color_logit, model.background_logit), _rates(config), strict=True)]
+    params = [{"params": [p], "lr": lr} for p, lr in zip(model.parameters(), _rates(config), strict=True)]
     return torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")
 
 

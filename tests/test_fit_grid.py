@@ -205,6 +205,22 @@ def test_fit_runs_with_exp_activation_and_every8_holdout(ball):
     assert result.info["reference"] == scene.names[1]
 
 
+def test_spherical_harmonics_fit_a_view_dependent_colour(ball):
+    """The ball with a colour that changes with the viewing direction (a degree-1 coefficient on red and blue): a
+    fit of degree 1 renders the held-out view far better than an RGB fit, which can only average the views."""
+    scene, gt = ball
+    sh = torch.zeros(9, *gt.shape)
+    sh[6], sh[8] = 0.5, -0.5  # the coefficient of Y_3 (−C₁x): red and blue swap from one side of the ring to the other
+    shiny = Grid(gt.density, torch.cat([gt.color, sh]), gt.lo, gt.hi, gt.camera, background=BACKGROUND)
+    images = np.stack([shiny.render(c)[0].clamp(0, 1).numpy().transpose(1, 2, 0) for c in scene.cameras])
+    views = Scene(images.astype(np.float32), scene.cameras, scene.near, scene.far, reference=0, test=5)
+    name = views.names[views.test]
+    rgb = fit_grid(views, None, GridFitConfig(**FAST))
+    harmonics = fit_grid(views, None, GridFitConfig(**FAST, sh_degree=1))
+    assert rgb.volume.sh_degree == 0 and harmonics.volume.sh_degree == 1 and harmonics.volume.color.shape[0] == 12
+    assert harmonics.heldout_psnr[name] > rgb.heldout_psnr[name] + 3  # measured: 18.2 -> 24.5 dB
+
+
 @pytest.mark.parametrize("change, message", [
     (dict(box="1,0,0,0,1,1"), "box needs x0 < x1"),
     (dict(box="0,0,0,1,1"), "box must be six numbers"),
@@ -215,6 +231,7 @@ def test_fit_runs_with_exp_activation_and_every8_holdout(ball):
     (dict(activation="relu"), "activation must be one of"),
     (dict(init_opacity=1.0), "init_opacity must be in"),
     (dict(prune_below=1.0), "prune_below must be in"),
+    (dict(sh_degree=3), "sh_degree must be 0, 1 or 2"),
     (dict(lr_decay=0.0), "lr_decay must be in"),
     (dict(holdout="every1"), "everyN"),
     (dict(box="0,20,0,1,21,1"), "no voxel of the box"),

@@ -12,6 +12,13 @@ Convention (that of :mod:`nvos_kernels.grid`):
     is the opacity of one voxel's worth of ray, ``1 − exp(−σ · e)`` with ``e`` the smallest voxel edge.
     What lies outside the box is one ``background`` colour, seen where a ray's transmittance is left
     (photos of unbounded captures; rendering of per-voxel values ignores it).
+
+View-dependent colour (PlenOctrees, Plenoxels): ``color`` holds 3·(L+1)² channels for spherical
+harmonics of degree L ≤ 2 (:data:`SH_CHANNELS`): the base RGB, then one RGB coefficient per real
+spherical-harmonic basis function ``Y_k`` after the constant one (:func:`sh_basis`, svox2's order and
+signs). A sample seen along unit direction ``d`` has colour ``base + Σ_k Y_k(d) c_k``; the map is linear
+and ``d`` is constant along a ray, so a photo is every channel composited and combined per ray
+(:func:`view_colour`), exactly. The base colour is what the rest of the pipeline takes as a voxel's colour.
 """
 
 from __future__ import annotations
@@ -33,6 +40,11 @@ FORMAT = "nvos-grid"
 FORMAT_VERSION = 1
 #: what a grid's arrays hold (:meth:`Grid.arrays`), in its own files and in selection files
 GRID_ARRAYS = ["density", "color", "lo", "hi", "step", "background", "K", "R", "t", "image_size"]
+#: colour channels of spherical harmonics of degree 0, 1, 2 (RGB each): 3·(L+1)²
+SH_CHANNELS = {3: 0, 12: 1, 27: 2}
+# real spherical harmonics' normalisations (svox2's eval_sh_bases)
+_SH_C1 = 0.4886025119029199
+_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
 #: the most opacity a voxel's alpha is converted back from (:meth:`Grid.with_alpha`): σ stays finite
 MAX_ALPHA = 1 - 1e-6
 
@@ -43,7 +55,8 @@ class Grid(Volume):
 
     Attributes:
         density: (X, Y, Z) σ ≥ 0 in world units⁻¹, float32.
-        color: (C, X, Y, Z) colour coefficients (first 3: base RGB in [0, 1]).
+        color: (C, X, Y, Z) colour: the base RGB in [0, 1], then (C = 12 or 27) the spherical harmonics'
+            coefficients of the view-dependent colour (module docstring).
         lo, hi: (3,) the box's corners in world coordinates.
         camera: the reference camera (strokes default to it; paths orbit the box from it).
         step: ray sample spacing in world units (0: half the smallest voxel edge).
@@ -67,8 +80,9 @@ class Grid(Volume):
         if self.density.ndim != 3:
             raise ValueError(f"grid density must be (X, Y, Z), got {tuple(self.density.shape)}")
         shape = tuple(self.density.shape)
-        if self.color.ndim != 4 or tuple(self.color.shape[1:]) != shape or self.color.shape[0] < 3:
-            raise ValueError(f"grid color must be (C>=3, {', '.join(map(str, shape))}), got {tuple(self.color.shape)}")
+        if self.color.ndim != 4 or tuple(self.color.shape[1:]) != shape or self.color.shape[0] not in SH_CHANNELS:
+            raise ValueError(f"grid color must be (C, {', '.join(map(str, shape))}) with C = 3 (RGB), 12 or 27 "
+                             f"(spherical harmonics of degree 1 or 2), got {tuple(self.color.shape)}")
         if self.lo.shape != (3,) or self.hi.shape != (3,) or not (self.hi > self.lo).all():
             raise ValueError(f"grid box needs lo < hi on every axis (3 values each), got lo={self.lo}, hi={self.hi}")
         if self.background.shape != (3,):
@@ -76,6 +90,11 @@ class Grid(Volume):
         if not self.step > 0:
             self.step = 0.5 * float(self.edge.min())
         self.alpha = 1 - torch.exp(-self.density * float(self.edge.min()))
+
+    @property
+    def sh_degree(self) -> int:
+        """Degree of the view-dependent colour's spherical harmonics (0: RGB only)."""
+        return SH_CHANNELS[self.color.shape[0]]
 
     @property
     def edge(self) -> np.ndarray:
@@ -110,13 +129,15 @@ class Grid(Volume):
 
     def render(self, camera: Camera, values: torch.Tensor | None = None, alpha: torch.Tensor | None = None,
                *, backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`Volume.render`; without ``values`` the photo: the base colour over the ``background``."""
+        """:meth:`Volume.render`; without ``values`` the photo: the colour seen along each ray (:func:`view_colour`)
+        over the ``background``."""
         origins, directions = self.rays(camera)
         h, w = camera.size
-        image, opacity = nk.grid_composite(self._density_of(alpha), self.color[:3] if values is None else values,
+        image, opacity = nk.grid_composite(self._density_of(alpha), self.color if values is None else values,
                                            self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
                                            backend=backend)
         if values is None:
+            image = view_colour(image, directions)
             image = image + torch.from_numpy(self.background).to(image).view(3, 1) * (1 - opacity)
         return image.view(-1, h, w), opacity.view(h, w)
 
@@ -257,6 +278,35 @@ class Grid(Volume):
     def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Grid:
         """Read a grid written by :meth:`save`; a wrong or corrupt file is a clear error."""
         return grid_from_arrays(load_npz(path, FORMAT, GRID_ARRAYS), path, device)
+
+
+def sh_basis(directions: torch.Tensor, degree: int) -> torch.Tensor:
+    """(N, (degree+1)² − 1) the real spherical harmonics after the constant one at unit ``directions`` (N, 3), in
+    svox2's order and signs: degree 1 ``−C₁y, C₁z, −C₁x``; degree 2 ``xy, yz, 2z² − x² − y², xz, x² − y²`` times
+    their normalisations."""
+    if degree not in (0, 1, 2):
+        raise ValueError(f"spherical harmonics degree must be 0, 1 or 2, got {degree}")
+    x, y, z = directions.unbind(-1)
+    out = []
+    if degree >= 1:
+        out += [-_SH_C1 * y, _SH_C1 * z, -_SH_C1 * x]
+    if degree >= 2:
+        out += [_SH_C2[0] * x * y, _SH_C2[1] * y * z, _SH_C2[2] * (2 * z * z - x * x - y * y), _SH_C2[3] * x * z,
+                _SH_C2[4] * (x * x - y * y)]
+    return torch.stack(out, -1) if out else directions.new_zeros((directions.shape[0], 0))
+
+
+def view_colour(composited: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """(3, N) the colour seen along each ray: ``base + Σ_k Y_k(d) c_k`` of the rays' composited colour channels
+    (C, N) (:data:`SH_CHANNELS`) and their directions (N, 3; normalised here)."""
+    degree = SH_CHANNELS.get(composited.shape[0])
+    if degree is None:
+        raise ValueError(f"colour channels must be 3, 12 or 27, got {composited.shape[0]}")
+    if degree == 0:
+        return composited
+    basis = sh_basis(torch.nn.functional.normalize(directions, dim=-1).to(composited), degree)  # (N, K)
+    coefficients = composited[3:].view(-1, 3, composited.shape[1])  # (K, 3, N)
+    return composited[:3] + (coefficients * basis.T[:, None, :]).sum(0)
 
 
 def grid_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> Grid:
