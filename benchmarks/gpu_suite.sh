@@ -4,7 +4,7 @@
 #   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
 #
 # NAMEs (default: all, in this order): kernels kernel_tuning gradient_conditioning maxflow mvs_features selection
-# fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections correction_time selection_grid.
+# fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid.
 # Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
 #   BACKENDS  kernel backends timed beside the torch twin (default taichi,warp; Warp is optional)
 #   DATA      the shared data folder (default ../shared/data): fern, statue, DTU scan 24, the MVSNeRF weights
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 backends=${BACKENDS:-taichi,warp}
 data=${DATA:-../shared/data}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections correction_time selection_grid)
+[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)
 
 command_of() {
   case $1 in
@@ -41,6 +41,9 @@ command_of() {
     # selections on fitted volumes, every scribble style and method (fits cached under OUT_DIR/real/cache)
     real_statue) echo benchmarks/real_eval.py --paper --device cuda --data "$data" --scenes statue --out "$out/real" ;;
     real_dtu) echo benchmarks/real_eval.py --paper --device cuda --data "$data" --scenes dtu_scan24 --out "$out/real" ;;
+    # the same capture in a dense grid fitted at 800x600 (the paper preset, 512 voxels)
+    real_dtu_grid) echo benchmarks/real_eval.py --paper --device cuda --data "$data" --scenes dtu_scan24_grid \
+      --paper-time-limit 180 --out "$out/real" ;;
     # rounds of simulated corrections on the same fits (run real_statue / real_dtu first: they fit and cache them)
     corrections) echo benchmarks/corrections.py --paper --device cuda --data "$data" --styles generated,outline \
                       --methods ours --rounds 10 --out "$out/real" ;;
@@ -56,7 +59,7 @@ command_of() {
 failed=0
 for name in "${names[@]}"; do
   if ! cmd=$(command_of "$name"); then
-    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu corrections correction_time selection_grid)" >&2
+    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)" >&2
     failed=$((failed + 1))
     continue
   fi
