@@ -62,6 +62,7 @@ from .config import option
 from .metrics import psnr, ssim
 from .scene import Scene
 from .volumes import MPI, Volume, disparity_depths
+from .volumes.base import combine_basis
 
 #: The view-dependent basis, in this order (``basis`` takes the first N).
 BASIS_TERMS = ("x", "y", "xy", "x2-y2", "x2", "y2")
@@ -312,14 +313,6 @@ def render_fitted(volume: Volume, camera: Camera, *, backend: str | None = None)
     image, _ = volume.render(camera, volume.color, backend=backend)
     basis = ray_basis(volume.camera, camera, terms).to(image)
     return combine_basis(image, basis).clamp(0, 1)
-
-
-def combine_basis(image: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """``image[:3] + Σ_n basis[n] · image[3+3n : 6+3n]``: composited coefficients -> RGB."""
-    rgb = image[:3]
-    for n in range(basis.shape[0]):
-        rgb = rgb + basis[n] * image[3 + 3 * n : 6 + 3 * n]
-    return rgb
 
 
 # ----------------------------------------------------------------------------- plane sweep

@@ -213,6 +213,15 @@ _KINDS: dict[str, Callable[[dict[str, np.ndarray], str | os.PathLike, str | torc
 _FORMATS: dict[str, str] = {}  # a volume file's format tag -> its kind
 
 
+def combine_basis(image: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+    """``image[:3] + Σ_n basis[n] · image[3+3n : 6+3n]``: composited colour coefficients -> RGB (an MPI's NeX-style
+    ray basis, a grid's spherical harmonics); ``basis`` (terms, …) broadcasts against each (3, …) coefficient."""
+    rgb = image[:3]
+    for n in range(basis.shape[0]):
+        rgb = rgb + basis[n] * image[3 + 3 * n : 6 + 3 * n]
+    return rgb
+
+
 def register(kind: str, file_format: str,
              from_arrays: Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device], Volume]) -> None:
     """Make arrays tagged ``volume = kind`` loadable by :func:`volume_from_arrays`, and files of

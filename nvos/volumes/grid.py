@@ -34,7 +34,16 @@ import torch
 import nvos_kernels as nk
 
 from ..camera import Camera, look_at
-from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, reference_camera, register, save_npz
+from .base import (
+    LIFT_RULES,
+    RenderingOperator,
+    Volume,
+    combine_basis,
+    load_npz,
+    reference_camera,
+    register,
+    save_npz,
+)
 
 FORMAT = "nvos-grid"
 FORMAT_VERSION = 1
@@ -304,9 +313,8 @@ def view_colour(composited: torch.Tensor, directions: torch.Tensor) -> torch.Ten
         raise ValueError(f"colour channels must be 3, 12 or 27, got {composited.shape[0]}")
     if degree == 0:
         return composited
-    basis = sh_basis(torch.nn.functional.normalize(directions, dim=-1).to(composited), degree)  # (N, K)
-    coefficients = composited[3:].view(-1, 3, composited.shape[1])  # (K, 3, N)
-    return composited[:3] + (coefficients * basis.T[:, None, :]).sum(0)
+    return combine_basis(composited, sh_basis(torch.nn.functional.normalize(directions, dim=-1).to(composited),
+                                              degree).T)
 
 
 def grid_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) -> Grid:
