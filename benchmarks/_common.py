@@ -11,6 +11,8 @@
 - :func:`peak_memory` is the torch-allocator peak during one call on CUDA (None on the CPU).
 - :func:`environment` is what every JSON records: commit (and whether the tree was dirty),
   device, library versions.
+- :func:`parse_variant` reads a variant ``name=key:value,...`` of settings dataclasses (the ablation scripts'
+  ``--variant``).
 - :func:`installed_backends` keeps the ``--backend`` list's backends that are installed here and
   says which it skipped, so a default that names an optional backend (Warp) still times the rest.
 """
@@ -24,6 +26,7 @@ import statistics
 import subprocess
 import time
 from collections.abc import Callable
+from dataclasses import fields
 from typing import Any
 
 # isort: off
@@ -163,6 +166,27 @@ def installed_backends(requested: str) -> tuple[list[str], dict[str, str]]:
     if not kept:
         raise SystemExit(f"--backend {requested!r}: none of these backends can run here ({skipped})")
     return kept, skipped
+
+
+def parse_variant(text: str, known: dict[str, dict], settings: dict[str, type], what: str) -> tuple[str, dict]:
+    """``(name, {prefix: changes})`` of ``text``: a name of ``known`` (name -> {prefix: changes}), or
+    ``name=key:value,key:value`` with keys of the ``settings`` dataclasses (prefix -> class; a key is
+    ``prefix.field``, or the bare field of the class whose prefix is ``""``), values of the field's type."""
+    if "=" not in text:
+        if text not in known:
+            raise SystemExit(f"unknown variant {text!r} (known: {', '.join(known)}; or name=key:value,...)")
+        return text, known[text]
+    name, spec = text.split("=", 1)
+    changes: dict[str, dict] = {prefix: {} for prefix in settings}
+    for item in filter(None, spec.split(",")):
+        key, _, value = item.partition(":")
+        prefix, _, field = key.rpartition(".")
+        kinds = {f.name: type(f.default) for f in fields(settings[prefix])} if prefix in settings else {}
+        if field not in kinds:
+            raise SystemExit(f"variant {name!r}: {key!r} is not {what}")
+        kind = kinds[field]
+        changes[prefix][field] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return name, changes
 
 
 def _git(*args: str) -> str | None:

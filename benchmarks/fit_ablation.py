@@ -27,11 +27,11 @@ sys.path = [p for p in sys.path if os.path.abspath(p or ".") != _HERE] + [_HERE]
 
 import argparse
 import itertools
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, environment, print_table, write_json
+from _common import ROOT, environment, parse_variant, print_table, write_json
 
 from nvos.evaluate import EvalConfig, obtain_volume, run_eval
 from nvos.fit import FitConfig, score_views
@@ -60,23 +60,6 @@ SCENES = {
 }
 
 
-def parse_variant(text: str) -> tuple[str, dict]:
-    """``name`` of :data:`VARIANTS`, or ``name=key:value,key:value`` with FitConfig keys."""
-    if "=" not in text:
-        if text not in VARIANTS:
-            raise SystemExit(f"unknown variant {text!r} (known: {', '.join(VARIANTS)}; or name=key:value,...)")
-        return text, VARIANTS[text]
-    name, spec = text.split("=", 1)
-    kinds = {f.name: type(f.default) for f in fields(FitConfig)}
-    changes = {}
-    for item in filter(None, spec.split(",")):
-        key, _, value = item.partition(":")
-        if key not in kinds:
-            raise SystemExit(f"variant {name!r}: {key!r} is not a fit setting (see nvos fit --help)")
-        changes[key] = kinds[key](value)
-    return name, changes
-
-
 def mean(d: dict) -> float | None:
     return float(np.mean(list(d.values()))) if d else None
 
@@ -101,7 +84,13 @@ def main() -> int:
                                                         "selection on a fitted MPI moves with the fit's seed")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/fit_ablation.json)")
     args = p.parse_args()
-    variants = [parse_variant(v) for v in args.variants.split(",") if v] + [parse_variant(v) for v in args.variant]
+    known = {name: {"": changes} for name, changes in VARIANTS.items()}
+
+    def variant(text: str) -> tuple[str, dict]:
+        name, changes = parse_variant(text, known, {"": FitConfig}, "a fit setting (see nvos fit --help)")
+        return name, changes[""]
+
+    variants = [variant(v) for v in args.variants.split(",") if v] + [variant(v) for v in args.variant]
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "fit_ablation.json")
     rows = []

@@ -71,3 +71,38 @@ def test_real_eval_runs_dtu_in_an_mpi_and_in_a_grid(tmp_path):
     mpis = runs("--volume", "mpi", "--synthetic")
     assert "dtu_scan24_grid" not in mpis and set(mpis) >= {"statue", "dtu_scan24", "easy_exact", "easy_fitted"}
     assert {kind for _, _, kind in mpis.values()} == {"mpi"}
+
+
+def test_parse_variant_reads_settings_of_several_dataclasses():
+    from nvos.postprocess import PostprocessConfig
+    from nvos.select import SelectConfig
+
+    settings = {"": SelectConfig, "pp": PostprocessConfig}
+    name, changes = _common.parse_variant("weak=pp.w2:1,refine_views:0,connected:false", {}, settings, "a setting")
+    assert name == "weak" and changes == {"": {"refine_views": 0, "connected": False}, "pp": {"w2": 1.0}}
+    assert _common.parse_variant("paper", {"paper": {"": {"lift": "first-surface"}}}, settings, "a setting") == (
+        "paper", {"": {"lift": "first-surface"}})
+    with pytest.raises(SystemExit, match=r"variant 'bad': 'pp.nope' is not a setting"):
+        _common.parse_variant("bad=pp.nope:1", {}, settings, "a setting")
+    with pytest.raises(SystemExit, match=r"unknown variant 'other' \(known: paper; or name=key:value,...\)"):
+        _common.parse_variant("other", {"paper": {}}, settings, "a setting")
+
+
+def test_stage_diagnosis_ends_at_the_evaluations_selection(tmp_path):
+    """The last stage is ours as ``nvos eval`` scores it (same scene, strokes, test view); each stage is drawn."""
+    import cv2
+
+    from nvos.evaluate import EvalConfig, run_eval
+    from nvos.select import SelectConfig
+
+    stages = _load("stage_diagnosis")
+    variants = [("default", {"": {}, "pp": {}}), ("no_seeds", {"": {}, "pp": {"w2": 0.0}})]
+    rows = stages.diagnose("synthetic:easy:tiny", 1.0, None, False, "mpi", ["sparse"], variants,
+                           cache=str(tmp_path / "cache"), pictures=tmp_path / "pictures")
+    assert [(r["style"], r["variant"]) for r in rows] == [("sparse", "default"), ("sparse", "no_seeds")]
+    config = EvalConfig(out=str(tmp_path / "eval"), scribble_style="sparse", methods="ours")
+    ours = run_eval("synthetic:easy:tiny", config, SelectConfig(progress=False))["ours"]["iou"]
+    assert rows[0]["refined"] == pytest.approx(ours, abs=1e-6)
+    assert all(0 <= r[stage] <= 1 for r in rows for stage in stages.STAGES)
+    picture = cv2.imread(str(tmp_path / "pictures" / "sparse" / "default.png"))
+    assert picture.shape[1] == 4 * 48 and picture.shape[0] == 36  # the tiny preset's 48x36 test view, 4 stages
