@@ -9,12 +9,20 @@ held-out test view (the selection is deterministic, so each run is the earlier o
 - ``refined``: the multi-view refinement and its second cut: ours, as ``nvos eval`` scores it.
 
 A stage that lowers the IoU is where to look; a stage that lowers it but raises the final one is
-part of a cascade (the refinement starts from the connected selection). Scenes, sizes and fits are
+part of a cascade (the refinement starts from the connected selection).
+
+With ``--views``, also one row per view the multi-view refinement uses (default settings, views
+with a ground-truth mask): the connected selection's mask rendered there and its GrabCut refinement
+(before the agreement guard), each scored against that view's ground truth; the refined mask's IoU
+with the rendered one (what the agreement guard tests); and the overlap of the photo's colour
+histograms (8 bins a channel) inside the rendered mask and in the band around it (Bhattacharyya
+coefficient: 1 when colour cannot tell them apart). Scenes, sizes and fits are
 ``real_eval.py``'s (same options, same cache). Variants change settings of the selection
 (``SelectConfig`` fields) or of its graph cut (``pp.`` + ``PostprocessConfig`` fields):
 
     python benchmarks/stage_diagnosis.py --scenes statue,dtu_scan24 --out bench-stages
     python benchmarks/stage_diagnosis.py --synthetic --scenes camouflage_fitted --variant "weak_seeds=pp.w2:1"
+    python benchmarks/stage_diagnosis.py --scenes statue --styles outline --views
 
 Writes ``<out>/stage_diagnosis.json`` and, per run, ``<out>/<scene>/<style>/<variant>.png``: the test
 view after each stage (green: right foreground, red: false foreground, blue: missed).
@@ -33,14 +41,17 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 from _common import environment, parse_variant, print_table, write_json
 from real_eval import runs, scene_options
 
 from nvos.demo import evaluate_view
 from nvos.evaluate import ground_truth, obtain_volume, reference_scribbles
-from nvos.io import open_scene
+from nvos.io import open_scene, scene_masks
 from nvos.io_utils import to_uint8, write_png
+from nvos.metrics import mask_metrics
+from nvos.multiview import multiview_votes, refinement_photos
 from nvos.postprocess import PostprocessConfig
 from nvos.select import SelectConfig, Selector
 
@@ -64,19 +75,61 @@ def errors_picture(image: np.ndarray, mask: np.ndarray, gt: np.ndarray) -> np.nd
     return out.astype(np.uint8)
 
 
+def colour_overlap(image: np.ndarray, mask: np.ndarray, band: float) -> float:
+    """Bhattacharyya coefficient of ``image``'s colour histograms (8 bins a channel) inside ``mask`` and in the
+    band of ``band`` × the short side around it: 1 when colour cannot tell the two apart."""
+    h, w = mask.shape
+    r = max(1, round(band * min(h, w)))
+    near = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)) > 0
+    q = np.clip((image * 8).astype(int), 0, 7)
+    bins = q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2]
+    inside, around = (np.bincount(bins[m], minlength=512).astype(float) for m in (mask, near & ~mask))
+    return float(np.sqrt(inside / max(inside.sum(), 1) * around / max(around.sum(), 1)).sum())
+
+
+def refinement_views(scene, volume, photos, scribbles, select_config: SelectConfig) -> list[dict]:
+    """One row per view the multi-view refinement uses that has a ground-truth mask (module docstring)."""
+    ref = scene.reference
+    strokes = [(scene.cameras[ref], scribbles)]
+    selector = Selector(volume, replace(select_config, refine_views=0), photos=photos)
+    labels = selector.select(strokes).labels
+    views = refinement_photos(photos, [scene.cameras[ref]], select_config.refine_views,
+                              spread=volume.any_viewpoint)
+    _, _, refined = multiview_votes(volume, labels, views, strokes, band=select_config.refine_band,
+                                    core=select_config.refine_core, iterations=select_config.refine_iterations,
+                                    size=select_config.refine_size, seed=select_config.seed,
+                                    operators=[selector.operator(c) for c, _ in views])
+    masked, rows = set(scene_masks(scene)), []
+    for (camera, image), mask in zip(views, refined, strict=True):
+        index = next(i for i, c in enumerate(scene.cameras) if c.same_as(camera))
+        if index not in masked:
+            continue
+        rendered = selector.operator(camera).render(labels.float().unsqueeze(0))[0].cpu().numpy() >= 0.5
+        gt = scene.masks[index].astype(bool)
+        overlap = colour_overlap(image, rendered, select_config.refine_band)
+        rows.append(dict(view=scene.names[index], rendered=mask_metrics(rendered, gt)["iou"],
+                         refined=mask_metrics(mask, gt)["iou"], agreement=mask_metrics(mask, rendered)["iou"],
+                         colour_overlap=overlap))
+    return rows
+
+
 def diagnose(spec: str, scale: float, fit, fitted: bool, kind: str, styles: list[str],
              variants: list[tuple[str, dict]], *, cache: str, device: str = "cpu", seed: int = 0,
-             pictures: Path | None = None) -> list[dict]:
-    """One row per style and variant: the test-view IoU after each of :data:`STAGES`."""
+             pictures: Path | None = None, views: bool = False) -> tuple[list[dict], list[dict]]:
+    """Per style and variant, a row of the test-view IoU after each of :data:`STAGES`; with ``views``, per style
+    the rows of :func:`refinement_views`."""
     scene = open_scene(spec, scale)
     ref, test = scene.reference, scene.test
     volume, info = obtain_volume(scene, spec, ref, fit=fitted, kind=kind, fit_config=fit, scale=scale,
                                  cache_dir=cache, device=device)
     photos = scene.photos(without=test)
     gt = ground_truth(scene, test)
-    rows = []
+    rows, view_rows = [], []
     for style in styles:
         scribbles, _ = reference_scribbles(scene, ref, None, seed, style)
+        if views:
+            view_rows += [dict(style=style, **r) for r in
+                          refinement_views(scene, volume, photos, scribbles, SelectConfig(progress=False))]
         for name, changes in variants:
             select_config = SelectConfig(progress=False, **changes[""])
             postprocess_config = PostprocessConfig(**changes["pp"])
@@ -91,7 +144,7 @@ def diagnose(spec: str, scale: float, fit, fitted: bool, kind: str, styles: list
             rows.append(row)
             if pictures is not None:
                 write_png(pictures / style / f"{name}.png", np.concatenate(strip, axis=1))
-    return rows
+    return rows, view_rows
 
 
 def main() -> int:
@@ -100,6 +153,7 @@ def main() -> int:
     p.add_argument("--variant", action="append", default=[],
                    help="name=key:value,... : a variant beside the default (repeatable); keys are SelectConfig fields "
                         "(nvos select --help) or pp.<PostprocessConfig field>")
+    p.add_argument("--views", action="store_true", help="also the multi-view refinement's views, one row each")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/stage_diagnosis.json)")
     args = p.parse_args()
     if not args.real:
@@ -109,19 +163,26 @@ def main() -> int:
         for v in args.variant]
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "stage_diagnosis.json")
-    rows = []
+    rows, view_rows = [], []
     for name, spec, scale, fit, fitted, kind in runs(args):
-        found = diagnose(spec, scale, fit, fitted, kind, args.styles.split(","), variants, cache=cache,
-                         device=args.device, seed=args.seed, pictures=Path(args.out) / name)
+        found, views = diagnose(spec, scale, fit, fitted, kind, args.styles.split(","), variants, cache=cache,
+                                device=args.device, seed=args.seed, pictures=Path(args.out) / name, views=args.views)
         rows += [dict(scene=name, **r) for r in found]
+        view_rows += [dict(scene=name, **r) for r in views]
+        if views:
+            print_table(view_rows[-len(views):], VIEW_COLUMNS)
         print_table(rows[-len(found):], COLUMNS)
-        write_json(path, {"rows": rows, **environment(args.device)})  # after every scene: partial results
+        write_json(path, {"rows": rows, "views": view_rows, **environment(args.device)})  # partial results
+    if view_rows:
+        print_table(view_rows, VIEW_COLUMNS)
     print_table(rows, COLUMNS)
     return 0
 
 
 COLUMNS = [("scene", "scene"), ("style", "style"), ("variant", "variant"),
            *((stage, stage) for stage in STAGES)]
+VIEW_COLUMNS = [("scene", "scene"), ("style", "style"), ("view", "view"), ("rendered", "rendered IoU"),
+                ("refined", "refined IoU"), ("agreement", "refined vs rendered"), ("colour_overlap", "colour overlap")]
 
 if __name__ == "__main__":
     sys.exit(main())

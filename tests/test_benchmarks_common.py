@@ -97,8 +97,8 @@ def test_stage_diagnosis_ends_at_the_evaluations_selection(tmp_path):
 
     stages = _load("stage_diagnosis")
     variants = [("default", {"": {}, "pp": {}}), ("no_seeds", {"": {}, "pp": {"w2": 0.0}})]
-    rows = stages.diagnose("synthetic:easy:tiny", 1.0, None, False, "mpi", ["sparse"], variants,
-                           cache=str(tmp_path / "cache"), pictures=tmp_path / "pictures")
+    rows, views = stages.diagnose("synthetic:easy:tiny", 1.0, None, False, "mpi", ["sparse"], variants,
+                                  cache=str(tmp_path / "cache"), pictures=tmp_path / "pictures", views=True)
     assert [(r["style"], r["variant"]) for r in rows] == [("sparse", "default"), ("sparse", "no_seeds")]
     config = EvalConfig(out=str(tmp_path / "eval"), scribble_style="sparse", methods="ours")
     ours = run_eval("synthetic:easy:tiny", config, SelectConfig(progress=False))["ours"]["iou"]
@@ -106,3 +106,9 @@ def test_stage_diagnosis_ends_at_the_evaluations_selection(tmp_path):
     assert all(0 <= r[stage] <= 1 for r in rows for stage in stages.STAGES)
     picture = cv2.imread(str(tmp_path / "pictures" / "sparse" / "default.png"))
     assert picture.shape[1] == 4 * 48 and picture.shape[0] == 36  # the tiny preset's 48x36 test view, 4 stages
+    # every refinement view of a synthetic scene has a mask; the reference view is refined first
+    from nvos.io import open_scene
+
+    scene = open_scene("synthetic:easy:tiny")
+    assert len(views) == SelectConfig().refine_views and views[0]["view"] == scene.names[scene.reference]
+    assert all(0 <= v[k] <= 1 for v in views for k in ("rendered", "refined", "agreement", "colour_overlap"))
