@@ -6,7 +6,8 @@
   ``γ(p) = (sin(2⁰πp), cos(2⁰πp), …, sin(2^{L−1}πp), cos(2^{L−1}πp))`` with the volume's
   :attr:`~nvos.volumes.Volume.position_frequencies` ``L``: for an MPI as in the paper, 40 dims for
   (x, y) (10 frequencies, sin and cos) and 16 for z (8), ``x = u'/(W'−1)``, ``y = v'/(H'−1)``,
-  ``z = d/(D−1)`` (plane index: uniform in disparity).
+  ``z = d/(D−1)`` (plane index: uniform in disparity). ``frequencies`` overrides them per selection
+  (:func:`parse_frequencies`).
 - ``v_MVS``: multi-view image features (a separate module; absent here means not used).
 
 Features are computed on the fly for any set of voxels, so inference over the whole volume
@@ -36,6 +37,22 @@ def parse_features(spec: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(n for n in FEATURE_NAMES if n in names)
 
 
+#: largest positional-encoding frequency count a selection accepts (2^15 π: far beyond any grid's Nyquist rate)
+MAX_FREQUENCIES = 16
+
+
+def parse_frequencies(text: str) -> tuple[int, int] | None:
+    """``'ALONG,ACROSS'`` -> (along, across) frequency counts of ``v_XYZ`` (grid axis 0; axes 1 and 2); empty ->
+    None (the volume's :attr:`~nvos.volumes.Volume.position_frequencies`)."""
+    if not text.strip():
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 2 or not all(p.isdigit() and 1 <= int(p) <= MAX_FREQUENCIES for p in parts):
+        raise ValueError(f"frequencies must be 'ALONG,ACROSS': two whole numbers from 1 to {MAX_FREQUENCIES} "
+                         f"(the paper's: 8,10), got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
 def positional_encoding(p: torch.Tensor, frequencies: int) -> torch.Tensor:
     """(N, k) coordinates in [0, 1] -> (N, 2·k·frequencies): sin/cos of ``2^i π p``."""
     scales = (2.0 ** torch.arange(frequencies, device=p.device, dtype=p.dtype)) * torch.pi
@@ -52,10 +69,13 @@ class VoxelFeatures:
         mvs: the multi-view features (required when ``"mvs"`` is used): a (C_mvs, D, H', W')
             volume on its grid, or a sampler (e.g. :class:`nvos.mvs.MVSVolume`): a callable
             taking (N, 3) indices (d, y, x) to (N, C_mvs) features, with attribute ``channels``.
+        frequencies: ``v_XYZ``'s (along, across) frequency counts; default the volume's.
     """
 
-    def __init__(self, volume: Volume, use: Sequence[str] = ("ibr", "xyz"), mvs: torch.Tensor | Any | None = None):
+    def __init__(self, volume: Volume, use: Sequence[str] = ("ibr", "xyz"), mvs: torch.Tensor | Any | None = None,
+                 frequencies: tuple[int, int] | None = None):
         self.use = parse_features(use)
+        self.frequencies = frequencies or volume.position_frequencies
         if "mvs" in self.use and mvs is None:
             raise ValueError("feature 'mvs' needs the multi-view feature volume (MVSNeRF weights)")
         self.volume = volume
@@ -71,7 +91,7 @@ class VoxelFeatures:
         if "ibr" in self.use:
             n += 1 + self.volume.color.shape[0]
         if "xyz" in self.use:
-            along, across = self.volume.position_frequencies
+            along, across = self.frequencies
             n += 2 * along + 4 * across
         return n
 
@@ -90,7 +110,7 @@ class VoxelFeatures:
             parts.append(self.volume.color[:, d, y, x].T.float())
         if "xyz" in self.use:
             p = self.volume.normalised_positions(index)  # (N, 3) in [0, 1] per grid axis
-            along, across = self.volume.position_frequencies
+            along, across = self.frequencies
             parts.append(positional_encoding(p[:, [2, 1]], across))
             parts.append(positional_encoding(p[:, :1], along))
         return torch.cat(parts, dim=1)

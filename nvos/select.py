@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 from .camera import Camera
 from .classifier import VoxelMLP, predict, train_classifier
 from .config import option
-from .features import VoxelFeatures, parse_features
+from .features import VoxelFeatures, parse_features, parse_frequencies
 from .multiview import multiview_votes, refinement_photos
 from .postprocess import EnergyTerms, PostprocessConfig, connected_to_seeds, refine
 from .scribbles import Scribbles
@@ -61,6 +61,8 @@ class SelectConfig:
                                  "weight T*alpha) or 'first-surface' (the paper's: first voxel after which T < gamma)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
+    frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
+                                  "planes; axes 1 and 2); empty: the volume's (the paper's 8,10)")
     min_alpha: float = option(1e-3, "voxels more transparent than this are empty: background, not classified")
     max_steps: int = option(400, "classifier: most Adam steps (a 10%% held-out split picks the number)")
     update_steps: int = option(100, "corrections: when the strokes only grew since the last selection, the "
@@ -228,7 +230,7 @@ class Selector:
         self.use = parse_features(self.config.features)
         if "mvs" in self.use and mvs is None:
             raise ValueError("features include 'mvs' but no multi-view feature volume was given")
-        self.features = VoxelFeatures(volume, self.use, mvs)
+        self.features = VoxelFeatures(volume, self.use, mvs, parse_frequencies(self.config.frequencies))
         self.photos = list(photos or [])
         self.postprocess_config = postprocess_config or PostprocessConfig()
         self.terms = EnergyTerms(volume, self.postprocess_config, backend=self.config.backend)

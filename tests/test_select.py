@@ -6,10 +6,10 @@ import torch
 
 from nvos.camera import Camera
 from nvos.classifier import train_classifier
-from nvos.features import VoxelFeatures, parse_features, positional_encoding
+from nvos.features import VoxelFeatures, parse_features, parse_frequencies, positional_encoding
 from nvos.metrics import mask_metrics
 from nvos.scribbles import Scribbles, generate_scribbles
-from nvos.select import SelectConfig, Selection, lift, select
+from nvos.select import SelectConfig, Selection, Selector, lift, select
 from nvos.synthetic import make_scene
 
 FAST = SelectConfig(backend="torch", progress=False, max_steps=200)
@@ -46,6 +46,22 @@ def test_feature_layout(scene):
         parse_features("ibr,rgb")
     with pytest.raises(ValueError, match="needs the multi-view feature volume"):
         VoxelFeatures(scene.gt_volume, ("mvs",))
+
+
+def test_positional_frequencies_per_selection(scene):
+    """``SelectConfig.frequencies`` replaces the volume's frequency counts: the encoding is the same function with
+    fewer terms (its lowest frequencies first), and a malformed value names what is expected."""
+    volume = scene.gt_volume
+    idx = torch.tensor([[3, 5, 7], [10, 20, 30]])
+    full, fewer = VoxelFeatures(volume, ("xyz",)), VoxelFeatures(volume, ("xyz",), frequencies=(4, 5))
+    assert (full.dim, fewer.dim) == (2 * 8 + 4 * 10, 2 * 4 + 4 * 5) and fewer.at(idx).shape == (2, fewer.dim)
+    assert torch.equal(fewer.at(idx)[:, :10], full.at(idx)[:, :10])  # x: the first 5 of 10 frequencies (sin, cos)
+    assert parse_frequencies("") is None and parse_frequencies(" 4, 5 ") == (4, 5)
+    selector = Selector(volume, SelectConfig(frequencies="4,5", progress=False))
+    assert selector.features.dim == 4 + fewer.dim
+    for bad in ("4", "4,5,6", "0,5", "a,b", "4,17"):
+        with pytest.raises(ValueError, match=r"frequencies must be 'ALONG,ACROSS': two whole numbers from 1 to 16"):
+            Selector(volume, SelectConfig(frequencies=bad, progress=False))
 
 
 def test_lift_lands_on_the_target_surface(scene, scribbles):
