@@ -171,14 +171,21 @@ def installed_backends(requested: str) -> tuple[list[str], dict[str, str]]:
 def parse_variant(text: str, known: dict[str, dict], settings: dict[str, type], what: str) -> tuple[str, dict]:
     """``(name, {prefix: changes})`` of ``text``: a name of ``known`` (name -> {prefix: changes}), or
     ``name=key:value,key:value`` with keys of the ``settings`` dataclasses (prefix -> class; a key is
-    ``prefix.field``, or the bare field of the class whose prefix is ``""``), values of the field's type."""
+    ``prefix.field``, or the bare field of the class whose prefix is ``""``), values of the field's type (a value
+    may hold commas: ``frequencies:8,10``)."""
     if "=" not in text:
         if text not in known:
             raise SystemExit(f"unknown variant {text!r} (known: {', '.join(known)}; or name=key:value,...)")
         return text, known[text]
     name, spec = text.split("=", 1)
     changes: dict[str, dict] = {prefix: {} for prefix in settings}
-    for item in filter(None, spec.split(",")):
+    items: list[str] = []
+    for piece in filter(None, spec.split(",")):  # a piece without ':' continues the value before it ("f:8,10")
+        if ":" in piece or not items:
+            items.append(piece)
+        else:
+            items[-1] += "," + piece
+    for item in items:
         key, _, value = item.partition(":")
         prefix, _, field = key.rpartition(".")
         kinds = {f.name: type(f.default) for f in fields(settings[prefix])} if prefix in settings else {}

@@ -7,7 +7,8 @@ every method is scored in the test view and in the reference view the strokes we
 (IoU), with the seconds of the selection itself. ``ours`` is the default pipeline; the ablation
 rows are ours with parts switched off:
 
-- ``ours_paper``: the paper's lift (first voxel after which T < γ), no multi-view refinement;
+- ``ours_paper``: the paper's lift (first voxel after which T < γ) and positional encoding (8 / 10
+  frequencies), no multi-view refinement;
 - ``ours_no_multiview``: the rendering-weight lift, no multi-view refinement.
 
 Scenes: the real masked captures in ``../shared/data`` (SPIn-NeRF statue; DTU scan 24 in an MPI
@@ -59,7 +60,7 @@ SYNTHETIC = ("easy", "occlusion", "camouflage")
 OURS_VARIANTS = {
     "ours": {},
     "ours_no_multiview": {"refine_views": 0},
-    "ours_paper": {"lift": "first-surface", "refine_views": 0},
+    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10"},
 }
 
 

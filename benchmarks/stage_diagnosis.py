@@ -23,6 +23,7 @@ coefficient: 1 when colour cannot tell them apart). Scenes, sizes and fits are
     python benchmarks/stage_diagnosis.py --scenes statue,dtu_scan24 --out bench-stages
     python benchmarks/stage_diagnosis.py --synthetic --scenes camouflage_fitted --variant "weak_seeds=pp.w2:1"
     python benchmarks/stage_diagnosis.py --scenes statue --styles outline --views
+    python benchmarks/stage_diagnosis.py --scenes dtu_scan24 --stages refined --seed 1 --variant paper=frequencies:8,10
 
 Writes ``<out>/stage_diagnosis.json`` and, per run, ``<out>/<scene>/<style>/<variant>.png``: the test
 view after each stage (green: right foreground, red: false foreground, blue: missed).
@@ -115,9 +116,10 @@ def refinement_views(scene, volume, photos, scribbles, select_config: SelectConf
 
 def diagnose(spec: str, scale: float, fit, fitted: bool, kind: str, styles: list[str],
              variants: list[tuple[str, dict]], *, cache: str, device: str = "cpu", seed: int = 0,
-             pictures: Path | None = None, views: bool = False) -> tuple[list[dict], list[dict]]:
-    """Per style and variant, a row of the test-view IoU after each of :data:`STAGES`; with ``views``, per style
-    the rows of :func:`refinement_views`."""
+             pictures: Path | None = None, views: bool = False,
+             stages: tuple[str, ...] = tuple(STAGES)) -> tuple[list[dict], list[dict]]:
+    """Per style and variant, a row of the test-view IoU after each of ``stages`` (of :data:`STAGES`); with
+    ``views``, per style the rows of :func:`refinement_views`."""
     scene = open_scene(spec, scale)
     ref, test = scene.reference, scene.test
     volume, info = obtain_volume(scene, spec, ref, fit=fitted, kind=kind, fit_config=fit, scale=scale,
@@ -134,7 +136,8 @@ def diagnose(spec: str, scale: float, fit, fitted: bool, kind: str, styles: list
             select_config = SelectConfig(progress=False, **changes[""])
             postprocess_config = PostprocessConfig(**changes["pp"])
             row, strip = dict(style=style, variant=name, heldout_psnr=info.get("heldout_psnr")), []
-            for stage, stop in STAGES.items():
+            for stage in stages:
+                stop = STAGES[stage]
                 selector = Selector(volume, replace(select_config, **stop), photos=photos,
                                     postprocess_config=postprocess_config)
                 selection = selector.select([(scene.cameras[ref], scribbles)])
@@ -153,6 +156,7 @@ def main() -> int:
     p.add_argument("--variant", action="append", default=[],
                    help="name=key:value,... : a variant beside the default (repeatable); keys are SelectConfig fields "
                         "(nvos select --help) or pp.<PostprocessConfig field>")
+    p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated stages to score ({', '.join(STAGES)})")
     p.add_argument("--views", action="store_true", help="also the multi-view refinement's views, one row each")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/stage_diagnosis.json)")
     args = p.parse_args()
@@ -161,26 +165,32 @@ def main() -> int:
     variants = [("default", {"": {}, "pp": {}})] + [
         parse_variant(v, {}, SETTINGS, "a selection setting (SelectConfig field, or pp.<PostprocessConfig field>)")
         for v in args.variant]
+    stages = tuple(s.strip() for s in args.stages.split(",") if s.strip())
+    if not stages or set(stages) - set(STAGES):
+        raise SystemExit(f"--stages {args.stages!r}: expected a comma list of {', '.join(STAGES)}")
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "stage_diagnosis.json")
     rows, view_rows = [], []
     for name, spec, scale, fit, fitted, kind in runs(args):
         found, views = diagnose(spec, scale, fit, fitted, kind, args.styles.split(","), variants, cache=cache,
-                                device=args.device, seed=args.seed, pictures=Path(args.out) / name, views=args.views)
+                                device=args.device, seed=args.seed, pictures=Path(args.out) / name, views=args.views,
+                                stages=stages)
         rows += [dict(scene=name, **r) for r in found]
         view_rows += [dict(scene=name, **r) for r in views]
         if views:
             print_table(view_rows[-len(views):], VIEW_COLUMNS)
-        print_table(rows[-len(found):], COLUMNS)
+        print_table(rows[-len(found):], columns(stages))
         write_json(path, {"rows": rows, "views": view_rows, **environment(args.device)})  # partial results
     if view_rows:
         print_table(view_rows, VIEW_COLUMNS)
-    print_table(rows, COLUMNS)
+    print_table(rows, columns(stages))
     return 0
 
 
-COLUMNS = [("scene", "scene"), ("style", "style"), ("variant", "variant"),
-           *((stage, stage) for stage in STAGES)]
+def columns(stages: tuple[str, ...]) -> list[tuple[str, str]]:
+    return [("scene", "scene"), ("style", "style"), ("variant", "variant"), *((stage, stage) for stage in stages)]
+
+
 VIEW_COLUMNS = [("scene", "scene"), ("style", "style"), ("view", "view"), ("rendered", "rendered IoU"),
                 ("refined", "refined IoU"), ("agreement", "refined vs rendered"), ("colour_overlap", "colour overlap")]
 

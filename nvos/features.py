@@ -4,8 +4,9 @@
 - ``v_XYZ``: positional encoding of the voxel's normalised grid position
   (:meth:`~nvos.volumes.Volume.normalised_positions`: grid axes 0, 1, 2 as z, y, x),
   ``γ(p) = (sin(2⁰πp), cos(2⁰πp), …, sin(2^{L−1}πp), cos(2^{L−1}πp))`` with the volume's
-  :attr:`~nvos.volumes.Volume.position_frequencies` ``L``: for an MPI as in the paper, 40 dims for
-  (x, y) (10 frequencies, sin and cos) and 16 for z (8), ``x = u'/(W'−1)``, ``y = v'/(H'−1)``,
+  :attr:`~nvos.volumes.Volume.position_frequencies` ``L``: the paper's MPI encoding has 40 dims for
+  (x, y) (10 frequencies, sin and cos) and 16 for z (8); an :class:`~nvos.volumes.MPI` here 6 and 6
+  (its attribute says why), a grid the paper's; ``x = u'/(W'−1)``, ``y = v'/(H'−1)``,
   ``z = d/(D−1)`` (plane index: uniform in disparity). ``frequencies`` overrides them per selection
   (:func:`parse_frequencies`).
 - ``v_MVS``: multi-view image features (a separate module; absent here means not used).

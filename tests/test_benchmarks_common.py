@@ -80,6 +80,8 @@ def test_parse_variant_reads_settings_of_several_dataclasses():
     settings = {"": SelectConfig, "pp": PostprocessConfig}
     name, changes = _common.parse_variant("weak=pp.w2:1,refine_views:0,connected:false", {}, settings, "a setting")
     assert name == "weak" and changes == {"": {"refine_views": 0, "connected": False}, "pp": {"w2": 1.0}}
+    assert _common.parse_variant("pe=frequencies:8,10,pp.w2:1", {}, settings, "a setting")[1] == {
+        "": {"frequencies": "8,10"}, "pp": {"w2": 1.0}}
     assert _common.parse_variant("paper", {"paper": {"": {"lift": "first-surface"}}}, settings, "a setting") == (
         "paper", {"": {"lift": "first-surface"}})
     with pytest.raises(SystemExit, match=r"variant 'bad': 'pp.nope' is not a setting"):

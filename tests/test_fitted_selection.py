@@ -195,7 +195,9 @@ def test_a_grid_refines_with_views_spread_around_the_object():
 def test_fog_between_objects_does_not_carry_the_selection(preset):
     """The exact volume with the faint fog a fit leaves in empty space (α = 0.02 everywhere): one short stroke
     of each kind. Joined through the fog, the classifier's guess spreads to the other objects (measured: test
-    IoU 0.31 / 0.38); joined only through voxels of α ≥ 0.1, the stroked object alone (0.91 / 0.93)."""
+    IoU 0.31 / 0.38); joined only through voxels of α ≥ 0.1, the stroked object alone (0.91 / 0.93). Measured with the
+    paper's positional encoding, kept here: the subject is the connectivity (the MPI's 6 / 6 gives 0.32 / 0.84 on
+    ``camouflage``)."""
     from nvos.volumes import MPI
 
     scene = make_scene(preset, "tiny")
@@ -203,6 +205,6 @@ def test_fog_between_objects_does_not_carry_the_selection(preset):
     foggy = MPI(torch.where(gt.alpha < 1e-3, torch.full_like(gt.alpha, 0.02), gt.alpha), gt.color, gt.depths,
                 gt.camera, gt.offset)
     strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference, style="sparse")
-    through_fog = test_iou(scene, foggy, strokes, SelectConfig(progress=False, connected_alpha=0.0))
-    solid = test_iou(scene, foggy, strokes, SelectConfig(progress=False))
+    through_fog = test_iou(scene, foggy, strokes, SelectConfig(progress=False, connected_alpha=0.0, frequencies="8,10"))
+    solid = test_iou(scene, foggy, strokes, SelectConfig(progress=False, frequencies="8,10"))
     assert through_fog < 0.5 and solid >= 0.85, (through_fog, solid)

@@ -165,7 +165,7 @@ def test_voxel_features_take_the_sampler(scene, network):
     feats = VoxelFeatures(mpi, ("mvs", "ibr", "xyz"), vol)
     index = torch.tensor([[3, 10, 20], [20, 40, 5]])
     x = feats.at(index)
-    assert x.shape == (2, feats.dim) and feats.dim == 8 + 4 + 56
+    assert x.shape == (2, feats.dim) and feats.dim == 8 + 4 + (2 * 6 + 4 * 6)  # mvs + ibr + xyz (an MPI's 6 / 6)
     torch.testing.assert_close(x[:, :8], vol(index))
 
 

@@ -34,7 +34,7 @@ def test_positional_encoding_dims_and_values():
 
 def test_feature_layout(scene):
     f = VoxelFeatures(scene.gt_volume, ("ibr", "xyz"))
-    assert f.dim == 4 + 40 + 16
+    assert scene.gt_volume.position_frequencies == (6, 6) and f.dim == 4 + 2 * 6 + 4 * 6  # z; x and y
     idx = torch.tensor([[3, 5, 7]])
     x = f.at(idx)
     assert x.shape == (1, f.dim)
@@ -53,7 +53,8 @@ def test_positional_frequencies_per_selection(scene):
     fewer terms (its lowest frequencies first), and a malformed value names what is expected."""
     volume = scene.gt_volume
     idx = torch.tensor([[3, 5, 7], [10, 20, 30]])
-    full, fewer = VoxelFeatures(volume, ("xyz",)), VoxelFeatures(volume, ("xyz",), frequencies=(4, 5))
+    full = VoxelFeatures(volume, ("xyz",), frequencies=(8, 10))
+    fewer = VoxelFeatures(volume, ("xyz",), frequencies=(4, 5))
     assert (full.dim, fewer.dim) == (2 * 8 + 4 * 10, 2 * 4 + 4 * 5) and fewer.at(idx).shape == (2, fewer.dim)
     assert torch.equal(fewer.at(idx)[:, :10], full.at(idx)[:, :10])  # x: the first 5 of 10 frequencies (sin, cos)
     assert parse_frequencies("") is None and parse_frequencies(" 4, 5 ") == (4, 5)

@@ -60,6 +60,11 @@ class MPI(Volume):
     camera: Camera
     offset: int = 0
     kind = "mpi"
+    #: v_XYZ's frequencies along the planes and across: 6 / 6, where the paper's are 8 / 10 (``--frequencies 8,10``).
+    #: With 2^9 pi across a grid of a few hundred pixels the encoding aliases, and the classifier labels what lies far
+    #: from every stroke by that hash: on fitted and real MPIs 6 / 6 selected better over 3 stroke draws x 3 styles
+    #: (DTU +0.055 a row, the fitted presets +0.02, statue -0.005; benchmarks/RESULTS.md, "## evaluation").
+    position_frequencies = (6, 6)
 
     def __post_init__(self) -> None:
         self.depths = np.asarray(self.depths, dtype=np.float64).reshape(-1)
