@@ -42,7 +42,6 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 from _common import environment, parse_variant, print_table, write_json
 from real_eval import runs, scene_options
@@ -52,7 +51,7 @@ from nvos.evaluate import ground_truth, obtain_volume, reference_scribbles
 from nvos.io import open_scene, scene_masks
 from nvos.io_utils import to_uint8, write_png
 from nvos.metrics import mask_metrics
-from nvos.multiview import multiview_votes, refinement_photos
+from nvos.multiview import grown, multiview_votes, refinement_photos
 from nvos.postprocess import PostprocessConfig
 from nvos.select import SelectConfig, Selector
 
@@ -79,9 +78,7 @@ def errors_picture(image: np.ndarray, mask: np.ndarray, gt: np.ndarray) -> np.nd
 def colour_overlap(image: np.ndarray, mask: np.ndarray, band: float) -> float:
     """Bhattacharyya coefficient of ``image``'s colour histograms (8 bins a channel) inside ``mask`` and in the
     band of ``band`` × the short side around it: 1 when colour cannot tell the two apart."""
-    h, w = mask.shape
-    r = max(1, round(band * min(h, w)))
-    near = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)) > 0
+    near = grown(mask, band)
     q = np.clip((image * 8).astype(int), 0, 7)
     bins = q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2]
     inside, around = (np.bincount(bins[m], minlength=512).astype(float) for m in (mask, near & ~mask))

@@ -61,7 +61,7 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
     fg = mask >= 0.5
     if not fg.any():
         return fg
-    near = cv2.dilate(fg.astype(np.uint8), _disc(band * min(h, w))) > 0
+    near = grown(fg, band)
     inner = cv2.erode(fg.astype(np.uint8), _disc(core * min(h, w))) > 0
     trimap = np.where(inner, cv2.GC_FGD, np.where(fg, cv2.GC_PR_FGD, np.where(near, cv2.GC_PR_BGD, cv2.GC_BGD)))
     trimap = trimap.astype(np.uint8)
@@ -150,6 +150,12 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
         weight += op.coverage()
     vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)
     return vote, weight, refined
+
+
+def grown(mask: np.ndarray, share: float) -> np.ndarray:
+    """(H, W) bool: ``mask`` dilated by a disc of ``share`` × the image's short side (the refinement's band)."""
+    h, w = mask.shape
+    return cv2.dilate(mask.astype(np.uint8), _disc(share * min(h, w))) > 0
 
 
 def _disc(radius: float) -> np.ndarray:
