@@ -7,6 +7,8 @@ Backend choice for a call: the ``backend=`` argument, else the ``NVOS_BACKEND`` 
 variable, else ``"taichi"``. A family that has no implementation for the default backend runs
 its torch twin; asking *explicitly* for a backend that a family lacks, or that is not installed,
 is a clear error.
+
+Taichi compiles with fast math (approximate ``exp`` / division) unless ``NVOS_TAICHI_FAST_MATH=0``.
 """
 
 from __future__ import annotations
@@ -131,7 +133,8 @@ def taichi_init(device: torch.device) -> Any:
     with _lock:
         if _taichi_arch is None:
             arch = ti.cuda if want == "cuda" else ti.cpu
-            ti.init(arch=arch, default_fp=ti.f32, offline_cache=True, log_level=ti.WARN)
+            ti.init(arch=arch, default_fp=ti.f32, offline_cache=True, log_level=ti.WARN,
+                    fast_math=taichi_fast_math())
             if want == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
                 # ti.init falls back to the CPU when it cannot start on CUDA; CUDA tensors on CPU
                 # kernels would crash, so say so instead.
@@ -147,6 +150,14 @@ def taichi_init(device: torch.device) -> Any:
                 f"{want!r} tensors; keep all tensors on one device or use backend='torch'/'warp'"
             )
     return ti
+
+
+def taichi_fast_math() -> bool:
+    """Whether Taichi compiles with fast math: ``NVOS_TAICHI_FAST_MATH`` (``1`` / ``0``), default on."""
+    value = os.environ.get("NVOS_TAICHI_FAST_MATH", "1").strip()
+    if value not in ("0", "1"):
+        raise BackendError(f"NVOS_TAICHI_FAST_MATH must be 0 or 1, got {value!r}")
+    return value == "1"
 
 
 def taichi_arch() -> str | None:

@@ -61,3 +61,22 @@ def test_calls_with_nothing_to_compute_still_check_the_backend_asked_for():
     assert K.transmittance(empty, backend="taichi").shape == (0, 4, 5)  # answered by the twin
     with pytest.raises(ValueError, match="backend must be one of"):
         K.transmittance(empty, backend="tachi")
+
+
+@pytest.mark.parametrize("value, want", [(None, True), ("1", True), ("0", False), (" 0 ", False)])
+def test_taichi_fast_math_follows_its_environment_variable(monkeypatch, value, want):
+    from nvos_kernels._backend import taichi_fast_math
+
+    if value is None:
+        monkeypatch.delenv("NVOS_TAICHI_FAST_MATH", raising=False)
+    else:
+        monkeypatch.setenv("NVOS_TAICHI_FAST_MATH", value)
+    assert taichi_fast_math() is want
+
+
+def test_taichi_fast_math_rejects_other_values_by_name(monkeypatch):
+    from nvos_kernels._backend import BackendError, taichi_fast_math
+
+    monkeypatch.setenv("NVOS_TAICHI_FAST_MATH", "off")
+    with pytest.raises(BackendError, match="NVOS_TAICHI_FAST_MATH must be 0 or 1, got 'off'"):
+        taichi_fast_math()
