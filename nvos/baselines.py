@@ -170,7 +170,8 @@ def run_baseline(name: str, volume: Volume, image: np.ndarray, scribbles: Scribb
     elif name == "graph_cut_3d":
         lifted = lift_views(volume, strokes, config.gamma, rule=config.lift, backend=backend)
         empty = volume.alpha < SelectConfig().min_alpha  # as in ours: nothing there renders
-        labels = graph_cut_baseline(volume, lifted, PostprocessConfig(), empty, backend=backend)
+        # the paper's energy: its seed term fades with distance only
+        labels = graph_cut_baseline(volume, lifted, PostprocessConfig(contrast_falloff=0.0), empty, backend=backend)
         info = {"method": name}
     else:
         raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)}")

@@ -11,6 +11,11 @@
   measured on the synthetic presets: 0.952 / 0.547 test IoU on easy / camouflage against 0.935 /
   0.539 with a 3-voxel λ and 0.934 / 0.540 without post-processing). A voxel on
   a scribble pays ``w2`` to take the other label; far from every scribble the classifier decides.
+  With ``β`` = ``contrast_falloff`` > 0 the seeds also fade with what lies between:
+  ``φ^d_p(bg) = exp(−d_fg(p) / λ − c_fg(p) / β)``, ``c_fg`` the least total change ``Σ ‖v_p − v_q‖``
+  of ``v = [α, RGB]`` along any 6-connected path from p to a fg scribble voxel
+  (``nvos_kernels.geodesic_to_seeds``): a stroke pulls the rest of its object, not the differently
+  coloured thing it stands on (``β`` = 0: the paper's term).
 - ``ψ_pq = Dist(p, q)⁻¹ · exp(−‖v_p − v_q‖² / σ)``, ``v = [α, RGB]`` (``v_IBR``), ``Dist`` the
   metric distance between the voxel centres in units of the lateral voxel size at the middle
   plane (so an in-plane neighbour at mid depth has ``Dist = 1``).
@@ -55,6 +60,8 @@ class PostprocessConfig:
     far: float = option(0.0, "far-field prior: cost of foreground at distance far_range or more from every "
                              "foreground scribble voxel (rising linearly from 0 on them); 0: off")
     far_range: float = option(0.25, "far-field prior: its range, as a fraction of the grid's width")
+    contrast_falloff: float = option(0.0, "beta: the scribble pull also fades by e for every beta of total "
+                                          "change in [alpha, RGB] on the way to the scribble; 0: off")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 
@@ -68,27 +75,43 @@ def pairwise_edges(volume: Volume, features: torch.Tensor, smoothness: float, si
     """(3, *shape) capacities ``α Dist⁻¹ exp(−‖v_p − v_q‖² / σ)`` to the + neighbour along each grid axis, ``Dist``
     the volume's :meth:`~nvos.volumes.Volume.edge_lengths`."""
     edges = torch.zeros((3, *volume.shape), dtype=torch.float32, device=volume.device)
-    for axis, dist in enumerate(volume.edge_lengths()):
-        a = features.narrow(axis + 1, 0, features.shape[axis + 1] - 1)
-        b = features.narrow(axis + 1, 1, features.shape[axis + 1] - 1)
-        contrast = torch.exp(-((a - b) ** 2).sum(0) / sigma)
-        edges[axis].narrow(axis, 0, contrast.shape[axis]).copy_(smoothness * contrast / dist)
+    for (axis, squared), dist in zip(_neighbour_differences(features), volume.edge_lengths(), strict=True):
+        edges[axis].narrow(axis, 0, squared.shape[axis]).copy_(smoothness * torch.exp(-squared / sigma) / dist)
     return edges
+
+
+def _neighbour_differences(features: torch.Tensor):
+    """``(axis, ‖v_p − v_q‖²)`` per grid axis, between each voxel and its + neighbour (one shorter along it)."""
+    for axis in range(3):
+        n = features.shape[axis + 1]
+        yield axis, ((features.narrow(axis + 1, 1, n - 1) - features.narrow(axis + 1, 0, n - 1)) ** 2).sum(0)
+
+
+def _seed_mask(volume: Volume, seeds_index: torch.Tensor) -> torch.Tensor:
+    seeds = torch.zeros(volume.shape, dtype=torch.bool, device=volume.device)
+    seeds[tuple(seeds_index.T)] = True
+    return seeds
 
 
 def seed_distance(volume: Volume, seeds_index: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
     """(*shape) metric distance (in the units of :meth:`~nvos.volumes.Volume.axis_coordinates`) of every voxel to
     the nearest of the seed voxels ``seeds_index`` (N, 3)."""
-    seeds = torch.zeros(volume.shape, dtype=torch.bool, device=volume.device)
-    seeds[tuple(seeds_index.T)] = True
-    return nk.distance_to_seeds(seeds, *volume.axis_coordinates(), backend=backend)
+    return nk.distance_to_seeds(_seed_mask(volume, seeds_index), *volume.axis_coordinates(), backend=backend)
 
 
-def scribble_distances(volume: Volume, lifted: Lifted, *,
-                        backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Metric distance (in lateral voxel units) of every voxel to the nearest fg and bg scribble voxel."""
-    return (seed_distance(volume, lifted.foreground, backend=backend),
-            seed_distance(volume, lifted.background, backend=backend))
+def contrast_lengths(volume: Volume, features: torch.Tensor) -> torch.Tensor:
+    """(3, *shape) ``‖v_p − v_q‖`` from each voxel to its + neighbour along each grid axis (0 on the last slice)."""
+    lengths = torch.zeros((3, *volume.shape), dtype=torch.float32, device=volume.device)
+    for axis, squared in _neighbour_differences(features):
+        lengths[axis].narrow(axis, 0, squared.shape[axis]).copy_(squared.sqrt())
+    return lengths
+
+
+def seed_contrast(volume: Volume, seeds_index: torch.Tensor, lengths: torch.Tensor, *, tolerance: float = 0.0,
+                  backend: str | None = None) -> torch.Tensor:
+    """(*shape) the least total feature change (:func:`contrast_lengths`) along any 6-connected path from each
+    voxel to one of the seed voxels ``seeds_index`` (N, 3), to within ``tolerance``."""
+    return nk.geodesic_to_seeds(_seed_mask(volume, seeds_index), lengths, tolerance=tolerance, backend=backend)
 
 
 def incident_weight(edges: torch.Tensor) -> torch.Tensor:
@@ -239,7 +262,7 @@ def _folded(cost_fg, cost_bg, edges, decided_fg, undecided):
 
 class EnergyTerms:
     """The parts of the energy that the classifier does not change, kept between cuts of one volume: the
-    pairwise edges (fixed by the volume and the settings) and each kind's scribble distances
+    pairwise edges (fixed by the volume and the settings) and each kind's scribble distance and contrast
     (recomputed only when that kind's lifted voxels change). A selection cuts twice (before and after
     the multi-view refinement) on the same strokes, and a correction adds strokes of one kind only.
     """
@@ -247,7 +270,9 @@ class EnergyTerms:
     def __init__(self, volume: Volume, config: PostprocessConfig | None = None, *, backend: str | None = None):
         self.volume, self.config, self.backend = volume, config or PostprocessConfig(), backend
         self._edges: torch.Tensor | None = None
-        self._distances: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}  # kind -> (seeds, distance)
+        self._contrast_lengths: torch.Tensor | None = None
+        # kind -> (seed voxels, distance, contrast or None)
+        self._seeds: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]] = {}
 
     @property
     def edges(self) -> torch.Tensor:
@@ -256,26 +281,48 @@ class EnergyTerms:
                                          self.config.sigma)
         return self._edges
 
-    def distances(self, lifted: Lifted) -> tuple[torch.Tensor, torch.Tensor]:
-        """:func:`scribble_distances` of ``lifted``, reusing a kind whose seed voxels did not change."""
+    @property
+    def contrast_lengths(self) -> torch.Tensor:
+        if self._contrast_lengths is None:
+            self._contrast_lengths = contrast_lengths(self.volume, ibr_features(self.volume))
+        return self._contrast_lengths
+
+    def _seed_terms(self, kind: str, seeds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(distance, contrast)`` of one kind's seed voxels (contrast None when off), kept while they stay."""
+        known = self._seeds.get(kind)
+        if known is None or not torch.equal(known[0], seeds):
+            distance = seed_distance(self.volume, seeds, backend=self.backend)
+            contrast = None
+            if self.config.contrast_falloff > 0:
+                # to 1 % of beta: the pull to within 1 %
+                contrast = seed_contrast(self.volume, seeds, self.contrast_lengths,
+                                         tolerance=0.01 * self.config.contrast_falloff, backend=self.backend)
+            known = (seeds, distance, contrast)
+            self._seeds[kind] = known
+        return known[1], known[2]
+
+    def pulls(self, lifted: Lifted) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(pull_fg, pull_bg, d_fg)``: each kind's seed pull ``exp(−d / λ − c / β)`` (``c`` left out when
+        ``contrast_falloff`` is 0) and the metric distance to the foreground seeds."""
+        config = self.config
+        lam = config.falloff * self.volume.shape[2]  # in lateral voxel units, like the distances
         out = []
         for kind, seeds in (("foreground", lifted.foreground), ("background", lifted.background)):
-            known = self._distances.get(kind)
-            if known is None or not torch.equal(known[0], seeds):
-                known = (seeds, seed_distance(self.volume, seeds, backend=self.backend))
-                self._distances[kind] = known
-            out.append(known[1])
-        return out[0], out[1]
+            distance, contrast = self._seed_terms(kind, seeds)
+            exponent = distance / lam
+            if contrast is not None:
+                exponent = exponent + contrast / config.contrast_falloff
+            out.append((torch.exp(-exponent), distance))
+        return out[0][0], out[1][0], out[0][1]
 
     def costs(self, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor):
         """``(cost_fg, cost_bg, edges)`` of the energy in the module docstring."""
         config, width = self.config, self.volume.shape[2]
-        d_fg, d_bg = self.distances(lifted)
-        lam = config.falloff * width  # in lateral voxel units, like the distances
-        cost_fg = config.w1 * unary_fg + config.w2 * torch.exp(-d_bg / lam)
+        pull_fg, pull_bg, d_fg = self.pulls(lifted)
+        cost_fg = config.w1 * unary_fg + config.w2 * pull_bg
         if config.far > 0:  # voxels far from every foreground stroke need the classifier's evidence
             cost_fg = cost_fg + config.far * (d_fg / (config.far_range * width)).clamp(max=1)
-        cost_bg = config.w1 * unary_bg + config.w2 * torch.exp(-d_fg / lam)
+        cost_bg = config.w1 * unary_bg + config.w2 * pull_fg
         return cost_fg, cost_bg, self.edges
 
 

@@ -1,4 +1,6 @@
-"""Exact Euclidean distance from every voxel to the nearest seed voxel, on rectilinear grids.
+"""Distances from every voxel to the nearest seed voxel: exact Euclidean on rectilinear grids
+(:func:`distance_to_seeds`) and shortest paths over the 6-connected grid with given edge lengths
+(:func:`geodesic_to_seeds`).
 
 Convention:
     Voxel ``(k, j, i)`` of a plane-major ``(Z, Y, X)`` grid sits at the point
@@ -66,13 +68,7 @@ def distance_to_seeds(
         >>> d.flatten().tolist()
         [0.0, 1.0, 3.0, 7.0]
     """
-    if not isinstance(seeds, torch.Tensor):
-        raise TypeError(f"seeds must be a torch.Tensor (Z, Y, X), got {type(seeds).__name__}")
-    if seeds.ndim != 3:
-        raise ValueError(f"seeds must be (Z, Y, X), got shape {tuple(seeds.shape)}")
-    if seeds.dtype != torch.bool:
-        raise ValueError(f"seeds must have dtype bool, got {str(seeds.dtype).replace('torch.', '')}")
-    seeds = seeds.contiguous()
+    seeds = _seeds(seeds)
     nz, ny, nx = seeds.shape
     cz = _coords("coords_z", coords_z, nz, seeds.device)
     cy = _coords("coords_y", coords_y, ny, seeds.device)
@@ -84,4 +80,68 @@ def distance_to_seeds(
     return dispatch("distance", "distance_to_seeds", backend)(seeds, cz, cy, cx)
 
 
-__all__ = ["distance_to_seeds"]
+def _seeds(seeds: object) -> torch.Tensor:
+    if not isinstance(seeds, torch.Tensor):
+        raise TypeError(f"seeds must be a torch.Tensor (Z, Y, X), got {type(seeds).__name__}")
+    if seeds.ndim != 3:
+        raise ValueError(f"seeds must be (Z, Y, X), got shape {tuple(seeds.shape)}")
+    if seeds.dtype != torch.bool:
+        raise ValueError(f"seeds must have dtype bool, got {str(seeds.dtype).replace('torch.', '')}")
+    return seeds.contiguous()
+
+
+def geodesic_to_seeds(
+    seeds: torch.Tensor,
+    lengths: torch.Tensor,
+    *,
+    max_passes: int = 64,
+    tolerance: float = 0.0,
+    backend: str | None = None,
+) -> torch.Tensor:
+    """Shortest-path distance from every voxel to the nearest seed voxel over the 6-connected grid.
+
+    ``G[p] = min over 6-connected paths p → seed of the sum of the lengths of the edges crossed``,
+    where ``lengths[a, k, j, i] ≥ 0`` is the length of the edge from voxel ``(k, j, i)`` to its +
+    neighbour along axis ``a`` (0 = Z, 1 = Y, 2 = X; the last slice along ``a`` is unused). Computed
+    by passes of raster sweeps in the eight octant orders (a path monotone along each axis is found
+    in one pass; one that winds round obstacles needs more), repeated until no distance falls by more
+    than ``tolerance`` in a pass: with ``tolerance=0`` exact. After ``max_passes`` the result is an
+    upper bound on the distance.
+
+    Args:
+        seeds: (Z, Y, X) bool, True at seed voxels.
+        lengths: (3, Z, Y, X) float32 non-negative finite edge lengths.
+        max_passes: most passes (≥ 1).
+        tolerance: stop once a pass lowers no distance by more than this (≥ 0, in the lengths' units).
+        backend: ``"taichi"`` (default), ``"warp"`` or ``"torch"`` (the twin: axis sweeps, a whole-slice op
+            per step; the same distances once converged).
+
+    Returns:
+        (Z, Y, X) float32 distances, 0 at seeds, ``inf`` where no seed exists.
+
+    Example:
+        >>> s = torch.zeros(1, 1, 4, dtype=torch.bool); s[0, 0, 0] = True
+        >>> lengths = torch.zeros(3, 1, 1, 4); lengths[2, 0, 0] = torch.tensor([1.0, 0.5, 2.0, 0.0])
+        >>> geodesic_to_seeds(s, lengths, backend="torch").flatten().tolist()
+        [0.0, 1.0, 1.5, 3.5]
+    """
+    seeds = _seeds(seeds)
+    lengths = check.tensor("lengths", lengths, ndim=4, layout="(3, Z, Y, X)", dtypes=(torch.float32,))
+    if tuple(lengths.shape) != (3, *seeds.shape):
+        raise ValueError(f"lengths must be (3, Z, Y, X) = {(3, *seeds.shape)} for seeds {tuple(seeds.shape)}, "
+                         f"got {tuple(lengths.shape)}")
+    check.same_device(seeds=seeds, lengths=lengths)
+    if not isinstance(max_passes, int) or isinstance(max_passes, bool) or max_passes < 1:
+        raise ValueError(f"max_passes must be an int >= 1, got {max_passes!r}")
+    if not (isinstance(tolerance, (int, float)) and 0 <= tolerance < float("inf")):
+        raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
+    if seeds.numel() == 0:
+        return torch.zeros(seeds.shape, dtype=torch.float32, device=seeds.device)
+    if not bool(torch.isfinite(lengths).all()) or bool((lengths < 0).any()):
+        raise ValueError("lengths must be finite and non-negative")
+    if not bool(seeds.any()):
+        return torch.full(seeds.shape, float("inf"), dtype=torch.float32, device=seeds.device)
+    return dispatch("distance", "geodesic_to_seeds", backend)(seeds, lengths, max_passes, float(tolerance))
+
+
+__all__ = ["distance_to_seeds", "geodesic_to_seeds"]

@@ -1,15 +1,18 @@
-"""nvos_kernels.distance_to_seeds against scipy's EDT (uniform spacing) and brute force (irregular).
+"""nvos_kernels.distance_to_seeds against scipy's EDT (uniform spacing) and brute force (irregular);
+nvos_kernels.geodesic_to_seeds against Dijkstra on the 6-connected grid.
 
 Backends come from the shared ``backend`` fixture of ``tests/conftest.py`` (skipped there).
 """
 
 from __future__ import annotations
 
+import heapq
+
 import pytest
 import torch
 from conftest import assert_close, requires
 
-from nvos_kernels import distance_to_seeds
+from nvos_kernels import distance_to_seeds, geodesic_to_seeds
 
 pytestmark = pytest.mark.family("distance")
 TWINNED = ["torch", "taichi"]
@@ -113,3 +116,106 @@ def test_bad_inputs(args, match):
     args = tuple(g if a is None else a for a, g in zip(args, good, strict=True))
     with pytest.raises(ValueError, match=match):
         distance_to_seeds(*args, backend="torch")
+
+
+def _dijkstra(seeds, lengths):
+    """Reference shortest paths over the 6-connected grid, one heap."""
+    shape = seeds.shape
+    best = torch.full(shape, float("inf"), dtype=torch.float64)
+    heap = [(0.0, tuple(int(v) for v in index)) for index in seeds.nonzero()]
+    while heap:
+        dist, voxel = heapq.heappop(heap)
+        if dist >= best[voxel]:
+            continue
+        best[voxel] = dist
+        for axis in range(3):
+            for step in (-1, 1):
+                other = list(voxel)
+                other[axis] += step
+                if not 0 <= other[axis] < shape[axis]:
+                    continue
+                lower = voxel if step == 1 else tuple(other)
+                heapq.heappush(heap, (dist + float(lengths[(axis, *lower)]), tuple(other)))
+    return best.float()
+
+
+@pytest.mark.parametrize("shape, p", [((1, 1, 6), 0.2), ((4, 6, 5), 0.03), ((7, 9, 8), 0.01), ((5, 8, 9), 0.3)])
+def test_geodesic_matches_dijkstra(shape, p, backend):
+    seeds = _seeds(shape, 5, p=p)
+    seeds.view(-1)[-1] = True
+    g = torch.Generator().manual_seed(6)
+    # lengths spread over two orders of magnitude, so shortest paths wind and need several passes
+    lengths = torch.rand((3, *shape), generator=g) ** 4 * 10
+    got = geodesic_to_seeds(seeds, lengths, backend=backend)
+    assert got.dtype == torch.float32 and got.shape == shape
+    assert_close(got, _dijkstra(seeds, lengths))
+    assert bool((got[seeds] == 0).all())
+
+
+@pytest.mark.parametrize("backend_name", ["taichi", "warp"])
+def test_geodesic_wavefront_sweeps_of_cuda_match_the_serial_scans(backend_name):
+    """The CUDA order (one launch per wavefront) run on the CPU: the same distances as the CPU's serial scans."""
+    requires(backend_name, "distance")
+    import importlib
+
+    module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
+    seeds = _seeds((4, 6, 7), 8, p=0.03)
+    seeds[2, 3, 3] = True
+    lengths = torch.rand((3, 4, 6, 7), generator=torch.Generator().manual_seed(9)) ** 4 * 10
+    got = module.geodesic_to_seeds(seeds, lengths, 64, 0.0, wavefronts=True)
+    assert_close(got, _dijkstra(seeds, lengths))
+
+
+def test_geodesic_is_an_upper_bound_when_passes_run_out(backend):
+    """A serpentine corridor turns more often than one pass's octant orders can follow: one pass cannot finish,
+    and what it returns is never too short."""
+    seeds = torch.zeros(1, 33, 5, dtype=torch.bool)
+    seeds[0, 0, 0] = True
+    lengths = torch.ones(3, 1, 33, 5)
+    lengths[1, 0, ::2, 1:] = 100.0  # walls between rows, open at alternating ends: a serpentine path
+    lengths[1, 0, 2::4, 1:], lengths[1, 0, 2::4, :-1] = 1.0, 100.0
+    exact = _dijkstra(seeds, lengths)
+    once = geodesic_to_seeds(seeds, lengths, max_passes=1, backend=backend)
+    assert bool((once >= exact - 1e-4).all()) and bool((once > exact + 1).any())
+    assert_close(geodesic_to_seeds(seeds, lengths, backend=backend), exact)
+    # a tolerance stops early too, never below the distance: after the first pass (which reaches voxels
+    # first, an infinite fall) no voxel falls by 1000, so two passes run
+    loose = geodesic_to_seeds(seeds, lengths, tolerance=1000.0, backend=backend)
+    assert bool((loose >= exact - 1e-4).all()) and bool((loose > exact + 1).any())
+    assert torch.equal(loose, geodesic_to_seeds(seeds, lengths, max_passes=2, backend=backend))
+
+
+def test_geodesic_no_seeds_is_inf_and_empty_grid(backend):
+    assert bool(torch.isinf(geodesic_to_seeds(torch.zeros(2, 3, 4, dtype=torch.bool), torch.ones(3, 2, 3, 4),
+                                              backend=backend)).all())
+    assert geodesic_to_seeds(torch.zeros(0, 3, 4, dtype=torch.bool), torch.ones(3, 0, 3, 4)).shape == (0, 3, 4)
+
+
+def test_geodesic_docstring_example():
+    s = torch.zeros(1, 1, 4, dtype=torch.bool)
+    s[0, 0, 0] = True
+    lengths = torch.zeros(3, 1, 1, 4)
+    lengths[2, 0, 0] = torch.tensor([1.0, 0.5, 2.0, 0.0])
+    for b in TWINNED:
+        requires(b, "distance")
+        assert geodesic_to_seeds(s, lengths, backend=b).flatten().tolist() == [0.0, 1.0, 1.5, 3.5]
+
+
+@pytest.mark.parametrize(
+    "seeds, lengths, kwargs, match",
+    [
+        (None, torch.ones(3, 2, 3), {}, r"lengths must be \(3, Z, Y, X\), got shape \(3, 2, 3\)"),
+        (None, torch.ones(3, 2, 3, 5), {}, r"lengths must be \(3, Z, Y, X\) = \(3, 2, 3, 4\) for seeds \(2, 3, 4\)"),
+        (None, torch.ones(3, 2, 3, 4, dtype=torch.float64), {}, r"lengths must have dtype in \(float32\)"),
+        (None, -torch.ones(3, 2, 3, 4), {}, r"lengths must be finite and non-negative"),
+        (None, torch.full((3, 2, 3, 4), float("nan")), {}, r"lengths must be finite and non-negative"),
+        (None, None, {"max_passes": 0}, r"max_passes must be an int >= 1, got 0"),
+        (None, None, {"tolerance": -1.0}, r"tolerance must be a finite number >= 0, got -1.0"),
+        (torch.ones(2, 3, 4), None, {}, r"seeds must have dtype bool, got float32"),
+    ],
+)
+def test_geodesic_bad_inputs(seeds, lengths, kwargs, match):
+    seeds = torch.ones(2, 3, 4, dtype=torch.bool) if seeds is None else seeds
+    lengths = torch.ones(3, 2, 3, 4) if lengths is None else lengths
+    with pytest.raises(ValueError, match=match):
+        geodesic_to_seeds(seeds, lengths, backend="torch", **kwargs)

@@ -9,6 +9,7 @@ from nvos import postprocess as pp
 from nvos.metrics import mask_metrics
 from nvos.scribbles import generate_scribbles
 from nvos.select import SelectConfig, Selection, lift, select
+from nvos.selection import Lifted
 from nvos.synthetic import make_scene
 from nvos_kernels.maxflow import grid_cut_energy
 
@@ -169,3 +170,42 @@ def test_connectivity_through_solid_voxels_only_is_not_fooled_by_fog():
         assert int(kept[2, 3, 5:11].sum()) == fog_kept  # fog voxels within `grow` steps of the object stay
     # a seed on fog alone: the plain rule
     assert torch.equal(connected_to_seeds(labels, torch.tensor([[2, 3, 7]]), solid, 2), labels)
+
+
+def _two_blocks(pipeline):
+    """The pipeline's MPI emptied but for two touching blocks on one plane: dark on the left, white on the right."""
+    scene, _, _ = pipeline
+    mpi = scene.gt_volume
+    d, h, w = mpi.shape
+    alpha, color = torch.zeros_like(mpi.alpha), torch.zeros_like(mpi.color)
+    plane, rows = d // 2, slice(h // 4, 3 * h // 4)
+    alpha[plane, rows, 2 : w - 2] = 1.0
+    color[:3, plane, rows, 2 : w // 2] = 0.1
+    color[:3, plane, rows, w // 2 : w - 2] = 1.0
+    volume = type(mpi)(alpha, color, mpi.depths, mpi.camera, mpi.offset)
+    seed = torch.tensor([[plane, h // 2, w // 2 - 3]])
+    lifted = Lifted(seed, torch.zeros((0, 3), dtype=torch.long))
+    return volume, lifted, (plane, h // 2, w // 2 - 2), (plane, h // 2, w // 2 + 1)
+
+
+def test_contrast_falloff_fades_the_seed_pull_across_a_colour_edge_only(pipeline):
+    volume, lifted, dark, white = _two_blocks(pipeline)
+    beta = 0.5
+    plain_fg, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig()).pulls(lifted)
+    faded_fg, faded_bg, _ = pp.EnergyTerms(volume, pp.PostprocessConfig(contrast_falloff=beta)).pulls(lifted)
+    assert not faded_bg.any()  # no background strokes: no pull towards background
+    step = float(np.sqrt(3) * 0.9)  # the only change on the way: dark -> white, 0.9 in each channel
+    assert faded_fg[dark] == pytest.approx(float(plain_fg[dark]), rel=1e-5)
+    assert faded_fg[white] == pytest.approx(float(plain_fg[white]) * np.exp(-step / beta), rel=1e-4)
+
+
+def test_contrast_falloff_keeps_the_seed_from_spilling_onto_a_neighbour_of_another_colour(pipeline):
+    """An undecided classifier (P = 0.3 everywhere): the paper's seed term makes the white block, a few voxels
+    from the stroke, foreground; faded by the colour edge it stays background and the dark block is kept."""
+    volume, lifted, dark, white = _two_blocks(pipeline)
+    p = torch.where(volume.alpha > 0, 0.3, 0.0)
+    empty = volume.alpha < 1e-3
+    labels = {beta: pp._minimise(pp.EnergyTerms(volume, pp.PostprocessConfig(contrast_falloff=beta)), lifted,
+                                 1 - p, p, p, empty, {}) for beta in (0.0, 0.5)}
+    assert labels[0.0][dark] and labels[0.0][white]
+    assert labels[0.5][dark] and not labels[0.5][white]

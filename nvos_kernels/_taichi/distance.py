@@ -1,4 +1,10 @@
-"""Taichi distance-to-seeds: exact separable EDT on rectilinear grids (CPU and CUDA).
+"""Taichi distances to seeds (CPU and CUDA): exact separable EDT on rectilinear grids, and
+shortest paths over the 6-connected grid by directional sweeps.
+
+Geodesic: raster sweeps in the eight octant orders (a pass), each voxel relaxed from its three
+predecessors in that order; a path monotone in one octant is found in one pass, passes repeat until
+one changes nothing. On the CPU a sweep is one serial raster scan; on CUDA its wavefronts
+``a + b + c = s`` (of the octant's coordinates) run one launch each, every voxel of one in parallel.
 
 One thread per grid line per axis runs the Felzenszwalb–Huttenlocher lower envelope of the
 parabolas ``q -> (c - c_q)² + f(q)`` at the line's actual coordinates ``c_q`` (so any sorted,
@@ -103,6 +109,78 @@ def _kernels():
             f[k, j, i] = ti.sqrt(f[k, j, i])
 
     return seed_init, envelope, root
+
+
+@functools.cache
+def _sweep_kernels():
+    import taichi as ti
+
+    f3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
+    f4 = ti.types.ndarray(dtype=ti.f32, ndim=4)
+    i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    v3 = ti.types.vector(3, ti.i32)
+
+    @ti.func
+    def relax(d: ti.template(), lengths: ti.template(), at, up, tolerance, changed: ti.template()):
+        """Voxel ``at`` of the octant's coordinates from its three predecessors in that octant's order."""
+        n = ti.Vector([d.shape[0], d.shape[1], d.shape[2]])
+        v = ti.select(up != 0, at, n - 1 - at)
+        here = d[v[0], v[1], v[2]]
+        best = here
+        for axis in ti.static(range(3)):
+            if at[axis] > 0:
+                u = v
+                u[axis] = v[axis] - 1 if up[axis] != 0 else v[axis] + 1
+                e = v
+                e[axis] = ti.min(u[axis], v[axis])  # the edge between u and v is stored at the lower
+                best = ti.min(best, d[u[0], u[1], u[2]] + lengths[axis, e[0], e[1], e[2]])
+        if best < here:
+            d[v[0], v[1], v[2]] = best
+            if here - best > tolerance:
+                changed[0] = 1
+
+    @ti.kernel
+    def raster(d: f3, lengths: f4, up: v3, tolerance: ti.f32, changed: i1):
+        """The whole octant sweep as one serial raster scan (the CPU: no launch per wavefront)."""
+        ti.loop_config(serialize=True)
+        for a in range(d.shape[0]):
+            for b in range(d.shape[1]):
+                for c in range(d.shape[2]):
+                    relax(d, lengths, ti.Vector([a, b, c]), up, tolerance, changed)
+
+    @ti.kernel
+    def wave(d: f3, lengths: f4, s: ti.i32, up: v3, tolerance: ti.f32, changed: i1):
+        """Wavefront ``s`` (``a + b + c = s`` in the octant's coordinates), every voxel in parallel."""
+        for a, b in ti.ndrange(d.shape[0], d.shape[1]):
+            c = s - a - b
+            if 0 <= c < d.shape[2]:
+                relax(d, lengths, ti.Vector([a, b, c]), up, tolerance, changed)
+
+    return raster, wave
+
+
+#: the eight octant orders of a pass: (+ or −) along Z, Y, X
+OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
+
+
+def geodesic_to_seeds(seeds, lengths, max_passes, tolerance, wavefronts=None):
+    """``wavefronts``: sweep by wavefronts (None: on CUDA only; the CPU scans serially)."""
+    taichi_init(seeds.device)
+    raster, wave = _sweep_kernels()
+    d = torch.where(seeds, 0.0, float("inf")).to(torch.float32).contiguous()
+    changed = torch.zeros(1, dtype=torch.int32, device=seeds.device)
+    wavefronts = seeds.device.type == "cuda" if wavefronts is None else wavefronts
+    for _ in range(max_passes):
+        changed.zero_()
+        for up in OCTANTS:
+            if not wavefronts:
+                raster(d, lengths, up, tolerance, changed)
+            else:
+                for s in range(1, sum(seeds.shape) - 2):
+                    wave(d, lengths, s, up, tolerance, changed)
+        if int(changed.item()) == 0:
+            break
+    return d
 
 
 def distance_to_seeds(seeds, coords_z, coords_y, coords_x):

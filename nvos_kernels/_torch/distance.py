@@ -28,4 +28,29 @@ def distance_to_seeds(seeds, coords_z, coords_y, coords_x):
     return f.sqrt().to(torch.float32)
 
 
-__all__ = ["distance_to_seeds", "min_plus_parabola"]
+def _sweep(d: torch.Tensor, lengths: torch.Tensor, dim: int, forward: bool) -> None:
+    """One in-place pass along ``dim``: ``d[i] = min(d[i], d[i ∓ 1] + length of the edge between)``."""
+    n = d.shape[dim]
+    steps = range(1, n) if forward else range(n - 2, -1, -1)
+    for i in steps:
+        prev = d.select(dim, i - 1 if forward else i + 1)
+        edge = lengths.select(dim, i - 1 if forward else i)
+        torch.minimum(d.select(dim, i), prev + edge, out=d.select(dim, i))
+
+
+def geodesic_to_seeds(seeds, lengths, max_passes, tolerance):
+    """Passes of six axis sweeps (± along X, Y, Z): simpler than the kernels' octant sweeps, and slower to
+    converge (a staircase path needs a pass per turn); the same distances once converged."""
+    d = torch.where(seeds, 0.0, float("inf"))
+    for _ in range(max_passes):
+        before = d.clone()
+        for dim in (2, 1, 0):
+            for forward in (True, False):
+                _sweep(d, lengths[dim], dim, forward)
+        fell = torch.where(torch.isinf(before), torch.isfinite(d).float() * float("inf"), before - d)
+        if not bool((fell > tolerance).any()):
+            break
+    return d
+
+
+__all__ = ["distance_to_seeds", "geodesic_to_seeds", "min_plus_parabola"]

@@ -1,4 +1,8 @@
-"""Warp distance-to-seeds: exact separable EDT on rectilinear grids (CPU and CUDA).
+"""Warp distances to seeds (CPU and CUDA): exact separable EDT on rectilinear grids, and
+shortest paths over the 6-connected grid by directional sweeps (the Taichi backend's algorithms).
+
+Geodesic: raster sweeps in the eight octant orders, one serial scan on the CPU, wavefronts on CUDA
+(as the Taichi backend).
 
 The algorithm of the Taichi backend (``nvos_kernels._taichi.distance``): one thread per grid line
 per axis runs the Felzenszwalb–Huttenlocher lower envelope of the parabolas
@@ -102,6 +106,73 @@ def _envelope(
 def _root(f: wp.array3d(dtype=wp.float32)):
     k, j, i = wp.tid()
     f[k, j, i] = wp.sqrt(f[k, j, i])
+
+
+@wp.func
+def _relax(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32), at: wp.vec3i, up: wp.vec3i,
+           tolerance: float, changed: wp.array(dtype=wp.int32)):
+    """Voxel ``at`` of the octant's coordinates from its three predecessors in that octant's order."""
+    v = wp.vec3i(0, 0, 0)
+    for axis in range(3):
+        v[axis] = wp.where(up[axis] != 0, at[axis], d.shape[axis] - 1 - at[axis])
+    here = d[v[0], v[1], v[2]]
+    best = here
+    for axis in range(3):
+        if at[axis] > 0:
+            u = wp.vec3i(v[0], v[1], v[2])
+            u[axis] = wp.where(up[axis] != 0, v[axis] - 1, v[axis] + 1)
+            e = wp.vec3i(v[0], v[1], v[2])
+            e[axis] = wp.min(u[axis], v[axis])  # the edge between u and v is stored at the lower
+            best = wp.min(best, d[u[0], u[1], u[2]] + lengths[axis, e[0], e[1], e[2]])
+    if best < here:
+        d[v[0], v[1], v[2]] = best
+        if here - best > tolerance:
+            changed[0] = 1
+
+
+@wp.kernel
+def _raster(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32), up: wp.vec3i,
+            tolerance: float, changed: wp.array(dtype=wp.int32)):
+    """The whole octant sweep as one serial raster scan (one thread: the CPU)."""
+    for a in range(d.shape[0]):
+        for b in range(d.shape[1]):
+            for c in range(d.shape[2]):
+                _relax(d, lengths, wp.vec3i(a, b, c), up, tolerance, changed)
+
+
+@wp.kernel
+def _wave(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32), s: int, up: wp.vec3i,
+          tolerance: float, changed: wp.array(dtype=wp.int32)):
+    """Wavefront ``s`` (``a + b + c = s`` in the octant's coordinates), every voxel in parallel."""
+    a, b = wp.tid()
+    c = s - a - b
+    if c >= 0 and c < d.shape[2]:
+        _relax(d, lengths, wp.vec3i(a, b, c), up, tolerance, changed)
+
+
+#: the eight octant orders of a pass: (+ or −) along Z, Y, X
+OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
+
+
+def geodesic_to_seeds(seeds, lengths, max_passes, tolerance, wavefronts=None):
+    """``wavefronts``: sweep by wavefronts (None: on CUDA only; the CPU scans serially)."""
+    common.init(seeds.device)
+    dev = seeds.device
+    d = torch.where(seeds, 0.0, float("inf")).to(torch.float32).contiguous()
+    changed = torch.zeros(1, dtype=torch.int32, device=dev)
+    wavefronts = seeds.device.type == "cuda" if wavefronts is None else wavefronts
+    for _ in range(max_passes):
+        changed.zero_()
+        for up in OCTANTS:
+            if not wavefronts:
+                common.launch(_raster, (1,), [d, lengths, wp.vec3i(*up), tolerance, changed], dev)
+            else:
+                for s in range(1, sum(seeds.shape) - 2):
+                    common.launch(_wave, tuple(seeds.shape[:2]), [d, lengths, s, wp.vec3i(*up), tolerance, changed],
+                                  dev)
+        if int(changed.item()) == 0:
+            break
+    return d
 
 
 def distance_to_seeds(seeds, coords_z, coords_y, coords_x):
