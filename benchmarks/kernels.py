@@ -34,6 +34,10 @@ timed without bandwidth. The sparse rows keep the density of a ball of radius 0.
 box) and march it without and with empty-space skipping (``grid_occupancy``, blocks of 8³); they
 report times, not bandwidth.
 
+The geodesic row: ``geodesic_to_seeds`` over the MPI's grid from one stroke across the middle plane,
+edge lengths the contrast of a smooth random field (as a scene's: paths that wind little), run to
+convergence (``tolerance=0``; selections stop at 1 % of ``contrast_falloff``); reported as time.
+
 Sizes:
     small  CPU-sized: 96×128 images, 32 planes, 16-px margin (MPI 128×160×32); cost volume
            3 views × 32 / 80 channels × 32 planes at 48×64.
@@ -213,6 +217,23 @@ def cases(size: str, device: str):
 
         return make
 
+    def geodesic():
+        def make():
+            # edge lengths |Δ| of a smooth random [α, RGB] field (natural scenes' contrast, not noise: noise
+            # makes every path wind), seeds a horizontal stroke across the middle plane
+            coarse = torch.rand((1, 4, max(2, d // 8), max(2, mh // 32), max(2, mw // 32)), generator=g, device=device)
+            field = torch.nn.functional.interpolate(coarse, size=(d, mh, mw), mode="trilinear")[0]
+            lengths = torch.zeros((3, d, mh, mw), device=device)
+            for axis in range(3):
+                step = field.diff(dim=axis + 1).norm(dim=0) * 8
+                lengths[axis].narrow(axis, 0, step.shape[axis]).copy_(step)
+            del field, coarse
+            seeds = torch.zeros((d, mh, mw), dtype=torch.bool, device=device)
+            seeds[d // 2, mh // 2, mw // 4 : 3 * mw // 4] = True
+            return (lambda b: K.geodesic_to_seeds(seeds, lengths, backend=b)), 0, True
+
+        return make
+
     n = cfg["grid"]
     lo, hi, step = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), 2.0 / n
 
@@ -296,6 +317,7 @@ def cases(size: str, device: str):
         ("composite", f"camera {cam}, C=3", comp(3, True)),
         ("composite fwd+bwd", f"ref view, C=3, MPI {mpi}", comp(3, False, grad=True)),
         ("composite fwd+bwd", f"camera {cam}, C=3", comp(3, True, grad=True)),
+        ("geodesic_to_seeds", f"MPI {mpi}, smooth contrast, one stroke, exact", geodesic()),
         ("warp_planes", f"C=32, {cv}", warp(32)),
         ("warp_mean_var", f"M=3, C=32, {cv}", mean_var(32)),
         ("warp_mean_var", f"M=3, C=80, {cv}", mean_var(80)),
