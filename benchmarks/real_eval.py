@@ -7,8 +7,8 @@ every method is scored in the test view and in the reference view the strokes we
 (IoU), with the seconds of the selection itself. ``ours`` is the default pipeline; the ablation
 rows are ours with parts switched off:
 
-- ``ours_paper``: the paper's lift (first voxel after which T < γ) and positional encoding (8 / 10
-  frequencies), no multi-view refinement;
+- ``ours_paper``: the paper's lift (first voxel after which T < γ), positional encoding (8 / 10
+  frequencies) and graph-cut energy (the scribble pull fades with distance only), no multi-view refinement;
 - ``ours_no_multiview``: the rendering-weight lift, no multi-view refinement.
 
 Scenes: the real masked captures in ``../shared/data`` (SPIn-NeRF statue; DTU scan 24 in an MPI
@@ -43,6 +43,7 @@ from nvos.baselines import BASELINES
 from nvos.evaluate import EvalConfig, run_eval
 from nvos.fit import FitConfig
 from nvos.fit_grid import GridFitConfig
+from nvos.postprocess import PostprocessConfig
 from nvos.scribbles import SCRIBBLE_STYLES
 from nvos.select import SelectConfig
 
@@ -56,11 +57,11 @@ REAL_SCENES = {
     "dtu_scan24_grid": ("dtu/scan24", 0.125, 0.5, {}, "grid"),
 }
 SYNTHETIC = ("easy", "occlusion", "camouflage")
-#: ablation rows: name -> changes to the selection's settings
+#: ablation rows: name -> changes to the selection's settings (``pp``: to its graph-cut energy's)
 OURS_VARIANTS = {
     "ours": {},
     "ours_no_multiview": {"refine_views": 0},
-    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10"},
+    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10", "pp": {"contrast_falloff": 0.0}},
 }
 
 
@@ -136,9 +137,12 @@ def main() -> int:
                 out = Path(args.out) / name / style / variant
                 config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted, volume=kind,
                                     scribble_style=style, scribble_seed=args.seed, methods=methods, cache_dir=cache)
+                changes = dict(changes)
+                postprocess_config = PostprocessConfig(**changes.pop("pp", {}))
                 select_config = SelectConfig(progress=False, **changes)
                 try:
-                    result = run_eval(spec, config, select_config, fit_config=fit)
+                    result = run_eval(spec, config, select_config, fit_config=fit,
+                                      postprocess_config=postprocess_config)
                 except ValueError as e:  # the method cannot select on this volume (e.g. no stroke reaches T < γ)
                     rows.append(dict(scene=name, style=style, method=variant, iou=None, error=str(e)))
                     print(f"{name} {style} {variant}: fails: {e}")

@@ -52,6 +52,7 @@ from .features import parse_features
 from .io import SYNTHETIC_PREFIX, open_scene, scene_masks
 from .io_utils import write_json, write_png
 from .mvs import MVSConfig, features_with_mvs
+from .postprocess import PostprocessConfig
 from .scene import Scene
 from .scribbles import Scribbles, draw_scribbles, generate_scribbles, read_scribble_folder, write_scribbles
 from .select import SelectConfig, Selection, Selector
@@ -213,8 +214,10 @@ def score(selection: Selection, scene: Scene, views: list[int], backend: str | N
 
 def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None = None,
              baseline_config: BaselineConfig | None = None, fit_config=None,
-             mvs_config: MVSConfig | None = None) -> dict[str, Any]:
-    """Run the protocol of the module docstring; returns what ``metrics.json`` holds."""
+             mvs_config: MVSConfig | None = None,
+             postprocess_config: PostprocessConfig | None = None) -> dict[str, Any]:
+    """Run the protocol of the module docstring; returns what ``metrics.json`` holds (``postprocess_config``: ours'
+    graph-cut energy, default :class:`~nvos.postprocess.PostprocessConfig`)."""
     select_config = select_config or SelectConfig()
     baseline_config = baseline_config or BaselineConfig()
     methods = parse_methods(config.methods)
@@ -246,7 +249,7 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
     for name in tqdm(methods, desc="methods", disable=not select_config.progress or len(methods) < 2):
         t = time.perf_counter()
         if name == "ours":
-            selector = Selector(volume, select_config, mvs=mvs, photos=photos)
+            selector = Selector(volume, select_config, mvs=mvs, photos=photos, postprocess_config=postprocess_config)
             select_views = selector.select
         else:
             def select_views(strokes, name=name):

@@ -15,7 +15,9 @@
   ``φ^d_p(bg) = exp(−d_fg(p) / λ − c_fg(p) / β)``, ``c_fg`` the least total change ``Σ ‖v_p − v_q‖``
   of ``v = [α, RGB]`` along any 6-connected path from p to a fg scribble voxel
   (``nvos_kernels.geodesic_to_seeds``): a stroke pulls the rest of its object, not the differently
-  coloured thing it stands on (``β`` = 0: the paper's term).
+  coloured thing it stands on (``β`` = 0: the paper's term; default 1: over three stroke draws × three
+  styles, real captures +0.030 IoU, fitted presets −0.002, exact +0.001; ``benchmarks/RESULTS.md``
+  ``### a scribble pull that stops at colour edges``).
 - ``ψ_pq = Dist(p, q)⁻¹ · exp(−‖v_p − v_q‖² / σ)``, ``v = [α, RGB]`` (``v_IBR``), ``Dist`` the
   metric distance between the voxel centres in units of the lateral voxel size at the middle
   plane (so an in-plane neighbour at mid depth has ``Dist = 1``).
@@ -60,8 +62,8 @@ class PostprocessConfig:
     far: float = option(0.0, "far-field prior: cost of foreground at distance far_range or more from every "
                              "foreground scribble voxel (rising linearly from 0 on them); 0: off")
     far_range: float = option(0.25, "far-field prior: its range, as a fraction of the grid's width")
-    contrast_falloff: float = option(0.0, "beta: the scribble pull also fades by e for every beta of total "
-                                          "change in [alpha, RGB] on the way to the scribble; 0: off")
+    contrast_falloff: float = option(1.0, "beta: the scribble pull also fades by e for every beta of total "
+                                          "change in [alpha, RGB] on the way to the scribble; 0: off (the paper's)")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 

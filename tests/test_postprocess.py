@@ -191,7 +191,7 @@ def _two_blocks(pipeline):
 def test_contrast_falloff_fades_the_seed_pull_across_a_colour_edge_only(pipeline):
     volume, lifted, dark, white = _two_blocks(pipeline)
     beta = 0.5
-    plain_fg, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig()).pulls(lifted)
+    plain_fg, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig(contrast_falloff=0.0)).pulls(lifted)
     faded_fg, faded_bg, _ = pp.EnergyTerms(volume, pp.PostprocessConfig(contrast_falloff=beta)).pulls(lifted)
     assert not faded_bg.any()  # no background strokes: no pull towards background
     step = float(np.sqrt(3) * 0.9)  # the only change on the way: dark -> white, 0.9 in each channel
