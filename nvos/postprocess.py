@@ -101,6 +101,14 @@ def seed_distance(volume: Volume, seeds_index: torch.Tensor, *, backend: str | N
     return nk.distance_to_seeds(_seed_mask(volume, seeds_index), *volume.axis_coordinates(), backend=backend)
 
 
+def _contains(seeds_index: torch.Tensor, subset_index: torch.Tensor, shape: tuple[int, ...]) -> bool:
+    """Whether every voxel of ``subset_index`` (N, 3) is one of ``seeds_index`` (M, 3)."""
+    h, w = shape[1], shape[2]
+    key = (seeds_index[:, 0] * h + seeds_index[:, 1]) * w + seeds_index[:, 2]
+    sub = (subset_index[:, 0] * h + subset_index[:, 1]) * w + subset_index[:, 2]
+    return bool(torch.isin(sub, key).all())
+
+
 def contrast_lengths(volume: Volume, features: torch.Tensor) -> torch.Tensor:
     """(3, *shape) ``‖v_p − v_q‖`` from each voxel to its + neighbour along each grid axis (0 on the last slice)."""
     lengths = torch.zeros((3, *volume.shape), dtype=torch.float32, device=volume.device)
@@ -110,10 +118,12 @@ def contrast_lengths(volume: Volume, features: torch.Tensor) -> torch.Tensor:
 
 
 def seed_contrast(volume: Volume, seeds_index: torch.Tensor, lengths: torch.Tensor, *, tolerance: float = 0.0,
-                  backend: str | None = None) -> torch.Tensor:
+                  initial: torch.Tensor | None = None, backend: str | None = None) -> torch.Tensor:
     """(*shape) the least total feature change (:func:`contrast_lengths`) along any 6-connected path from each
-    voxel to one of the seed voxels ``seeds_index`` (N, 3), to within ``tolerance``."""
-    return nk.geodesic_to_seeds(_seed_mask(volume, seeds_index), lengths, tolerance=tolerance, backend=backend)
+    voxel to one of the seed voxels ``seeds_index`` (N, 3), to within ``tolerance``; ``initial``: this field of
+    a subset of the seeds, to continue from."""
+    return nk.geodesic_to_seeds(_seed_mask(volume, seeds_index), lengths, tolerance=tolerance, initial=initial,
+                                backend=backend)
 
 
 def incident_weight(edges: torch.Tensor) -> torch.Tensor:
@@ -296,9 +306,12 @@ class EnergyTerms:
             distance = seed_distance(self.volume, seeds, backend=self.backend)
             contrast = None
             if self.config.contrast_falloff > 0:
+                # strokes only added (a correction): continue from the earlier field, which bounds the new one
+                grew = known is not None and known[2] is not None and _contains(seeds, known[0], self.volume.shape)
                 # to 1 % of beta: the pull to within 1 %
                 contrast = seed_contrast(self.volume, seeds, self.contrast_lengths,
-                                         tolerance=0.01 * self.config.contrast_falloff, backend=self.backend)
+                                         tolerance=0.01 * self.config.contrast_falloff,
+                                         initial=known[2] if grew else None, backend=self.backend)
             known = (seeds, distance, contrast)
             self._seeds[kind] = known
         return known[1], known[2]

@@ -96,6 +96,7 @@ def geodesic_to_seeds(
     *,
     max_passes: int = 64,
     tolerance: float = 0.0,
+    initial: torch.Tensor | None = None,
     backend: str | None = None,
 ) -> torch.Tensor:
     """Shortest-path distance from every voxel to the nearest seed voxel over the 6-connected grid.
@@ -113,6 +114,8 @@ def geodesic_to_seeds(
         lengths: (3, Z, Y, X) float32 non-negative finite edge lengths.
         max_passes: most passes (≥ 1).
         tolerance: stop once a pass lowers no distance by more than this (≥ 0, in the lengths' units).
+        initial: (Z, Y, X) float32 distances to start from: this function's result for a subset of ``seeds``
+            (strokes only added since), so that few passes are left; the same result, to ``tolerance``.
         backend: ``"taichi"`` (default), ``"warp"`` or ``"torch"`` (the twin: axis sweeps, a whole-slice op
             per step; the same distances once converged).
 
@@ -141,7 +144,17 @@ def geodesic_to_seeds(
         raise ValueError("lengths must be finite and non-negative")
     if not bool(seeds.any()):
         return torch.full(seeds.shape, float("inf"), dtype=torch.float32, device=seeds.device)
-    return dispatch("distance", "geodesic_to_seeds", backend)(seeds, lengths, max_passes, float(tolerance))
+    start = torch.where(seeds, 0.0, float("inf"))
+    if initial is not None:
+        initial = check.tensor("initial", initial, ndim=3, layout="(Z, Y, X)", dtypes=(torch.float32,))
+        if initial.shape != seeds.shape or initial.device != seeds.device:
+            raise ValueError(f"initial must match seeds {tuple(seeds.shape)} on {seeds.device}, got "
+                             f"{tuple(initial.shape)} on {initial.device}")
+        if bool(torch.isnan(initial).any()) or bool((initial < 0).any()):
+            raise ValueError("initial must be non-negative distances (inf where unreached)")
+        start = torch.minimum(start, initial)
+    return dispatch("distance", "geodesic_to_seeds", backend)(start.contiguous(), lengths, max_passes,
+                                                              float(tolerance))
 
 
 __all__ = ["distance_to_seeds", "geodesic_to_seeds"]

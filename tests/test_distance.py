@@ -162,7 +162,7 @@ def test_geodesic_wavefront_sweeps_of_cuda_match_the_serial_scans(backend_name):
     seeds = _seeds((4, 6, 7), 8, p=0.03)
     seeds[2, 3, 3] = True
     lengths = torch.rand((3, 4, 6, 7), generator=torch.Generator().manual_seed(9)) ** 4 * 10
-    got = module.geodesic_to_seeds(seeds, lengths, 64, 0.0, wavefronts=True)
+    got = module.geodesic_to_seeds(torch.where(seeds, 0.0, float("inf")), lengths, 64, 0.0, wavefronts=True)
     assert_close(got, _dijkstra(seeds, lengths))
 
 
@@ -183,6 +183,23 @@ def test_geodesic_is_an_upper_bound_when_passes_run_out(backend):
     loose = geodesic_to_seeds(seeds, lengths, tolerance=1000.0, backend=backend)
     assert bool((loose >= exact - 1e-4).all()) and bool((loose > exact + 1).any())
     assert torch.equal(loose, geodesic_to_seeds(seeds, lengths, max_passes=2, backend=backend))
+
+
+def test_geodesic_from_the_distances_of_fewer_seeds_is_the_same(backend):
+    """A correction adds seeds: starting from the earlier seeds' distances gives the fresh result, in fewer passes."""
+    shape = (5, 8, 9)
+    lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(10)) ** 4 * 10
+    earlier = torch.zeros(shape, dtype=torch.bool)
+    earlier[1, 2, 3] = True
+    later = earlier.clone()
+    later[3, 6, 7] = True
+    before = geodesic_to_seeds(earlier, lengths, backend=backend)
+    fresh = geodesic_to_seeds(later, lengths, backend=backend)
+    resumed = geodesic_to_seeds(later, lengths, initial=before, backend=backend)
+    assert_close(resumed, fresh)
+    assert_close(resumed, _dijkstra(later, lengths))
+    assert bool((before >= fresh).all()) and int((before > fresh + 0.1).sum()) > 10  # the new seed mattered
+    assert torch.equal(before, geodesic_to_seeds(earlier, lengths, backend=backend))  # initial left alone
 
 
 def test_geodesic_no_seeds_is_inf_and_empty_grid(backend):
@@ -212,6 +229,9 @@ def test_geodesic_docstring_example():
         (None, None, {"max_passes": 0}, r"max_passes must be an int >= 1, got 0"),
         (None, None, {"tolerance": -1.0}, r"tolerance must be a finite number >= 0, got -1.0"),
         (torch.ones(2, 3, 4), None, {}, r"seeds must have dtype bool, got float32"),
+        (None, None, {"initial": torch.zeros(2, 3, 5)},
+         r"initial must match seeds \(2, 3, 4\) on cpu, got \(2, 3, 5\)"),
+        (None, None, {"initial": -torch.ones(2, 3, 4)}, r"initial must be non-negative distances"),
     ],
 )
 def test_geodesic_bad_inputs(seeds, lengths, kwargs, match):

@@ -209,3 +209,16 @@ def test_contrast_falloff_keeps_the_seed_from_spilling_onto_a_neighbour_of_anoth
                                  1 - p, p, p, empty, {}) for beta in (0.0, 0.5)}
     assert labels[0.0][dark] and labels[0.0][white]
     assert labels[0.5][dark] and not labels[0.5][white]
+
+
+def test_energy_terms_continue_a_kinds_contrast_when_its_strokes_only_grew(pipeline):
+    """A correction adds a stroke voxel: the kept terms continue from the earlier field and give the fresh pulls."""
+    volume, lifted, dark, white = _two_blocks(pipeline)
+    grown = Lifted(torch.cat([lifted.foreground, torch.tensor([white])]), lifted.background)
+    config = pp.PostprocessConfig(contrast_falloff=0.5)
+    kept = pp.EnergyTerms(volume, config)
+    before, _, _ = kept.pulls(lifted)
+    after, _, _ = kept.pulls(grown)
+    fresh, _, _ = pp.EnergyTerms(volume, config).pulls(grown)
+    assert float(after[white]) == pytest.approx(1.0) and float(before[white]) < 0.1
+    torch.testing.assert_close(after, fresh, atol=0.01, rtol=0.01)

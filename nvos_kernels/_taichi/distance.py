@@ -163,20 +163,21 @@ def _sweep_kernels():
 OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
 
 
-def geodesic_to_seeds(seeds, lengths, max_passes, tolerance, wavefronts=None):
-    """``wavefronts``: sweep by wavefronts (None: on CUDA only; the CPU scans serially)."""
-    taichi_init(seeds.device)
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, wavefronts=None):
+    """From the ``start`` field (0 at seeds; not modified). ``wavefronts``: sweep by wavefronts (None: on CUDA
+    only; the CPU scans serially)."""
+    taichi_init(start.device)
     raster, wave = _sweep_kernels()
-    d = torch.where(seeds, 0.0, float("inf")).to(torch.float32).contiguous()
-    changed = torch.zeros(1, dtype=torch.int32, device=seeds.device)
-    wavefronts = seeds.device.type == "cuda" if wavefronts is None else wavefronts
+    d = start.to(torch.float32, copy=True).contiguous()
+    changed = torch.zeros(1, dtype=torch.int32, device=start.device)
+    wavefronts = start.device.type == "cuda" if wavefronts is None else wavefronts
     for _ in range(max_passes):
         changed.zero_()
         for up in OCTANTS:
             if not wavefronts:
                 raster(d, lengths, up, tolerance, changed)
             else:
-                for s in range(1, sum(seeds.shape) - 2):
+                for s in range(1, sum(start.shape) - 2):
                     wave(d, lengths, s, up, tolerance, changed)
         if int(changed.item()) == 0:
             break

@@ -154,21 +154,22 @@ def _wave(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32)
 OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
 
 
-def geodesic_to_seeds(seeds, lengths, max_passes, tolerance, wavefronts=None):
-    """``wavefronts``: sweep by wavefronts (None: on CUDA only; the CPU scans serially)."""
-    common.init(seeds.device)
-    dev = seeds.device
-    d = torch.where(seeds, 0.0, float("inf")).to(torch.float32).contiguous()
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, wavefronts=None):
+    """From the ``start`` field (0 at seeds; not modified). ``wavefronts``: sweep by wavefronts (None: on CUDA
+    only; the CPU scans serially)."""
+    common.init(start.device)
+    dev = start.device
+    d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
-    wavefronts = seeds.device.type == "cuda" if wavefronts is None else wavefronts
+    wavefronts = dev.type == "cuda" if wavefronts is None else wavefronts
     for _ in range(max_passes):
         changed.zero_()
         for up in OCTANTS:
             if not wavefronts:
                 common.launch(_raster, (1,), [d, lengths, wp.vec3i(*up), tolerance, changed], dev)
             else:
-                for s in range(1, sum(seeds.shape) - 2):
-                    common.launch(_wave, tuple(seeds.shape[:2]), [d, lengths, s, wp.vec3i(*up), tolerance, changed],
+                for s in range(1, sum(start.shape) - 2):
+                    common.launch(_wave, tuple(start.shape[:2]), [d, lengths, s, wp.vec3i(*up), tolerance, changed],
                                   dev)
         if int(changed.item()) == 0:
             break
