@@ -121,32 +121,38 @@ def _sweep_kernels():
     v3 = ti.types.vector(3, ti.i32)
 
     @ti.func
-    def relax(d: ti.template(), lengths: ti.template(), at, up, tolerance, changed: ti.template()):
-        """Voxel ``at`` of the octant's coordinates from its three predecessors in that octant's order."""
-        n = ti.Vector([d.shape[0], d.shape[1], d.shape[2]])
-        v = ti.select(up != 0, at, n - 1 - at)
-        here = d[v[0], v[1], v[2]]
+    def relax(d: ti.template(), lengths: ti.template(), k, j, i, dk, dj, di, tolerance, changed: ti.template()):
+        """Voxel (k, j, i) from its predecessors (k − dk, j, i), (k, j − dj, i), (k, j, i − di) (a 0 step: none)."""
+        here = d[k, j, i]
         best = here
-        for axis in ti.static(range(3)):
-            if at[axis] > 0:
-                u = v
-                u[axis] = v[axis] - 1 if up[axis] != 0 else v[axis] + 1
-                e = v
-                e[axis] = ti.min(u[axis], v[axis])  # the edge between u and v is stored at the lower
-                best = ti.min(best, d[u[0], u[1], u[2]] + lengths[axis, e[0], e[1], e[2]])
+        if dk != 0:
+            best = ti.min(best, d[k - dk, j, i] + lengths[0, ti.min(k, k - dk), j, i])
+        if dj != 0:
+            best = ti.min(best, d[k, j - dj, i] + lengths[1, k, ti.min(j, j - dj), i])
+        if di != 0:
+            best = ti.min(best, d[k, j, i - di] + lengths[2, k, j, ti.min(i, i - di)])
         if best < here:
-            d[v[0], v[1], v[2]] = best
+            d[k, j, i] = best
             if here - best > tolerance:
                 changed[0] = 1
 
+    @ti.func
+    def position(a, n, up):
+        """Index and step (towards the predecessor; 0 at the start) of octant coordinate ``a`` along one axis."""
+        return (a if up != 0 else n - 1 - a), (0 if a == 0 else (1 if up != 0 else -1))
+
     @ti.kernel
     def raster(d: f3, lengths: f4, up: v3, tolerance: ti.f32, changed: i1):
-        """The whole octant sweep as one serial raster scan (the CPU: no launch per wavefront)."""
+        """The whole octant sweep as one serial raster scan (the CPU: no launch per wavefront); each level's
+        index worked out once per loop level."""
         ti.loop_config(serialize=True)
         for a in range(d.shape[0]):
+            k, dk = position(a, d.shape[0], up[0])
             for b in range(d.shape[1]):
+                j, dj = position(b, d.shape[1], up[1])
                 for c in range(d.shape[2]):
-                    relax(d, lengths, ti.Vector([a, b, c]), up, tolerance, changed)
+                    i, di = position(c, d.shape[2], up[2])
+                    relax(d, lengths, k, j, i, dk, dj, di, tolerance, changed)
 
     @ti.kernel
     def wave(d: f3, lengths: f4, s: ti.i32, up: v3, tolerance: ti.f32, changed: i1):
@@ -154,7 +160,10 @@ def _sweep_kernels():
         for a, b in ti.ndrange(d.shape[0], d.shape[1]):
             c = s - a - b
             if 0 <= c < d.shape[2]:
-                relax(d, lengths, ti.Vector([a, b, c]), up, tolerance, changed)
+                k, dk = position(a, d.shape[0], up[0])
+                j, dj = position(b, d.shape[1], up[1])
+                i, di = position(c, d.shape[2], up[2])
+                relax(d, lengths, k, j, i, dk, dj, di, tolerance, changed)
 
     return raster, wave
 
