@@ -3,8 +3,9 @@
 #
 #   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
 #
-# NAMEs (default: all, in this order): kernels kernel_tuning gradient_conditioning maxflow mvs_features selection
-# fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid.
+# NAMEs (default: all, in this order): kernels kernels_exact_math kernel_tuning gradient_conditioning maxflow
+# mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections
+# correction_time selection_grid.
 # Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
 #   BACKENDS  kernel backends timed beside the torch twin (default taichi,warp; Warp is optional)
 #   DATA      the shared data folder (default ../shared/data): fern, statue, DTU scan 24, the MVSNeRF weights
@@ -19,11 +20,14 @@ cd "$(dirname "$0")/.."
 backends=${BACKENDS:-taichi,warp}
 data=${DATA:-../shared/data}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)
+[ ${#names[@]} -eq 0 ] && names=(kernels kernels_exact_math kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)
 
 command_of() {
   case $1 in
     kernels) echo benchmarks/kernels.py --size paper --device cuda --backend "$backends" ;;
+    # the grid rows with Taichi's fast math off (NVOS_TAICHI_FAST_MATH=0, below): is it what the twin mismatch is?
+    kernels_exact_math) echo benchmarks/kernels.py --size paper --device cuda --only grid_march,grid_composite \
+                             --backend taichi --no-memory ;;
     kernel_tuning) echo benchmarks/kernel_tuning.py --size paper --device cuda ;;
     gradient_conditioning) echo benchmarks/gradient_conditioning.py --device cuda --planes 192 ;;
     maxflow) echo benchmarks/maxflow.py --size 8m,full --energy smooth --device cuda --backend "$backends" ;;
@@ -59,13 +63,16 @@ command_of() {
 failed=0
 for name in "${names[@]}"; do
   if ! cmd=$(command_of "$name"); then
-    echo "unknown benchmark '$name' (known: kernels kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)" >&2
+    echo "unknown benchmark '$name' (known: kernels kernels_exact_math kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)" >&2
     failed=$((failed + 1))
     continue
   fi
   echo "== $name: python $cmd"
+  fast_math=${NVOS_TAICHI_FAST_MATH:-1}
+  [ "$name" = kernels_exact_math ] && fast_math=0
   # shellcheck disable=SC2086  # the command is a list of words
-  PYTHONUNBUFFERED=1 timeout "${LIMIT:-600}" python $cmd --json "$out/$name.json" > "$out/$name.log" 2>&1
+  NVOS_TAICHI_FAST_MATH=$fast_math PYTHONUNBUFFERED=1 timeout "${LIMIT:-600}" python $cmd --json "$out/$name.json" \
+    > "$out/$name.log" 2>&1
   status=$?
   grep -v '^\[Taichi\]' "$out/$name.log" | tail -20
   if [ $status -ne 0 ]; then
