@@ -67,6 +67,14 @@ class PostprocessConfig:
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 
+    def __post_init__(self) -> None:
+        for name in ("w1", "w2", "smoothness", "contrast_falloff", "far", "planes"):
+            if not getattr(self, name) >= 0:  # also NaN
+                raise ValueError(f"PostprocessConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("sigma", "falloff", "far_range", "downsample"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PostprocessConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
 
 def ibr_features(volume: Volume) -> torch.Tensor:
     """(4, *shape) ``[α, R, G, B]``: the voxel values the pairwise term compares."""

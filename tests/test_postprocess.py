@@ -222,3 +222,12 @@ def test_energy_terms_continue_a_kinds_contrast_when_its_strokes_only_grew(pipel
     fresh, _, _ = pp.EnergyTerms(volume, config).pulls(grown)
     assert float(after[white]) == pytest.approx(1.0) and float(before[white]) < 0.1
     torch.testing.assert_close(after, fresh, atol=0.01, rtol=0.01)
+
+
+@pytest.mark.parametrize("field, value, rule", [
+    ("contrast_falloff", -1.0, ">= 0"), ("w2", float("nan"), ">= 0"), ("falloff", 0.0, "> 0"), ("sigma", -1.0, "> 0"),
+    ("downsample", 0, "> 0"),
+])
+def test_postprocess_config_rejects_bad_weights_by_name(field, value, rule):
+    with pytest.raises(ValueError, match=rf"PostprocessConfig\.{field} must be {rule}, got"):
+        pp.PostprocessConfig(**{field: value})
