@@ -97,24 +97,17 @@ def _neighbour_differences(features: torch.Tensor):
         yield axis, ((features.narrow(axis + 1, 1, n - 1) - features.narrow(axis + 1, 0, n - 1)) ** 2).sum(0)
 
 
-def _seed_mask(volume: Volume, seeds_index: torch.Tensor) -> torch.Tensor:
+def seed_mask(volume: Volume, seeds_index: torch.Tensor) -> torch.Tensor:
+    """(*shape) bool, True at the seed voxels ``seeds_index`` (N, 3)."""
     seeds = torch.zeros(volume.shape, dtype=torch.bool, device=volume.device)
     seeds[tuple(seeds_index.T)] = True
     return seeds
 
 
-def seed_distance(volume: Volume, seeds_index: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
+def seed_distance(volume: Volume, seeds: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
     """(*shape) metric distance (in the units of :meth:`~nvos.volumes.Volume.axis_coordinates`) of every voxel to
-    the nearest of the seed voxels ``seeds_index`` (N, 3)."""
-    return nk.distance_to_seeds(_seed_mask(volume, seeds_index), *volume.axis_coordinates(), backend=backend)
-
-
-def _contains(seeds_index: torch.Tensor, subset_index: torch.Tensor, shape: tuple[int, ...]) -> bool:
-    """Whether every voxel of ``subset_index`` (N, 3) is one of ``seeds_index`` (M, 3)."""
-    h, w = shape[1], shape[2]
-    key = (seeds_index[:, 0] * h + seeds_index[:, 1]) * w + seeds_index[:, 2]
-    sub = (subset_index[:, 0] * h + subset_index[:, 1]) * w + subset_index[:, 2]
-    return bool(torch.isin(sub, key).all())
+    the nearest seed voxel (``seeds``: :func:`seed_mask`)."""
+    return nk.distance_to_seeds(seeds, *volume.axis_coordinates(), backend=backend)
 
 
 def contrast_lengths(volume: Volume, features: torch.Tensor) -> torch.Tensor:
@@ -124,14 +117,6 @@ def contrast_lengths(volume: Volume, features: torch.Tensor) -> torch.Tensor:
         lengths[axis].narrow(axis, 0, squared.shape[axis]).copy_(squared.sqrt())
     return lengths
 
-
-def seed_contrast(volume: Volume, seeds_index: torch.Tensor, lengths: torch.Tensor, *, tolerance: float = 0.0,
-                  initial: torch.Tensor | None = None, backend: str | None = None) -> torch.Tensor:
-    """(*shape) the least total feature change (:func:`contrast_lengths`) along any 6-connected path from each
-    voxel to one of the seed voxels ``seeds_index`` (N, 3), to within ``tolerance``; ``initial``: this field of
-    a subset of the seeds, to continue from."""
-    return nk.geodesic_to_seeds(_seed_mask(volume, seeds_index), lengths, tolerance=tolerance, initial=initial,
-                                backend=backend)
 
 
 def incident_weight(edges: torch.Tensor) -> torch.Tensor:
@@ -311,15 +296,17 @@ class EnergyTerms:
         """``(distance, contrast)`` of one kind's seed voxels (contrast None when off), kept while they stay."""
         known = self._seeds.get(kind)
         if known is None or not torch.equal(known[0], seeds):
-            distance = seed_distance(self.volume, seeds, backend=self.backend)
+            mask = seed_mask(self.volume, seeds)
+            distance = seed_distance(self.volume, mask, backend=self.backend)
             contrast = None
             if self.config.contrast_falloff > 0:
-                # strokes only added (a correction): continue from the earlier field, which bounds the new one
-                grew = known is not None and known[2] is not None and _contains(seeds, known[0], self.volume.shape)
+                # the least total [α, RGB] change along a path to a seed; strokes only added (a correction):
+                # continued from the earlier field, which bounds the new one
+                grew = known is not None and known[2] is not None and bool(mask[tuple(known[0].T)].all())
                 # to 1 % of beta: the pull to within 1 %
-                contrast = seed_contrast(self.volume, seeds, self.contrast_lengths,
-                                         tolerance=0.01 * self.config.contrast_falloff,
-                                         initial=known[2] if grew else None, backend=self.backend)
+                contrast = nk.geodesic_to_seeds(mask, self.contrast_lengths,
+                                                tolerance=0.01 * self.config.contrast_falloff,
+                                                initial=known[2] if grew else None, backend=self.backend)
             known = (seeds, distance, contrast)
             self._seeds[kind] = known
         return known[1], known[2]

@@ -47,7 +47,7 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance):
         for dim in (2, 1, 0):
             for forward in (True, False):
                 _sweep(d, lengths[dim], dim, forward)
-        fell = torch.where(torch.isinf(before), torch.isfinite(d).float() * float("inf"), before - d)
+        fell = before - d  # inf where a voxel was first reached, NaN (never > tolerance) where still unreached
         if not bool((fell > tolerance).any()):
             break
     return d
