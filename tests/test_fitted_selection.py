@@ -7,13 +7,15 @@ refinement 0.938; the exact MPI 0.971. Outline strokes: 0.585 / 0.862 / 0.877 (e
 The bounds below leave ~0.04 of slack and fail for the paper's lift.
 """
 
+import functools
+
 import numpy as np
 import pytest
 import torch
 
 from nvos import SelectConfig, generate_scribbles, lift, mask_metrics, select
 from nvos.fit import FitConfig, fit
-from nvos.multiview import multiview_votes, refine_mask, refinement_photos
+from nvos.multiview import multiview_votes, plane_cut, refine_mask, refinement_photos
 from nvos.scribbles import Scribbles
 from nvos.select import refine_agreement
 from nvos.synthetic import make_scene
@@ -86,7 +88,8 @@ def test_rendering_weights_sum_to_the_opacity_and_splat_is_renders_adjoint(scene
         assert lhs == pytest.approx(rhs, rel=1e-4)
 
 
-def test_refine_mask_keeps_the_strokes_and_follows_the_photo():
+@pytest.mark.parametrize("prior", [0.0, 3.0])
+def test_refine_mask_keeps_the_strokes_and_follows_the_photo(prior):
     """A blob on a two-colour photo: rendered masks a little too small or too large snap to the blob."""
     h, w = 60, 80
     yy, xx = np.mgrid[:h, :w]
@@ -98,17 +101,42 @@ def test_refine_mask_keeps_the_strokes_and_follows_the_photo():
     def iou(a, b):
         return (a & b).sum() / (a | b).sum()
 
-    # Too large by 2 px (the definite core, eroded by 3 px, stays inside the blob) and too small by 4 px.
+    # Too large by 2 px (the definite core, eroded by 3 px, stays inside the blob) and too small by 4 px:
+    # with the rendered mask kept in the energy too (prior 3: up to 12 nats), the colours overrule it.
+    refine = functools.partial(refine_mask, band=0.15, core=0.05, iterations=5, prior=prior, cut=plane_cut("cpu"))
     for radius in (17, 11):
         rendered = (r2 < radius**2).astype(np.float32)
-        refined = refine_mask(image, rendered, None, band=0.15, core=0.05, iterations=5)
+        refined = refine(image, rendered, None)
         assert iou(refined, blob) > 0.95 > iou(rendered > 0.5, blob), radius
-        coarse = refine_mask(image, rendered, None, band=0.15, core=0.05, iterations=5, size=40)  # at 40x30
+        coarse = refine(image, rendered, None, size=40)  # at 40x30
         assert coarse.shape == blob.shape and iou(coarse, blob) > 0.9, radius
     strokes = Scribbles(np.zeros((h, w), bool), np.zeros((h, w), bool))
     strokes.negative[30, 40] = True  # a definite background stroke inside the blob stays background
-    assert not refine_mask(image, (r2 < 17**2).astype(np.float32), strokes, 0.15, 0.05, 5)[30, 40]
-    assert not refine_mask(image, np.zeros((h, w), np.float32), None, 0.15, 0.05, 5).any()
+    assert not refine(image, (r2 < 17**2).astype(np.float32), strokes)[30, 40]
+    assert not refine(image, np.zeros((h, w), np.float32), None).any()
+
+
+def test_refinement_prior_keeps_the_rendered_mask_where_colours_do_not_tell():
+    """An object of the backdrop's own two-colour texture (camouflage): OpenCV's GrabCut, which uses the rendered
+    mask only to start, cuts along the texture's edges and loses a third of the object; with the rendered mask
+    in the energy (prior 1) the refinement keeps it."""
+    h, w = 60, 80
+    yy, xx = np.mgrid[:h, :w]
+    r = np.sqrt((yy - 30) ** 2 + (xx - 40) ** 2)
+    blob = r < 15
+    rng = np.random.default_rng(0)
+    image = np.where((rng.random((h, w)) < 0.5)[..., None], [0.6, 0.5, 0.3], [0.3, 0.4, 0.2]).astype(np.float32)
+    image += rng.normal(0, 0.03, image.shape).astype(np.float32)
+    rendered = np.clip(15.5 - r, 0, 1).astype(np.float32)
+
+    def iou(prior):
+        refined = refine_mask(image, rendered, None, 0.15, 0.05, 5, prior=prior, cut=plane_cut("cpu"))
+        return (refined & blob).sum() / (refined | blob).sum()
+
+    grabcut, kept = iou(0.0), iou(1.0)
+    assert kept > 0.85 and kept > grabcut + 0.1, (grabcut, kept)
+    with pytest.raises(ValueError, match="graph cut"):
+        refine_mask(image, rendered, None, 0.15, 0.05, 5, prior=1.0)
 
 
 def test_votes_are_shares_of_rendering_weight(scene):
