@@ -153,8 +153,9 @@ def test_geodesic_matches_dijkstra(shape, p, backend):
 
 
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
-def test_geodesic_wavefront_sweeps_of_cuda_match_the_serial_scans(backend_name):
-    """The CUDA order (one launch per wavefront) run on the CPU: the same distances as the CPU's serial scans."""
+def test_geodesic_line_sweeps_of_cuda_match_the_serial_scans(backend_name):
+    """The CUDA order (six line sweeps a pass, one thread per line, neighbours read while others write them)
+    run on the CPU: the same distances as the serial scans; an unknown order is refused."""
     requires(backend_name, "distance")
     import importlib
 
@@ -162,8 +163,11 @@ def test_geodesic_wavefront_sweeps_of_cuda_match_the_serial_scans(backend_name):
     seeds = _seeds((4, 6, 7), 8, p=0.03)
     seeds[2, 3, 3] = True
     lengths = torch.rand((3, 4, 6, 7), generator=torch.Generator().manual_seed(9)) ** 4 * 10
-    got = module.geodesic_to_seeds(torch.where(seeds, 0.0, float("inf")), lengths, 64, 0.0, wavefronts=True)
+    start = torch.where(seeds, 0.0, float("inf"))
+    got = module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="lines")
     assert_close(got, _dijkstra(seeds, lengths))
+    with pytest.raises(ValueError, match="sweep"):
+        module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="wavefronts")
 
 
 def test_geodesic_is_an_upper_bound_when_passes_run_out(backend):

@@ -3,8 +3,12 @@ shortest paths over the 6-connected grid by directional sweeps.
 
 Geodesic: raster sweeps in the eight octant orders (a pass), each voxel relaxed from its three
 predecessors in that order; a path monotone in one octant is found in one pass, passes repeat until
-one changes nothing. On the CPU a sweep is one serial raster scan; on CUDA its wavefronts
-``a + b + c = s`` (of the octant's coordinates) run one launch each, every voxel of one in parallel.
+one changes nothing. That is the CPU's order: a sweep is one serial raster scan. On CUDA a pass is
+six line sweeps instead (``sweep="lines"``): along each axis, each way, one thread per grid line walks
+it relaxing every voxel from all six neighbours — one launch each (a wavefront order would need one
+launch per diagonal plane, ~22,000 a pass at the paper's MPI size, each costing more in launch than in
+work). Threads read neighbours that other threads are writing; a distance only ever falls to another
+path's length, so a stale read costs at most an extra pass, and the fixed point is the same.
 
 One thread per grid line per axis runs the Felzenszwalb–Huttenlocher lower envelope of the
 parabolas ``q -> (c - c_q)² + f(q)`` at the line's actual coordinates ``c_q`` (so any sorted,
@@ -21,6 +25,7 @@ import functools
 import torch
 
 from .._backend import taichi_init
+from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order
 
 
 @functools.cache
@@ -154,42 +159,62 @@ def _sweep_kernels():
                     i, di = position(c, d.shape[2], up[2])
                     relax(d, lengths, k, j, i, dk, dj, di, tolerance, changed)
 
+    @ti.func
+    def relax_all(d: ti.template(), lengths: ti.template(), k, j, i, tolerance, changed: ti.template()):
+        """Voxel (k, j, i) from all six neighbours."""
+        here = d[k, j, i]
+        best = here
+        if k > 0:
+            best = ti.min(best, d[k - 1, j, i] + lengths[0, k - 1, j, i])
+        if k < d.shape[0] - 1:
+            best = ti.min(best, d[k + 1, j, i] + lengths[0, k, j, i])
+        if j > 0:
+            best = ti.min(best, d[k, j - 1, i] + lengths[1, k, j - 1, i])
+        if j < d.shape[1] - 1:
+            best = ti.min(best, d[k, j + 1, i] + lengths[1, k, j, i])
+        if i > 0:
+            best = ti.min(best, d[k, j, i - 1] + lengths[2, k, j, i - 1])
+        if i < d.shape[2] - 1:
+            best = ti.min(best, d[k, j, i + 1] + lengths[2, k, j, i])
+        if best < here:
+            d[k, j, i] = best
+            if here - best > tolerance:
+                changed[0] = 1
+
     @ti.kernel
-    def wave(d: f3, lengths: f4, s: ti.i32, up: v3, tolerance: ti.f32, changed: i1):
-        """Wavefront ``s`` (``a + b + c = s`` in the octant's coordinates), every voxel in parallel."""
-        for a, b in ti.ndrange(d.shape[0], d.shape[1]):
-            c = s - a - b
-            if 0 <= c < d.shape[2]:
-                k, dk = position(a, d.shape[0], up[0])
-                j, dj = position(b, d.shape[1], up[1])
-                i, di = position(c, d.shape[2], up[2])
-                relax(d, lengths, k, j, i, dk, dj, di, tolerance, changed)
+    def lines(d: f3, lengths: f4, axis: ti.template(), up: ti.i32, tolerance: ti.f32, changed: i1):
+        """One line sweep along ``axis`` (``up``: towards higher indices), one thread per grid line."""
+        if ti.static(axis == 0):
+            for j, i in ti.ndrange(d.shape[1], d.shape[2]):
+                for a in range(d.shape[0]):
+                    relax_all(d, lengths, a if up != 0 else d.shape[0] - 1 - a, j, i, tolerance, changed)
+        elif ti.static(axis == 1):
+            for k, i in ti.ndrange(d.shape[0], d.shape[2]):
+                for b in range(d.shape[1]):
+                    relax_all(d, lengths, k, b if up != 0 else d.shape[1] - 1 - b, i, tolerance, changed)
+        else:
+            for k, j in ti.ndrange(d.shape[0], d.shape[1]):
+                for c in range(d.shape[2]):
+                    relax_all(d, lengths, k, j, c if up != 0 else d.shape[2] - 1 - c, tolerance, changed)
 
-    return raster, wave
+    return raster, lines
 
 
-#: the eight octant orders of a pass: (+ or −) along Z, Y, X
-OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
-
-
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, wavefronts=None):
-    """From the ``start`` field (0 at seeds; not modified). ``wavefronts``: sweep by wavefronts (None: on CUDA
-    only; the CPU scans serially)."""
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
+    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans) or
+    ``"lines"`` (module docstring; None: lines on CUDA, raster on the CPU)."""
     taichi_init(start.device)
-    raster, wave = _sweep_kernels()
+    raster, lines = _sweep_kernels()
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
-    wavefronts = start.device.type == "cuda" if wavefronts is None else wavefronts
-    for _ in range(max_passes):
-        changed.zero_()
-        for up in OCTANTS:
-            if not wavefronts:
+    order = sweep_order(start.device, sweep)
+    for _ in passes(max_passes, changed):
+        if order == "raster":
+            for up in OCTANTS:
                 raster(d, lengths, up, tolerance, changed)
-            else:
-                for s in range(1, sum(start.shape) - 2):
-                    wave(d, lengths, s, up, tolerance, changed)
-        if int(changed.item()) == 0:
-            break
+        else:
+            for axis, up in LINE_SWEEPS:
+                lines(d, lengths, axis, up, tolerance, changed)
     return d
 
 

@@ -1,8 +1,8 @@
 """Warp distances to seeds (CPU and CUDA): exact separable EDT on rectilinear grids, and
 shortest paths over the 6-connected grid by directional sweeps (the Taichi backend's algorithms).
 
-Geodesic: raster sweeps in the eight octant orders, one serial scan on the CPU, wavefronts on CUDA
-(as the Taichi backend).
+Geodesic: raster sweeps in the eight octant orders, one serial scan on the CPU; line sweeps on CUDA,
+one thread per grid line (as the Taichi backend, whose module docstring says why).
 
 The algorithm of the Taichi backend (``nvos_kernels._taichi.distance``): one thread per grid line
 per axis runs the Felzenszwalb–Huttenlocher lower envelope of the parabolas
@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
+from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order
 from . import common
 
 wp.set_module_options({"enable_backward": False})
@@ -141,38 +142,52 @@ def _raster(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float3
 
 
 @wp.kernel
-def _wave(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32), s: int, up: wp.vec3i,
-          tolerance: float, changed: wp.array(dtype=wp.int32)):
-    """Wavefront ``s`` (``a + b + c = s`` in the octant's coordinates), every voxel in parallel."""
-    a, b = wp.tid()
-    c = s - a - b
-    if c >= 0 and c < d.shape[2]:
-        _relax(d, lengths, wp.vec3i(a, b, c), up, tolerance, changed)
+def _lines(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32), axis: int, up: int,
+           tolerance: float, changed: wp.array(dtype=wp.int32)):
+    """One line sweep along ``axis`` (``up``: towards higher indices), one thread per grid line, each voxel
+    relaxed from all six neighbours."""
+    p, q = wp.tid()
+    n = d.shape[axis]
+    for t in range(n):
+        s = wp.where(up != 0, t, n - 1 - t)
+        v = wp.vec3i(s, p, q)
+        if axis == 1:
+            v = wp.vec3i(p, s, q)
+        elif axis == 2:
+            v = wp.vec3i(p, q, s)
+        here = d[v[0], v[1], v[2]]
+        best = here
+        for a in range(3):
+            if v[a] > 0:
+                u = wp.vec3i(v[0], v[1], v[2])
+                u[a] = v[a] - 1
+                best = wp.min(best, d[u[0], u[1], u[2]] + lengths[a, u[0], u[1], u[2]])
+            if v[a] < d.shape[a] - 1:
+                u = wp.vec3i(v[0], v[1], v[2])
+                u[a] = v[a] + 1
+                best = wp.min(best, d[u[0], u[1], u[2]] + lengths[a, v[0], v[1], v[2]])
+        if best < here:
+            d[v[0], v[1], v[2]] = best
+            if here - best > tolerance:
+                changed[0] = 1
 
 
-#: the eight octant orders of a pass: (+ or −) along Z, Y, X
-OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
-
-
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, wavefronts=None):
-    """From the ``start`` field (0 at seeds; not modified). ``wavefronts``: sweep by wavefronts (None: on CUDA
-    only; the CPU scans serially)."""
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
+    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans) or
+    ``"lines"`` (module docstring; None: lines on CUDA, raster on the CPU)."""
     common.init(start.device)
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
-    wavefronts = dev.type == "cuda" if wavefronts is None else wavefronts
-    for _ in range(max_passes):
-        changed.zero_()
-        for up in OCTANTS:
-            if not wavefronts:
+    order = sweep_order(dev, sweep)
+    for _ in passes(max_passes, changed):
+        if order == "raster":
+            for up in OCTANTS:
                 common.launch(_raster, (1,), [d, lengths, wp.vec3i(*up), tolerance, changed], dev)
-            else:
-                for s in range(1, sum(start.shape) - 2):
-                    common.launch(_wave, tuple(start.shape[:2]), [d, lengths, s, wp.vec3i(*up), tolerance, changed],
-                                  dev)
-        if int(changed.item()) == 0:
-            break
+        else:
+            for axis, up in LINE_SWEEPS:
+                others = [n for a, n in enumerate(start.shape) if a != axis]
+                common.launch(_lines, tuple(others), [d, lengths, axis, up, tolerance, changed], dev)
     return d
 
 
