@@ -96,7 +96,7 @@ def refinement_views(scene, volume, photos, scribbles, select_config: SelectConf
     _, _, refined = multiview_votes(volume, labels, views, strokes, band=select_config.refine_band,
                                     core=select_config.refine_core, iterations=select_config.refine_iterations,
                                     size=select_config.refine_size, seed=select_config.seed,
-                                    prior=select_config.refine_prior, prior_scale=select_config.refine_prior_scale,
+                                    prior=select_config.refine_prior,
                                     operators=[selector.operator(c) for c, _ in views])
     masked, rows = set(scene_masks(scene)), []
     for (camera, image), mask in zip(views, refined, strict=True):

@@ -43,13 +43,12 @@ from .volumes import RenderingOperator, Volume
 
 
 def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None, band: float, core: float,
-                iterations: int, seed: int = 0, *, size: int = 0, prior: float | np.ndarray = 0.0,
+                iterations: int, seed: int = 0, *, size: int = 0, prior: float = 0.0,
                 cut: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None) -> np.ndarray:
     """(H, W) bool: a rendered soft ``mask`` refined against ``image`` (module docstring, step 2);
     views larger than ``size`` pixels on their longer side are refined at that size and the result
-    resized back (0: at full size). With ``prior`` > 0 (a weight, or one per pixel) the rendered mask stays in
-    the energy (:func:`grabcut_with_prior`, its graph cuts by ``cut``); 0: OpenCV's GrabCut, which uses it only to
-    start."""
+    resized back (0: at full size). With ``prior`` > 0 the rendered mask stays in the energy
+    (:func:`grabcut_with_prior`, its graph cuts by ``cut``); 0: OpenCV's GrabCut, which uses it only to start."""
     h, w = mask.shape
     if 0 < size < max(h, w):
         small = (max(1, round(w * size / max(h, w))), max(1, round(h * size / max(h, w))))
@@ -61,7 +60,6 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
         if scribbles is not None:
             positive = shrink(scribbles.positive, cv2.INTER_NEAREST) > 0
             strokes = Scribbles(positive, (shrink(scribbles.negative, cv2.INTER_NEAREST) > 0) & ~positive)
-        prior = shrink(prior) if isinstance(prior, np.ndarray) else prior
         refined = refine_mask(shrink(image), shrink(mask), strokes, band, core, iterations, seed, prior=prior, cut=cut)
         return cv2.resize(refined.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
     fg = mask >= 0.5
@@ -77,7 +75,7 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, scribbles: Scribbles | None
     if not (trimap == cv2.GC_BGD).any() and not (trimap == cv2.GC_PR_BGD).any():
         return fg  # the mask covers the whole view: nothing to learn a background from
     bgr = cv2.cvtColor((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
-    if np.any(prior > 0):
+    if prior > 0:
         return grabcut_with_prior(bgr, trimap, mask, prior, iterations, seed, cut)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.setRNGSeed(seed)
@@ -91,25 +89,23 @@ GRABCUT_GAMMA = 50.0
 PRIOR_EPSILON = 0.02
 
 
-def grabcut_with_prior(bgr: np.ndarray, trimap: np.ndarray, mask: np.ndarray, prior: float | np.ndarray,
-                       iterations: int,
+def grabcut_with_prior(bgr: np.ndarray, trimap: np.ndarray, mask: np.ndarray, prior: float, iterations: int,
                        seed: int, cut: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None
                        ) -> np.ndarray:
     """(H, W) bool: GrabCut whose energy keeps the rendered soft ``mask`` m as a unary beside the colour models,
     ``U_p(fg) = −log p_fg(c_p) − prior · log m_p``, ``U_p(bg) = −log p_bg(c_p) − prior · log(1 − m_p)``
-    (m clamped to [ε, 1 − ε], :data:`PRIOR_EPSILON`; ``prior`` a weight or (H, W) weights), with GrabCut's
-    contrast-sensitive pairwise term, the ``trimap``'s definite pixels fixed. OpenCV's GrabCut uses the rendered
-    mask only to start: where the two colour models overlap (an object the colour of what is behind it) its cut
-    follows the photo's edges anywhere, while here the volume's answer stands unless the colours argue against
-    it. ``iterations`` rounds of: the two 5-component Gaussian mixtures fitted to the current labels (OpenCV's
-    initialisation), the exact cut of the energy (``cut(cost_fg, cost_bg, edges)`` → labels, the edges laid out
-    as :func:`nvos.postprocess.solve`'s for a one-plane grid)."""
+    (m clamped to [ε, 1 − ε], :data:`PRIOR_EPSILON`), with GrabCut's contrast-sensitive pairwise term, the
+    ``trimap``'s definite pixels fixed. OpenCV's GrabCut uses the rendered mask only to start: where the two
+    colour models overlap (an object the colour of what is behind it) its cut follows the photo's edges
+    anywhere, while here the volume's answer stands unless the colours argue against it. ``iterations`` rounds
+    of: the two 5-component Gaussian mixtures fitted to the current labels (OpenCV's initialisation), the exact
+    cut of the energy (``cut(cost_fg, cost_bg, edges)`` → labels, the edges laid out as
+    :func:`nvos.postprocess.solve`'s for a one-plane grid)."""
     if cut is None:
         raise ValueError("grabcut_with_prior: a graph cut (cut=) is needed when prior > 0")
     h, w = trimap.shape
     pixels = bgr.reshape(-1, 3).astype(np.float64)
     m = np.clip(mask.astype(np.float64), PRIOR_EPSILON, 1 - PRIOR_EPSILON).reshape(-1)
-    prior = np.broadcast_to(np.asarray(prior, np.float64), (h, w)).reshape(-1)
     fixed_fg, fixed_bg = (trimap == cv2.GC_FGD).reshape(-1), (trimap == cv2.GC_BGD).reshape(-1)
     edges = _grabcut_edges(bgr)
     labels = (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
@@ -195,8 +191,7 @@ def refinement_photos(views: list[tuple[Camera, np.ndarray]], cameras: Camera | 
 def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
                     scribbled: list[tuple[Camera, Scribbles]] | None, *, band: float = 0.15, core: float = 0.03,
                     iterations: int = 5, agreement: float = 0.0, size: int = 0, seed: int = 0, prior: float = 0.0,
-                    prior_scale: float = 0.0, backend: str | None = None,
-                    operators: list[RenderingOperator] | None = None,
+                    backend: str | None = None, operators: list[RenderingOperator] | None = None,
                     ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
 
@@ -211,10 +206,6 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
             0: at full size.
         prior: weight of the rendered mask in each view's refinement (:func:`grabcut_with_prior`, its cuts
             by :func:`nvos.postprocess.solve` on the volume's device); 0: OpenCV's GrabCut.
-        prior_scale: with ``prior``, a pixel's weight fades with how far the volume's rendering of the view is
-            from its photo there, ``prior · exp(−‖rgb − photo‖² / (2 s²))``: the rendered mask is trusted where
-            the volume explains what the photo shows (a capture an MPI holds poorly keeps GrabCut's freedom);
-            0: the same weight everywhere.
         operators: each view's :meth:`Volume.operator` (renders and splats), when the caller keeps them
             between selections; built here otherwise.
 
@@ -227,19 +218,12 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
     weight = torch.zeros_like(votes)
     operators = operators or [volume.operator(camera, backend=backend) for camera, _ in views]
     rendered = [op.render(m)[0].cpu().numpy() for op in operators]
-    priors: list[float | np.ndarray] = [prior] * len(views)
-    if prior > 0 and prior_scale > 0:
-        colour = volume.color[:3]
-        for i, (op, (_, image)) in enumerate(zip(operators, views, strict=True)):
-            rgb = op.render(colour).permute(1, 2, 0).cpu().numpy()
-            error = ((rgb - image) ** 2).sum(-1)
-            priors[i] = prior * np.exp(-error / (2 * prior_scale**2))
 
     def refine(i: int) -> np.ndarray:
         camera, image = views[i]
         strokes = next((s for c, s in scribbled or [] if camera.same_as(c)), None)
-        mask = refine_mask(image, rendered[i], strokes, band, core, iterations, seed, size=size,
-                           prior=priors[i], cut=cut)
+        mask = refine_mask(image, rendered[i], strokes, band, core, iterations, seed, size=size, prior=prior,
+                           cut=cut)
         kept = rendered[i] >= 0.5
         if agreement > 0 and (mask & kept).sum() < agreement * max((mask | kept).sum(), 1):
             return kept

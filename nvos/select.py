@@ -91,9 +91,6 @@ class SelectConfig:
     refine_prior: float = option(0.0, "multi-view refinement: weight of the rendered mask in each view's GrabCut "
                                       "energy (a unary beside the colour models); 0: OpenCV's GrabCut, which only "
                                       "starts from it")
-    refine_prior_scale: float = option(0.0, "multi-view refinement: with refine_prior, a pixel's weight fades by "
-                                            "exp(-|rgb - photo|^2 / 2s^2) with how far the volume renders the "
-                                            "view's photo from its RGB in [0, 1] there; 0: the same everywhere")
     refine_size: int = option(320, "multi-view refinement: views larger than this (longer side, pixels) are refined "
                                    "at this size (GrabCut's time grows with the pixels); 0: full size")
     refine_agreement: float = option(-1.0, "multi-view refinement: a view whose refined mask overlaps the rendered "
@@ -359,8 +356,7 @@ class Selector:
             vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
                                               agreement=refine_agreement(config, volume), size=config.refine_size,
-                                              seed=config.seed, prior=config.refine_prior,
-                                              prior_scale=config.refine_prior_scale, backend=config.backend,
+                                              seed=config.seed, prior=config.refine_prior, backend=config.backend,
                                               operators=[self.operator(c) for c, _ in photos])
             seen = weight >= config.refine_min_weight
             selection.probability = torch.where(seen & ~self.empty, vote.float(), probability)
