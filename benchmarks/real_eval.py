@@ -61,7 +61,8 @@ SYNTHETIC = ("easy", "occlusion", "camouflage")
 OURS_VARIANTS = {
     "ours": {},
     "ours_no_multiview": {"refine_views": 0},
-    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10", "pp": {"contrast_falloff": 0.0}},
+    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10",
+                   "pp": {"contrast_falloff": 0.0, "falloff": 0.04}},  # PostprocessConfig.paper()
 }
 
 

@@ -171,7 +171,7 @@ def run_baseline(name: str, volume: Volume, image: np.ndarray, scribbles: Scribb
         lifted = lift_views(volume, strokes, config.gamma, rule=config.lift, backend=backend)
         empty = volume.alpha < SelectConfig().min_alpha  # as in ours: nothing there renders
         # the paper's energy: its seed term fades with distance only
-        labels = graph_cut_baseline(volume, lifted, PostprocessConfig(contrast_falloff=0.0), empty, backend=backend)
+        labels = graph_cut_baseline(volume, lifted, PostprocessConfig.paper(), empty, backend=backend)
         info = {"method": name}
     else:
         raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)}")

@@ -7,9 +7,11 @@
   ``φ^d_p(bg) = exp(−d_fg(p) / λ)``, ``φ^d_p(fg) = exp(−d_bg(p) / λ)``, with ``d_fg`` / ``d_bg``
   the exact Euclidean distance to the nearest lifted fg / bg scribble voxel
   (``nvos_kernels.distance_to_seeds``) and ``λ`` = ``falloff`` × the grid's width (its last axis, in
-  voxels; default 4 %;
-  measured on the synthetic presets: 0.952 / 0.547 test IoU on easy / camouflage against 0.935 /
-  0.539 with a 3-voxel λ and 0.934 / 0.540 without post-processing). A voxel on
+  voxels; 4 % in the paper's energy, measured on the synthetic presets: 0.952 / 0.547 test IoU on easy /
+  camouflage against 0.935 / 0.539 with a 3-voxel λ and 0.934 / 0.540 without post-processing; default
+  6 % with the colour-stopped pull below, which keeps the longer reach off what the stroke stands on:
+  over three stroke draws × three styles real captures +0.011, fitted presets +0.003, ``benchmarks/RESULTS.md``
+  ``### a scribble pull that stops at colour edges``). A voxel on
   a scribble pays ``w2`` to take the other label; far from every scribble the classifier decides.
   With ``β`` = ``contrast_falloff`` > 0 the seeds also fade with what lies between:
   ``φ^d_p(bg) = exp(−d_fg(p) / λ − c_fg(p) / β)``, ``c_fg`` the least total change ``Σ ‖v_p − v_q‖``
@@ -58,7 +60,8 @@ class PostprocessConfig:
     w2: float = option(10.0, "weight of the scribble-distance unary")
     smoothness: float = option(0.1, "alpha: weight of the pairwise term")
     sigma: float = option(1.0, "sigma of the pairwise feature contrast")
-    falloff: float = option(0.04, "lambda: scribble-distance falloff, as a fraction of the grid's width")
+    falloff: float = option(0.06, "lambda: scribble-distance falloff, as a fraction of the grid's width (the "
+                                  "paper's energy: 0.04)")
     far: float = option(0.0, "far-field prior: cost of foreground at distance far_range or more from every "
                              "foreground scribble voxel (rising linearly from 0 on them); 0: off")
     far_range: float = option(0.25, "far-field prior: its range, as a fraction of the grid's width")
@@ -66,6 +69,12 @@ class PostprocessConfig:
                                           "change in [alpha, RGB] on the way to the scribble; 0: off (the paper's)")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
+
+    @classmethod
+    def paper(cls, **changes) -> PostprocessConfig:
+        """The paper's energy: the pull fades with distance only, λ 4 % of the width (the 3D graph-cut baseline,
+        the ``ours_paper`` ablation)."""
+        return cls(**{"contrast_falloff": 0.0, "falloff": 0.04, **changes})
 
     def __post_init__(self) -> None:
         for name in ("w1", "w2", "smoothness", "contrast_falloff", "far", "planes"):
