@@ -79,6 +79,7 @@ def main() -> int:
 
     selector = Selector(volume, config, photos=photos)
     fresh, _ = timed(selector, first, scene.cameras[ref], device)
+    print("fresh selection: " + ", ".join(f"{stage} {v:.2f} s" for stage, v in fresh.items()), flush=True)
     views = [v for v in by_distance(scene.cameras, scene.cameras[ref].center) if v not in (ref, test)]
     strokes, runs, ious = first, [], []
     for k in range(args.corrections):
@@ -91,7 +92,8 @@ def main() -> int:
         runs.append(times)
         mask, _ = selection.render(scene.cameras[test], backend=config.backend)
         ious.append(mask_metrics(mask, scene.object_mask(test))["iou"])
-        print(f"correction {k + 1} ({kind} stroke on view {scene.names[view]}): {times['total']:.3f} s, "
+        split = ", ".join(f"{stage} {times[stage]:.2f}" for stage in STAGES if stage in times)
+        print(f"correction {k + 1} ({kind} stroke on view {scene.names[view]}): {times['total']:.3f} s ({split}), "
               f"test IoU {ious[-1]:.3f}", flush=True)
 
     rows = []
