@@ -102,6 +102,20 @@ class SelectConfig:
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
     progress: bool = option(True, "show progress bars")
 
+    def __post_init__(self) -> None:
+        for name in ("fenced", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
+                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
+            if not getattr(self, name) >= 0:  # also NaN
+                raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("max_steps", "lr", "refine_iterations"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"SelectConfig.gamma must be in (0, 1), got {self.gamma!r}")
+        if not (self.refine_agreement == -1 or 0 <= self.refine_agreement <= 1):
+            raise ValueError(f"SelectConfig.refine_agreement must be in [0, 1] or -1 (by volume), got "
+                             f"{self.refine_agreement!r}")
+
 
 #: Strokes on several views: (the camera they were drawn in, its scribbles) per view.
 Strokes = Sequence[tuple[Camera, Scribbles]]

@@ -179,3 +179,18 @@ def test_kept_features_give_the_same_selection(scene, scribbles, monkeypatch):
     assert built.occupied_features()[0] == built.features.flat and built._features is None
     torch.manual_seed(0)
     assert torch.allclose(built.select(scribbles).probability, first, atol=1e-6)
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(refine_prior=-1.0), "refine_prior must be >= 0"),
+    (dict(refine_views=-2), "refine_views must be >= 0"),
+    (dict(connected_alpha=float("nan")), "connected_alpha must be >= 0"),
+    (dict(max_steps=0), "max_steps must be > 0"),
+    (dict(lr=0.0), "lr must be > 0"),
+    (dict(gamma=1.0), "gamma must be in"),
+    (dict(refine_agreement=1.5), "refine_agreement must be in"),
+])
+def test_select_config_refuses_values_out_of_range(changes, message):
+    with pytest.raises(ValueError, match=f"SelectConfig.{message}"):
+        SelectConfig(**changes)
+    SelectConfig(refine_agreement=-1.0, refine_prior=0.0, refine_views=0)  # the sentinels and "off" are fine
