@@ -119,6 +119,8 @@ def grabcut_with_prior(bgr: np.ndarray, trimap: np.ndarray, mask: np.ndarray, pr
         cv2.grabCut(bgr, state, None, bgd, fgd, 0, cv2.GC_INIT_WITH_MASK)  # 0 iterations: the models only
         cost_fg = _mixture_cost(pixels, fgd) - prior * np.log(m)
         cost_bg = _mixture_cost(pixels, bgd) - prior * np.log1p(-m)
+        least = np.minimum(cost_fg, cost_bg)  # −log of a peaked density is negative: the cut needs costs >= 0
+        cost_fg, cost_bg = cost_fg - least, cost_bg - least
         cost_fg[fixed_bg], cost_bg[fixed_fg] = HARD, HARD
         cost_fg[fixed_fg], cost_bg[fixed_bg] = 0.0, 0.0
         new = cut(cost_fg.reshape(h, w).astype(np.float32), cost_bg.reshape(h, w).astype(np.float32), edges)

@@ -135,6 +135,10 @@ def test_refinement_prior_keeps_the_rendered_mask_where_colours_do_not_tell():
 
     grabcut, kept = iou(0.0), iou(1.0)
     assert kept > 0.85 and kept > grabcut + 0.1, (grabcut, kept)
+    # flat colours make peaked mixtures (a density above 1: a negative −log); the cut still gets costs >= 0
+    flat = np.where(blob[..., None], [0.8, 0.3, 0.2], [0.05, 0.05, 0.05]).astype(np.float32)
+    refined = refine_mask(flat, (r < 17).astype(np.float32), None, 0.15, 0.05, 5, prior=1.0, cut=plane_cut("cpu"))
+    assert np.array_equal(refined, blob)
     with pytest.raises(ValueError, match="graph cut"):
         refine_mask(image, rendered, None, 0.15, 0.05, 5, prior=1.0)
 
