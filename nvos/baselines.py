@@ -38,7 +38,7 @@ import torch
 
 from .camera import Camera
 from .config import option
-from .postprocess import PostprocessConfig, graph_cut_baseline, solve
+from .postprocess import HARD, PostprocessConfig, graph_cut_baseline, solve
 from .scribbles import Scribbles
 from .select import SelectConfig, Selection, Strokes, as_strokes, lift, lift_views
 from .volumes import Volume
@@ -46,7 +46,6 @@ from .volumes import Volume
 BASELINES = ("projected_scribbles", "graph_cut_2d", "grabcut", "graph_cut_3d")
 #: Baselines that run on the one scribbled photo: strokes on a second view mean nothing to them.
 SINGLE_VIEW = ("projected_scribbles", "graph_cut_2d", "grabcut")
-HARD = 1e6  # capacity of a hard constraint: far above any sum of unary and pairwise costs here
 
 
 @dataclass

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from .camera import Camera, by_distance
-from .postprocess import solve
+from .postprocess import HARD, solve
 from .scribbles import Scribbles
 from .volumes import RenderingOperator, Volume
 
@@ -128,10 +128,6 @@ def grabcut_with_prior(bgr: np.ndarray, trimap: np.ndarray, mask: np.ndarray, pr
             break
         labels = new
     return labels
-
-
-#: the capacity of a definite pixel's other label: above any sum of the colour, prior and pairwise costs
-HARD = 1e6
 
 
 def _mixture_cost(pixels: np.ndarray, model: np.ndarray) -> np.ndarray:

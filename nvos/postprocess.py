@@ -85,6 +85,11 @@ class PostprocessConfig:
                 raise ValueError(f"PostprocessConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
 
+#: the capacity of a hard constraint in a caller's unaries (a stroke pixel's other label): far above any sum of
+#: unary and pairwise costs the 2D cuts here meet
+HARD = 1e6
+
+
 def ibr_features(volume: Volume) -> torch.Tensor:
     """(4, *shape) ``[α, R, G, B]``: the voxel values the pairwise term compares."""
     return torch.cat([volume.alpha.unsqueeze(0), volume.color[:3]], dim=0)
