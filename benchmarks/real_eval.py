@@ -43,7 +43,7 @@ from nvos.baselines import BASELINES
 from nvos.evaluate import EvalConfig, run_eval
 from nvos.fit import FitConfig
 from nvos.fit_grid import GridFitConfig
-from nvos.postprocess import PostprocessConfig
+from nvos.postprocess import PAPER_ENERGY, PostprocessConfig
 from nvos.scribbles import SCRIBBLE_STYLES
 from nvos.select import SelectConfig
 
@@ -61,8 +61,7 @@ SYNTHETIC = ("easy", "occlusion", "camouflage")
 OURS_VARIANTS = {
     "ours": {},
     "ours_no_multiview": {"refine_views": 0},
-    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10",
-                   "pp": {"contrast_falloff": 0.0, "falloff": 0.04}},  # PostprocessConfig.paper()
+    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10", "pp": dict(PAPER_ENERGY)},
 }
 
 

@@ -110,10 +110,10 @@ def grabcut_with_prior(bgr: np.ndarray, trimap: np.ndarray, mask: np.ndarray, pr
     edges = _grabcut_edges(bgr)
     labels = (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
     for _ in range(max(1, iterations)):
-        state = np.where(labels, cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
-        state[fixed_fg.reshape(h, w)], state[fixed_bg.reshape(h, w)] = cv2.GC_FGD, cv2.GC_BGD
         if not labels.any() or labels.all():
             break  # one colour model would have no pixels
+        state = np.where(labels, cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
+        state[fixed_fg.reshape(h, w)], state[fixed_bg.reshape(h, w)] = cv2.GC_FGD, cv2.GC_BGD
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
         cv2.setRNGSeed(seed)
         cv2.grabCut(bgr, state, None, bgd, fgd, 0, cv2.GC_INIT_WITH_MASK)  # 0 iterations: the models only

@@ -51,6 +51,9 @@ from .config import option
 from .selection import Lifted, Selection
 from .volumes import Volume
 
+#: the paper's energy as changes to :class:`PostprocessConfig`: the pull fades with distance only, λ 4 % of the width
+PAPER_ENERGY = {"contrast_falloff": 0.0, "falloff": 0.04}
+
 
 @dataclass
 class PostprocessConfig:
@@ -72,9 +75,8 @@ class PostprocessConfig:
 
     @classmethod
     def paper(cls, **changes) -> PostprocessConfig:
-        """The paper's energy: the pull fades with distance only, λ 4 % of the width (the 3D graph-cut baseline,
-        the ``ours_paper`` ablation)."""
-        return cls(**{"contrast_falloff": 0.0, "falloff": 0.04, **changes})
+        """The paper's energy (:data:`PAPER_ENERGY`: the 3D graph-cut baseline, the ``ours_paper`` ablation)."""
+        return cls(**{**PAPER_ENERGY, **changes})
 
     def __post_init__(self) -> None:
         for name in ("w1", "w2", "smoothness", "contrast_falloff", "far", "planes"):
