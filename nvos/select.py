@@ -58,7 +58,8 @@ class SelectConfig:
                                 "loop around the object) are background: this many times the drawn stroke pixels "
                                 "of them are sampled as background strokes; 0: off")
     lift: str = option("weight", "lifting rule: 'weight' (each stroke pixel to its ray's voxel of largest rendering "
-                                 "weight T*alpha) or 'first-surface' (the paper's: first voxel after which T < gamma)")
+                                 "weight T*alpha), 'median' (where the ray's summed weight reaches half its opacity) "
+                                 "or 'first-surface' (the paper's: first voxel after which T < gamma)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
@@ -130,6 +131,10 @@ def lift(volume: Volume, scribbles: Scribbles, camera: Camera, gamma: float = 0.
         where what the pixel shows sits, also when the volume is semi-transparent (a fitted
         object rarely stops a ray on its own); rays whose opacity ``Σ T_d α_d`` stays below
         ``min_opacity`` are empty space.
+        ``median``: where the ray's weight, summed front to back, reaches half its opacity — inside
+        a faint object spread over several voxels, where an opaque voxel behind it can carry the
+        largest single weight (``benchmarks/RESULTS.md``: better on the fitted ``camouflage``, worse
+        with sparse strokes elsewhere; not the default).
         ``first-surface`` (the paper's): the first voxel after which ``T < γ``; right on opaque
         volumes, far behind the surface where a fit left it semi-transparent.
 

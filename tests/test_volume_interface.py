@@ -106,6 +106,36 @@ def test_surface_voxels_land_where_the_rendering_weight_is(volume_and_camera):
         assert weight[tuple(voxels[v, u])] >= 0.5 * float(weight.max())  # interpolation spreads a sample's weight
 
 
+def _fog_before_a_wall(kind: str) -> tuple[Volume, Camera, torch.Tensor]:
+    """A faint layer (each voxel α ≈ 0.2, together ≈ 0.6 of a ray) in front of an opaque wall, seen by the
+    reference camera, and a mask of the fog's voxels."""
+    if kind == "mpi":
+        mpi = make_scene("occlusion", "tiny").gt_volume
+        alpha = torch.zeros_like(mpi.alpha)
+        alpha[4:8], alpha[-1] = 0.2, 1.0
+        fog = torch.zeros(alpha.shape, dtype=torch.bool)
+        fog[4:8] = True
+        return MPI(alpha, mpi.color, mpi.depths, mpi.camera, mpi.offset), mpi.camera, fog
+    grid, _ = _grid()
+    z = grid.lo[2] + (np.arange(grid.shape[2]) + 0.5) * (grid.hi[2] - grid.lo[2]) / grid.shape[2]
+    fog = torch.from_numpy(np.broadcast_to((z > -0.45) & (z < 0.0), grid.shape).copy())
+    step = (grid.hi[2] - grid.lo[2]) / grid.shape[2]
+    density = torch.zeros(grid.shape)
+    density[fog] = -np.log(1 - 0.2) / step  # α ≈ 0.2 per voxel crossed along z
+    density[..., -3:] = 200.0
+    return Grid(density, grid.color, grid.lo, grid.hi, grid.camera, background=grid.background), grid.camera, fog
+
+
+@pytest.mark.parametrize("kind", sorted(KINDS))
+def test_median_lift_stays_in_a_faint_layer_the_largest_weight_passes(kind):
+    # the wall's one voxel carries the largest single weight (≈ 0.4 against ≈ 0.2), the layer most of the ray's
+    volume, camera, fog = _fog_before_a_wall(kind)
+    centre = tuple(s // 2 for s in camera.size)
+    by_rule = {rule: volume.surface_voxels(camera, rule, backend="torch")[centre] for rule in ("median", "weight")}
+    assert bool(fog[tuple(by_rule["median"])])
+    assert not bool(fog[tuple(by_rule["weight"])])
+
+
 def test_in_front_keeps_the_hit_and_adds_only_voxels_towards_the_camera(volume_and_camera):
     volume, _ = volume_and_camera
     camera = volume.camera

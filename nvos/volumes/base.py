@@ -29,7 +29,7 @@ from ..camera import Camera
 from ..io_utils import atomic_write
 
 #: How a pixel finds its voxel (:meth:`Volume.surface_voxels`).
-LIFT_RULES = ("weight", "first-surface")
+LIFT_RULES = ("median", "weight", "first-surface")
 
 
 class Volume(ABC):
@@ -89,8 +89,12 @@ class Volume(ABC):
                        *, backend: str | None = None) -> torch.Tensor:
         """(H, W, 3) int64 (CPU): the voxel each pixel of ``camera`` lifts to, −1 for a ray through empty space.
 
-        Rules: ``weight``, the voxel of largest rendering weight ``T·α`` along the ray (rays of opacity below
-        ``min_opacity`` are empty); ``first-surface`` (the paper's), the first voxel after which ``T < gamma``.
+        Rules: ``median``, the voxel where the ray's rendering weight ``T·α``, summed front to back, first
+        reaches half the ray's opacity (the median of what the pixel shows: inside a semi-transparent object
+        spread over several voxels, where one opaque voxel behind it can carry the largest single weight);
+        ``weight``, the voxel of largest rendering weight along the ray; ``first-surface`` (the paper's), the
+        first voxel after which ``T < gamma``. For ``median`` and ``weight`` rays of opacity below
+        ``min_opacity`` are empty.
         """
 
     def splat(self, camera: Camera, pixels: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:

@@ -169,8 +169,10 @@ class Grid(Volume):
         """:meth:`Volume.surface_voxels`: ``weight``, the voxel carrying the largest share of the ray's rendering
         weight (its samples' weights times their trilinear coefficients on it, summed: where the pixel's colour
         comes from; the voxel around the sample of largest weight would often be the empty one just in front of
-        a crisp surface, where the interpolated density starts to rise); ``first-surface``, the voxel holding the
-        first sample after which ``T < gamma``."""
+        a crisp surface, where the interpolated density starts to rise); ``median``, of the voxels around the
+        sample where the summed weight reaches half the ray's opacity, the one carrying most of the ray's weight
+        (the same choice among that sample's trilinear taps); ``first-surface``, the voxel holding the first
+        sample after which ``T < gamma``."""
         if rule not in LIFT_RULES:
             raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
         origins, directions = self.rays(camera)
@@ -181,16 +183,19 @@ class Grid(Volume):
             voxel = self.voxel_of(origins + depth.nan_to_num(posinf=0.0)[:, None] * directions)
             voxel[~torch.isfinite(depth)] = -1
             return voxel.view(*camera.size, 3).cpu()
-        pixel, flat, weight, _ = self.samples(camera, min_weight=1e-4 * min_opacity, backend=backend)
+        pixel, flat, weight, depth = self.samples(camera, min_weight=1e-4 * min_opacity, backend=backend)
         n = int(np.prod(self.shape))
         pairs, inverse = torch.unique(pixel * n + flat, return_inverse=True)  # (pixel, voxel) keys, sorted
         total = torch.zeros(len(pairs), dtype=weight.dtype, device=weight.device).index_add_(0, inverse, weight)
-        ray = pairs // n
-        most = torch.zeros(len(origins), dtype=total.dtype, device=total.device).scatter_reduce(
-            0, ray, total, "amax", include_self=False)
-        top = total == most[ray]  # each ray's voxel of most weight (on an exact tie, either)
+        if rule == "median":  # only the taps of each ray's median sample compete
+            pixel, flat, score = _median_taps(len(origins), pixel, flat, weight, depth, total[inverse])
+        else:
+            pixel, flat, score = pairs // n, pairs % n, total
+        most = torch.zeros(len(origins), dtype=score.dtype, device=score.device).scatter_reduce(
+            0, pixel, score, "amax", include_self=False)
+        top = score == most[pixel]  # each ray's voxel of most weight (on an exact tie, either)
         best = torch.full((len(origins),), -1, dtype=torch.long, device=weight.device)
-        best[ray[top]] = pairs[top] % n
+        best[pixel[top]] = flat[top]
         hit = (march.opacity >= min_opacity) & (best >= 0)
         h, w = self.shape[1:]
         voxel = torch.stack([best // (h * w), best // w % h, best % w], dim=1)
@@ -331,3 +336,19 @@ def grid_from_arrays(f: dict[str, np.ndarray], path: str | os.PathLike, device) 
 
 
 register(Grid.kind, FORMAT, grid_from_arrays)
+
+
+def _median_taps(rays: int, pixel: torch.Tensor, flat: torch.Tensor, weight: torch.Tensor, depth: torch.Tensor,
+                 score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The entries (pixel-major, each pixel's front to back) of each ray's median sample — the first whose
+    summed weight reaches half the ray's — as ``(pixel, voxel, score)``."""
+    w = weight.double()
+    ray_total = torch.zeros(rays, dtype=w.dtype, device=w.device).index_add_(0, pixel, w)
+    start = ray_total.cumsum(0) - ray_total  # the weight of the rays before each ray's first entry
+    reached = w.cumsum(0) - start[pixel] >= 0.5 * ray_total[pixel]
+    entry = torch.arange(len(w), device=w.device)
+    first = torch.full((rays,), len(w), dtype=torch.long, device=w.device).scatter_reduce(
+        0, pixel[reached], entry[reached], "amin", include_self=True)
+    crossing = depth[first.clamp(max=len(w) - 1)[pixel]]
+    mine = (first[pixel] < len(w)) & (depth == crossing)  # the crossing sample's trilinear taps
+    return pixel[mine], flat[mine], score[mine]

@@ -188,9 +188,14 @@ class MPI(Volume):
                        *, backend: str | None = None) -> torch.Tensor:
         """(H, W) int64 (CPU): the plane each pixel of ``camera`` lifts to by ``rule`` (:meth:`surface_voxels`),
         −1 for a ray through empty space."""
-        if rule == "weight":
-            weights = self.rendering_weights(camera, backend=backend)
-            return torch.where(weights.sum(0) >= min_opacity, weights.argmax(dim=0), -1).cpu()
+        if rule in ("median", "weight"):
+            weights = self.rendering_weights(camera, backend=backend)  # (D, H, W), plane 0 the nearest
+            opacity = weights.sum(0)
+            if rule == "weight":
+                plane = weights.argmax(dim=0)
+            else:  # the planes before the one where the summed weight reaches half the opacity
+                plane = (weights.cumsum(0) < 0.5 * opacity).sum(0).clamp(max=weights.shape[0] - 1)
+            return torch.where(opacity >= min_opacity, plane, -1).cpu()
         if rule == "first-surface":
             return self.first_surface(camera, gamma, backend=backend).long().cpu()
         raise ValueError(f"unknown lift rule {rule!r}; choose from {', '.join(LIFT_RULES)}")
