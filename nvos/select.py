@@ -166,7 +166,7 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
         raise ValueError("no strokes: give at least one (camera, scribbles) view")
     for camera, scribbles in strokes:
         scribbles.check(camera.size, both=len(strokes) == 1)
-    empty_rule = (f"rays with opacity < {min_opacity}" if rule == "weight"
+    empty_rule = (f"rays with opacity < {min_opacity}" if rule != "first-surface"
                   else f"no voxel along their rays reaches transmittance < {gamma}")
     _, h, w = volume.shape
     keys: dict[str, list[torch.Tensor]] = {"foreground": [], "background": []}

@@ -9,7 +9,7 @@ from nvos.classifier import train_classifier
 from nvos.features import VoxelFeatures, parse_features, parse_frequencies, positional_encoding
 from nvos.metrics import mask_metrics
 from nvos.scribbles import Scribbles, generate_scribbles
-from nvos.select import SelectConfig, Selection, Selector, lift, select
+from nvos.select import LIFT_RULES, SelectConfig, Selection, Selector, lift, select
 from nvos.synthetic import make_scene
 
 FAST = SelectConfig(backend="torch", progress=False, max_steps=200)
@@ -79,12 +79,15 @@ def test_lift_lands_on_the_target_surface(scene, scribbles):
     assert (ids[tuple(lifted_other.foreground.T)] == scene.target).float().mean() > 0.8
 
 
-def test_scribbles_in_empty_space_are_a_clear_error(scene):
+@pytest.mark.parametrize("rule", LIFT_RULES)
+def test_scribbles_in_empty_space_are_a_clear_error(scene, rule):
     mpi = scene.gt_volume
     empty = type(mpi)(torch.zeros_like(mpi.alpha), mpi.color, mpi.depths, mpi.camera, mpi.offset)
     s = generate_scribbles(scene.object_mask(scene.reference), seed=0)
-    with pytest.raises(ValueError, match="foreground scribble pixels hit empty space"):
-        lift(empty, s, scene.cameras[scene.reference], backend="torch")
+    # the message names what the rule tests: the ray's opacity, or the paper's transmittance threshold
+    said = "no voxel along their rays reaches transmittance" if rule == "first-surface" else "rays with opacity"
+    with pytest.raises(ValueError, match=f"foreground scribble pixels hit empty space \\({said}"):
+        lift(empty, s, scene.cameras[scene.reference], rule=rule, backend="torch")
 
 
 def test_wrong_size_scribbles_are_a_clear_error(scene):
