@@ -40,6 +40,7 @@ distance in ``v_IBR`` from voxel p to the nearest foreground scribble voxel.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -214,28 +215,17 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
     single = torch.from_numpy(sizes == 1).to(voxels.device)[group]
     lone = tuple(voxels[single].T)
     labels[lone] = fg[lone] < bg[lone]  # a lone undecided voxel: every term it has is folded into its unary
-    # Each larger group's box in a pack of its class ((depth, height) rounded up to powers of 4), side by side
-    # along x. Only the groups' own voxels are moved there: their edges lead only to each other (the rest
-    # are folded), so the pack's other cells are padding, background with no edges.
-    origin = np.zeros((n + 1, 3), np.int64)
-    offset = np.zeros(n + 1, np.int64)
-    pack_of = np.full(n + 1, -1, np.int64)
-    packs: dict[tuple[int, int], list[int]] = {}  # class -> [index, width so far]
-    for label, group_box in enumerate(ndimage.find_objects(groups_np), start=1):
-        if sizes[label] > 1:
-            extent = [b.stop - b.start for b in group_box]
-            key = tuple(4 ** max(1, (int(e) - 1).bit_length() + 1 >> 1) for e in extent[:2])  # 4^k >= e
-            entry = packs.setdefault(key, [len(packs), 0])
-            origin[label] = [b.start for b in group_box]
-            offset[label], pack_of[label] = entry[1], entry[0]
-            entry[1] += extent[2]
+    # Each larger group's box in a pack of its depth class (rounded up to a power of 4), laid out on shelves
+    # (:func:`_shelves`). Only the groups' own voxels are moved there: their edges lead only to each other
+    # (the rest are folded), so the pack's other cells are padding, background with no edges.
+    origin, extents = _group_boxes(voxels, group, n)
+    pack_of, place, shapes = _shelves(extents, np.flatnonzero(sizes[1:] > 1) + 1)
     moved = voxels[~single]
     g = group[~single]
-    dest = moved - torch.from_numpy(origin).to(moved.device)[g]
-    dest[:, 2] += torch.from_numpy(offset).to(moved.device)[g]
+    dest = moved - torch.from_numpy(origin).to(moved.device)[g] + torch.from_numpy(place).to(moved.device)[g]
     which = torch.from_numpy(pack_of).to(moved.device)[g]
     results = []
-    for (d, h), (index, width) in packs.items():
+    for index, (d, h, width) in enumerate(shapes):
         mine = which == index
         src, dst = tuple(moved[mine].T), tuple(dest[mine].T)
         packed_fg = torch.full((d, h, width), hard, dtype=fg.dtype, device=fg.device)  # padding: background
@@ -252,6 +242,49 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
     combined = nk.MaxflowResult(sum(r.flow for r in results), ~labels, sum(r.push_rounds for r in results),
                                 sum(r.global_relabels for r in results))
     return labels, combined, stats
+
+
+def _shelves(extents: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, int]]]:
+    """A layout of the ``groups``' boxes (``extents`` (n + 1, 3) per label) in a few packed grids, one per
+    depth class (the depth rounded up to a power of 4): in each, the boxes sorted by height and placed left
+    to right on shelves as tall as their first box, the shelves as wide as the widest box or the square
+    root of the boxes' area, whichever is more. ``(pack_of, place, shapes)``: each label's pack (-1: none)
+    and (z, y, x) corner in it, and the packs' (depth, height, width)."""
+    pack_of = np.full(len(extents), -1, np.int64)
+    place = np.zeros((len(extents), 3), np.int64)
+    classes: dict[int, list[int]] = {}
+    for label in groups:
+        depth = 4
+        while depth < extents[label, 0]:
+            depth *= 4
+        classes.setdefault(depth, []).append(int(label))
+    shapes = []
+    for depth, members in classes.items():
+        members.sort(key=lambda label: -extents[label, 1])
+        width = max(int(extents[members, 2].max()), math.isqrt(int((extents[members, 1] * extents[members, 2]).sum())))
+        x = y = shelf = 0
+        for label in members:
+            h, w = int(extents[label, 1]), int(extents[label, 2])
+            if x + w > width:
+                x, y = 0, y + shelf
+            if x == 0:
+                shelf = h
+            pack_of[label], place[label] = len(shapes), (0, y, x)
+            x += w
+        shapes.append((depth, y + shelf, width))
+    return pack_of, place, shapes
+
+
+def _group_boxes(voxels: torch.Tensor, group: torch.Tensor, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(origin, extent)``, each (n + 1, 3) int64: the bounding box of each labelled group of ``voxels`` (N, 3)
+    (``group``: each voxel's label in 1..n; row 0 unused), from the voxels alone (not a scan of the grid)."""
+    low = torch.full((n + 1, 3), torch.iinfo(torch.int64).max, dtype=torch.int64, device=voxels.device)
+    high = torch.full((n + 1, 3), -1, dtype=torch.int64, device=voxels.device)
+    index = group.unsqueeze(1).expand(-1, 3)
+    low.scatter_reduce_(0, index, voxels, "amin")
+    high.scatter_reduce_(0, index, voxels, "amax")
+    low[0] = high[0] = 0
+    return low.cpu().numpy(), (high - low + 1).cpu().numpy()
 
 
 def _bounding_box(mask: torch.Tensor) -> tuple[slice, slice, slice]:

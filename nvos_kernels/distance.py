@@ -115,7 +115,9 @@ def geodesic_to_seeds(
         max_passes: most passes (≥ 1).
         tolerance: stop once a pass lowers no distance by more than this (≥ 0, in the lengths' units).
         initial: (Z, Y, X) float32 distances to start from: this function's result for a subset of ``seeds``
-            (strokes only added since), so that few passes are left; the same result, to ``tolerance``.
+            (strokes only added since); the same result, to ``tolerance``. On the CPU the kernel backends then
+            run a work list from the voxels the new seeds lower instead of passes over the whole grid
+            (``nvos_kernels._sweeps``; exact).
         backend: ``"taichi"`` (default), ``"warp"`` or ``"torch"`` (the twin: axis sweeps, a whole-slice op
             per step; the same distances once converged).
 
@@ -154,7 +156,7 @@ def geodesic_to_seeds(
             raise ValueError("initial must be non-negative distances (inf where unreached)")
         start = torch.minimum(start, initial)
     return dispatch("distance", "geodesic_to_seeds", backend)(start.contiguous(), lengths, max_passes,
-                                                              float(tolerance))
+                                                              float(tolerance), resumed=initial is not None)
 
 
 __all__ = ["distance_to_seeds", "geodesic_to_seeds"]

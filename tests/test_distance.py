@@ -170,6 +170,34 @@ def test_geodesic_line_sweeps_of_cuda_match_the_serial_scans(backend_name):
         module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="wavefronts")
 
 
+@pytest.mark.parametrize("backend_name", ["taichi", "warp"])
+@pytest.mark.parametrize("pops", [None, 0.3])
+def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, pops, monkeypatch):
+    """The CPU's order when resuming (a correction adds seeds): the work list from the voxels the new seeds
+    lower, exact; with its pops run out after 0.3 a voxel, the raster passes finish from where it got."""
+    requires(backend_name, "distance")
+    import importlib
+
+    module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
+    if pops is not None:
+        monkeypatch.setattr(module, "WORKLIST_POPS", pops)
+    shape = (5, 8, 9)
+    lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(12)) ** 4 * 10
+    earlier = _seeds(shape, 13, p=0.02)
+    earlier[0, 0, 0] = True
+    later = earlier.clone()
+    later[4, 6, 7] = later[2, 7, 1] = True
+    before = module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), lengths, 64, 0.0)
+    start = torch.minimum(torch.where(later, 0.0, float("inf")), before)
+    got = module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="worklist")
+    assert_close(got, _dijkstra(later, lengths))
+    assert int((before > got + 0.1).sum()) > 10  # the new seeds lowered a part of the grid
+    # from scratch too (the seeds queued), and what resuming on the CPU picks by default
+    assert_close(module.geodesic_to_seeds(torch.where(later, 0.0, float("inf")), lengths, 64, 0.0,
+                                          sweep="worklist"), _dijkstra(later, lengths))
+    assert_close(module.geodesic_to_seeds(start, lengths, 64, 0.0, resumed=True), _dijkstra(later, lengths))
+
+
 def test_geodesic_is_an_upper_bound_when_passes_run_out(backend):
     """A serpentine corridor turns more often than one pass's octant orders can follow: one pass cannot finish,
     and what it returns is never too short."""

@@ -77,6 +77,23 @@ def test_scattered_undecided_voxels_are_cut_in_packed_groups_exactly(seed):
     assert energy(hard, cost_bg, edges, labels) == pytest.approx(full.flow, rel=1e-5)
 
 
+def test_shelves_place_every_group_box_inside_its_pack_without_overlap():
+    rng = np.random.default_rng(3)
+    extents = np.concatenate([np.zeros((1, 3), np.int64), rng.integers(1, 40, size=(60, 3))])
+    extents[:, 0] = rng.integers(1, 70, size=61)
+    groups = np.arange(1, 61)
+    pack_of, place, shapes = pp._shelves(extents, groups)
+    assert len(shapes) == len({int(np.ceil(np.log(max(e, 4)) / np.log(4) - 1e-9)) for e in extents[1:, 0]})
+    painted = [np.zeros(shape, np.int64) for shape in shapes]
+    for label in groups:
+        (z, y, x), (d, h, w) = place[label], extents[label]
+        pack = painted[pack_of[label]]
+        assert d <= pack.shape[0] < 4 * max(d, 4) and y + h <= pack.shape[1] and x + w <= pack.shape[2]
+        pack[z : z + d, y : y + h, x : x + w] += 1
+    assert max(int(p.max()) for p in painted) == 1  # no two boxes share a cell
+    assert sum(p.size for p in painted) < 8 * int(np.prod(extents[1:], axis=1).sum())  # padding stays bounded
+
+
 def test_reduced_solve_is_exact_on_a_pipeline_energy(pipeline):
     scene, sel, lifted = pipeline
     p = sel.probability

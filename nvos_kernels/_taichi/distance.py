@@ -9,6 +9,8 @@ it relaxing every voxel from all six neighbours — one launch each (a wavefront
 launch per diagonal plane, ~22,000 a pass at the paper's MPI size, each costing more in launch than in
 work). Threads read neighbours that other threads are writing; a distance only ever falls to another
 path's length, so a stale read costs at most an extra pass, and the fixed point is the same.
+Resumed from an earlier field on the CPU (a correction), a serial work list instead
+(``sweep="worklist"``, ``nvos_kernels._sweeps``): only the voxels the new seeds lower are visited.
 
 One thread per grid line per axis runs the Felzenszwalb–Huttenlocher lower envelope of the
 parabolas ``q -> (c - c_q)² + f(q)`` at the line's actual coordinates ``c_q`` (so any sorted,
@@ -25,7 +27,7 @@ import functools
 import torch
 
 from .._backend import taichi_init
-from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order
+from .._sweeps import LINE_SWEEPS, OCTANTS, WORKLIST_POPS, passes, sweep_order, worklist_start
 
 
 @functools.cache
@@ -123,6 +125,7 @@ def _sweep_kernels():
     f3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
     f4 = ti.types.ndarray(dtype=ti.f32, ndim=4)
     i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    u3 = ti.types.ndarray(dtype=ti.u8, ndim=3)
     v3 = ti.types.vector(3, ti.i32)
 
     @ti.func
@@ -197,17 +200,68 @@ def _sweep_kernels():
                 for c in range(d.shape[2]):
                     relax_all(d, lengths, k, j, c if up != 0 else d.shape[2] - 1 - c, tolerance, changed)
 
-    return raster, lines
+    @ti.func
+    def offer(d: ti.template(), queued: ti.template(), queue: ti.template(), k, j, i, value, tail):
+        """Lower voxel (k, j, i) to ``value`` if that is lower, queuing it (at ``tail``) unless it is queued:
+        the new tail."""
+        if value < d[k, j, i]:
+            d[k, j, i] = value
+            if queued[k, j, i] == 0:
+                queued[k, j, i] = ti.u8(1)
+                queue[tail] = (k * d.shape[1] + j) * d.shape[2] + i
+                tail = (tail + 1) % queue.shape[0]
+        return tail
+
+    @ti.kernel
+    def worklist(d: f3, lengths: f4, queued: u3, queue: i1, count: ti.i32, max_pops: ti.i64) -> ti.i32:
+        """The work list (``nvos_kernels._sweeps``) as one serial loop: the voxels still queued after
+        ``max_pops`` pops."""
+        m = queue.shape[0]
+        nz, ny, nx = d.shape[0], d.shape[1], d.shape[2]
+        left = 0
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            head, tail = 0, count % m
+            pops = ti.i64(0)
+            while head != tail and pops < max_pops:
+                p = queue[head]
+                head = (head + 1) % m
+                pops += 1
+                k, j, i = p // (ny * nx), p // nx % ny, p % nx
+                queued[k, j, i] = ti.u8(0)
+                v = d[k, j, i]
+                if k > 0:
+                    tail = offer(d, queued, queue, k - 1, j, i, v + lengths[0, k - 1, j, i], tail)
+                if k < nz - 1:
+                    tail = offer(d, queued, queue, k + 1, j, i, v + lengths[0, k, j, i], tail)
+                if j > 0:
+                    tail = offer(d, queued, queue, k, j - 1, i, v + lengths[1, k, j - 1, i], tail)
+                if j < ny - 1:
+                    tail = offer(d, queued, queue, k, j + 1, i, v + lengths[1, k, j, i], tail)
+                if i > 0:
+                    tail = offer(d, queued, queue, k, j, i - 1, v + lengths[2, k, j, i - 1], tail)
+                if i < nx - 1:
+                    tail = offer(d, queued, queue, k, j, i + 1, v + lengths[2, k, j, i], tail)
+            left = (tail - head + m) % m
+        return left
+
+    return raster, lines, worklist
 
 
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
-    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans) or
-    ``"lines"`` (module docstring; None: lines on CUDA, raster on the CPU)."""
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
+    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``
+    or ``"worklist"`` (``nvos_kernels._sweeps``; None: lines on CUDA, on the CPU the work list when
+    ``resumed`` from an earlier field, else raster)."""
     taichi_init(start.device)
-    raster, lines = _sweep_kernels()
+    raster, lines, worklist = _sweep_kernels()
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
-    order = sweep_order(start.device, sweep)
+    order = sweep_order(start.device, sweep, resumed)
+    if order == "worklist":
+        queue, queued, count = worklist_start(d, lengths)
+        if worklist(d, lengths, queued, queue, count, int(WORKLIST_POPS * d.numel())) == 0:
+            return d
+        order = "raster"  # the passes finish from the list's upper bound
     for _ in passes(max_passes, changed):
         if order == "raster":
             for up in OCTANTS:

@@ -38,9 +38,10 @@ def _sweep(d: torch.Tensor, lengths: torch.Tensor, dim: int, forward: bool) -> N
         torch.minimum(d.select(dim, i), prev + edge, out=d.select(dim, i))
 
 
-def geodesic_to_seeds(start, lengths, max_passes, tolerance):
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, resumed=False):
     """Passes of six axis sweeps (± along X, Y, Z): simpler than the kernels' octant sweeps, and slower to
-    converge (a staircase path needs a pass per turn); the same distances once converged."""
+    converge (a staircase path needs a pass per turn); the same distances once converged. Resumed from an
+    earlier field (``resumed``) or not, the same passes."""
     d = start.to(torch.float32, copy=True)
     for _ in range(max_passes):
         before = d.clone()

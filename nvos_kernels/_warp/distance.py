@@ -2,7 +2,8 @@
 shortest paths over the 6-connected grid by directional sweeps (the Taichi backend's algorithms).
 
 Geodesic: raster sweeps in the eight octant orders, one serial scan on the CPU; line sweeps on CUDA,
-one thread per grid line (as the Taichi backend, whose module docstring says why).
+one thread per grid line (as the Taichi backend, whose module docstring says why); resumed on the CPU,
+the serial work list of ``nvos_kernels._sweeps``.
 
 The algorithm of the Taichi backend (``nvos_kernels._taichi.distance``): one thread per grid line
 per axis runs the Felzenszwalb–Huttenlocher lower envelope of the parabolas
@@ -17,7 +18,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order
+from .._sweeps import LINE_SWEEPS, OCTANTS, WORKLIST_POPS, passes, sweep_order, worklist_start
 from . import common
 
 wp.set_module_options({"enable_backward": False})
@@ -172,14 +173,70 @@ def _lines(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32
                 changed[0] = 1
 
 
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
-    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans) or
-    ``"lines"`` (module docstring; None: lines on CUDA, raster on the CPU)."""
+@wp.func
+def _offer(d: wp.array3d(dtype=wp.float32), queued: wp.array3d(dtype=wp.uint8), queue: wp.array(dtype=wp.int32),
+           k: int, j: int, i: int, value: float, tail: int) -> int:
+    """Lower voxel (k, j, i) to ``value`` if that is lower, queuing it (at ``tail``) unless it is queued: the
+    new tail."""
+    out = tail
+    if value < d[k, j, i]:
+        d[k, j, i] = value
+        if queued[k, j, i] == wp.uint8(0):
+            queued[k, j, i] = wp.uint8(1)
+            queue[tail] = (k * d.shape[1] + j) * d.shape[2] + i
+            out = (tail + 1) % queue.shape[0]
+    return out
+
+
+@wp.kernel
+def _worklist(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32),
+              queued: wp.array3d(dtype=wp.uint8), queue: wp.array(dtype=wp.int32), count: int, max_pops: wp.int64,
+              left: wp.array(dtype=wp.int32)):
+    """The work list as one serial loop (one thread: the CPU); ``left[0]``: the voxels still queued after
+    ``max_pops`` pops."""
+    m = queue.shape[0]
+    nz, ny, nx = d.shape[0], d.shape[1], d.shape[2]
+    head = int(0)  # noqa: UP018 - a mutable Warp variable (a literal would be a constant in the loop)
+    tail = count % m
+    pops = wp.int64(0)
+    while head != tail and pops < max_pops:
+        p = queue[head]
+        head = (head + 1) % m
+        pops += wp.int64(1)
+        k, j, i = p // (ny * nx), p // nx % ny, p % nx
+        queued[k, j, i] = wp.uint8(0)
+        v = d[k, j, i]
+        if k > 0:
+            tail = _offer(d, queued, queue, k - 1, j, i, v + lengths[0, k - 1, j, i], tail)
+        if k < nz - 1:
+            tail = _offer(d, queued, queue, k + 1, j, i, v + lengths[0, k, j, i], tail)
+        if j > 0:
+            tail = _offer(d, queued, queue, k, j - 1, i, v + lengths[1, k, j - 1, i], tail)
+        if j < ny - 1:
+            tail = _offer(d, queued, queue, k, j + 1, i, v + lengths[1, k, j, i], tail)
+        if i > 0:
+            tail = _offer(d, queued, queue, k, j, i - 1, v + lengths[2, k, j, i - 1], tail)
+        if i < nx - 1:
+            tail = _offer(d, queued, queue, k, j, i + 1, v + lengths[2, k, j, i], tail)
+    left[0] = (tail - head + m) % m
+
+
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
+    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``
+    or ``"worklist"`` (``nvos_kernels._sweeps``; None: lines on CUDA, on the CPU the work list when
+    ``resumed`` from an earlier field, else raster)."""
     common.init(start.device)
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
-    order = sweep_order(dev, sweep)
+    order = sweep_order(dev, sweep, resumed)
+    if order == "worklist":
+        queue, queued, count = worklist_start(d, lengths)
+        left = torch.zeros(1, dtype=torch.int32, device=dev)
+        common.launch(_worklist, (1,), [d, lengths, queued, queue, count, int(WORKLIST_POPS * d.numel()), left], dev)
+        if int(left.item()) == 0:
+            return d
+        order = "raster"  # the passes finish from the list's upper bound
     for _ in passes(max_passes, changed):
         if order == "raster":
             for up in OCTANTS:
