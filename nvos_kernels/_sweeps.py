@@ -5,13 +5,17 @@ is found in one pass) or six line sweeps (CUDA's: along each axis, each way, one
 passes repeat until one lowers no distance by more than the tolerance.
 
 The third order, a work list (the CPU's when resuming from an earlier field: a correction's added strokes
-lower the distances of a part of the grid, ~30 % on a fitted MPI, where every pass scans all of it):
-the voxels that can lower a neighbour are queued, and each voxel popped relaxes its six neighbours, queuing
-those it lowered (first in, first out; exact, the tolerance unused). Popped in breadth-first order from a
-few seeds, voxels are lowered many times over (measured: ~30 pops a voxel on a fitted MPI from scratch,
-where four raster passes scan each voxel 32 times at a fraction of a pop's cost); so the list is for
-resuming, and after :data:`WORKLIST_POPS` pops a voxel the passes finish from what it reached (an upper
-bound throughout).
+lower the distances of a part of the grid, 30–70 % on a fitted MPI, where every pass scans all of it):
+the voxels that can lower a neighbour are queued, and each voxel taken from the queue relaxes its six
+neighbours, queuing those it lowered — exact, the tolerance unused. The queue is a ring of buckets of
+distance (Dial's algorithm: the lowest bucket first, :data:`BUCKETS` of them, each as wide as the longest
+edge over ``BUCKETS - 2``, so a relaxation never laps the ring), each a linked list of (voxel, distance)
+entries; an entry whose voxel has since fallen lower is stale and skipped. Measured on fitted MPIs
+(1.9M voxels): 0.4–0.7 voxels taken per grid voxel, 0.13–0.37 s, where the passes took 0.25–1.2 s
+(a first-in-first-out list took 2–8 a voxel). From scratch the same voxels-per-pop cost makes it no
+faster than the passes, so fresh fields keep them. Entries come from a pool of :data:`ENTRIES_PER_VOXEL`
+per voxel; should it run out, raster passes finish from what the list reached (an upper bound
+throughout).
 """
 
 from __future__ import annotations
@@ -25,8 +29,10 @@ OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
 #: the six line sweeps of a line pass: (axis, 1 = towards higher indices)
 LINE_SWEEPS = [(axis, up) for axis in (0, 1, 2) for up in (1, 0)]
 SWEEPS = ("raster", "lines", "worklist")
-#: a work list stops after this many pops per grid voxel; raster passes finish the field
-WORKLIST_POPS = 4
+#: the work list's ring of distance buckets (a power of two: a bucket's place in the ring is a bit mask)
+BUCKETS = 4096
+#: the work list's pool of queue entries, per grid voxel
+ENTRIES_PER_VOXEL = 2
 
 
 def sweep_order(device: torch.device, sweep: str | None, resumed: bool = False) -> str:
@@ -49,10 +55,13 @@ def passes(max_passes: int, changed: torch.Tensor) -> Iterator[int]:
             return
 
 
-def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """``(queue, queued, count)`` of a work list over the field ``d`` (Z, Y, X): the voxels with a neighbour
-    they can lower (``d[p] + length < d[q]``) in a ring buffer of ``numel + 1`` int32 flat indices (its first
-    ``count``), and (Z, Y, X) uint8 ``queued`` flags (1 for those)."""
+def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.Tensor], int, float, int]:
+    """The work list's state over the field ``d`` (Z, Y, X): ``(arrays, count, width, first)`` —
+    ``arrays`` = [the flat int32 indices of the voxels with a neighbour they can lower (``count`` of
+    them), the entries' voxel (int32) and distance (float32) and their links (int32: the free entries
+    chained from 0, -1 ends a list), the buckets' first entries (int32, -1: empty), and the state (int32:
+    first free entry, live entries, 1 once the pool ran out)]; the buckets' ``width`` and the ``first``
+    bucket to look in."""
     active = torch.zeros(d.shape, dtype=torch.bool, device=d.device)
     for axis in range(3):
         n = d.shape[axis]
@@ -61,7 +70,14 @@ def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor
         lo, hi, length = d.narrow(axis, 0, n - 1), d.narrow(axis, 1, n - 1), lengths[axis].narrow(axis, 0, n - 1)
         active.narrow(axis, 0, n - 1).logical_or_(lo + length < hi)
         active.narrow(axis, 1, n - 1).logical_or_(hi + length < lo)
-    index = torch.nonzero(active.view(-1)).flatten().to(torch.int32)
-    queue = torch.empty(d.numel() + 1, dtype=torch.int32, device=d.device)
-    queue[: len(index)] = index
-    return queue, active.to(torch.uint8).contiguous(), len(index)
+    start = torch.nonzero(active.view(-1)).flatten().to(torch.int32)
+    entries = ENTRIES_PER_VOXEL * d.numel() + 16
+    links = torch.arange(1, entries + 1, dtype=torch.int32, device=d.device)
+    links[-1] = -1
+    width = max(float(lengths.max()) / (BUCKETS - 2), 1e-30) if lengths.numel() else 1.0
+    first = int(float(d.view(-1)[start.long()].min()) / width) if len(start) else 0
+    arrays = [start, torch.empty(entries, dtype=torch.int32, device=d.device),
+              torch.empty(entries, dtype=torch.float32, device=d.device), links,
+              torch.full((BUCKETS,), -1, dtype=torch.int32, device=d.device),
+              torch.zeros(3, dtype=torch.int32, device=d.device)]
+    return arrays, len(start), width, first

@@ -171,16 +171,18 @@ def test_geodesic_line_sweeps_of_cuda_match_the_serial_scans(backend_name):
 
 
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
-@pytest.mark.parametrize("pops", [None, 0.3])
-def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, pops, monkeypatch):
-    """The CPU's order when resuming (a correction adds seeds): the work list from the voxels the new seeds
-    lower, exact; with its pops run out after 0.3 a voxel, the raster passes finish from where it got."""
+@pytest.mark.parametrize("pool", [None, 0])
+def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, pool, monkeypatch):
+    """The CPU's order when resuming (a correction adds seeds): the bucketed work list from the voxels the new
+    seeds lower, exact; with its pool of entries run out (16 of them), the raster passes finish from there."""
     requires(backend_name, "distance")
     import importlib
 
+    import nvos_kernels._sweeps as sweeps
+
     module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
-    if pops is not None:
-        monkeypatch.setattr(module, "WORKLIST_POPS", pops)
+    if pool is not None:
+        monkeypatch.setattr(sweeps, "ENTRIES_PER_VOXEL", pool)
     shape = (5, 8, 9)
     lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(12)) ** 4 * 10
     earlier = _seeds(shape, 13, p=0.02)

@@ -27,7 +27,7 @@ import functools
 import torch
 
 from .._backend import taichi_init
-from .._sweeps import LINE_SWEEPS, OCTANTS, WORKLIST_POPS, passes, sweep_order, worklist_start
+from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order, worklist_start
 
 
 @functools.cache
@@ -125,7 +125,7 @@ def _sweep_kernels():
     f3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
     f4 = ti.types.ndarray(dtype=ti.f32, ndim=4)
     i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-    u3 = ti.types.ndarray(dtype=ti.u8, ndim=3)
+    f1 = ti.types.ndarray(dtype=ti.f32, ndim=1)
     v3 = ti.types.vector(3, ti.i32)
 
     @ti.func
@@ -201,49 +201,62 @@ def _sweep_kernels():
                     relax_all(d, lengths, k, j, c if up != 0 else d.shape[2] - 1 - c, tolerance, changed)
 
     @ti.func
-    def offer(d: ti.template(), queued: ti.template(), queue: ti.template(), k, j, i, value, tail):
-        """Lower voxel (k, j, i) to ``value`` if that is lower, queuing it (at ``tail``) unless it is queued:
-        the new tail."""
-        if value < d[k, j, i]:
-            d[k, j, i] = value
-            if queued[k, j, i] == 0:
-                queued[k, j, i] = ti.u8(1)
-                queue[tail] = (k * d.shape[1] + j) * d.shape[2] + i
-                tail = (tail + 1) % queue.shape[0]
-        return tail
+    def enqueue(voxel: ti.template(), value: ti.template(), link: ti.template(), bucket: ti.template(),
+                state: ti.template(), p, distance, width):
+        """Queue voxel ``p`` at ``distance`` in its bucket (``nvos_kernels._sweeps.worklist_start``'s state)."""
+        e = state[0]
+        if e < 0:
+            state[2] = 1  # the pool ran out
+        else:
+            state[0] = link[e]
+            b = ti.cast(ti.cast(distance / width, ti.i64) & (bucket.shape[0] - 1), ti.i32)
+            voxel[e], value[e], link[e] = p, distance, bucket[b]
+            bucket[b] = e
+            state[1] += 1
+
+    @ti.func
+    def offer(d: ti.template(), voxel: ti.template(), value: ti.template(), link: ti.template(),
+              bucket: ti.template(), state: ti.template(), k, j, i, distance, width):
+        """Lower voxel (k, j, i) to ``distance`` if that is lower, and queue it."""
+        if distance < d[k, j, i]:
+            d[k, j, i] = distance
+            enqueue(voxel, value, link, bucket, state, (k * d.shape[1] + j) * d.shape[2] + i, distance, width)
 
     @ti.kernel
-    def worklist(d: f3, lengths: f4, queued: u3, queue: i1, count: ti.i32, max_pops: ti.i64) -> ti.i32:
-        """The work list (``nvos_kernels._sweeps``) as one serial loop: the voxels still queued after
-        ``max_pops`` pops."""
-        m = queue.shape[0]
+    def worklist(d: f3, lengths: f4, start: i1, voxel: i1, value: f1, link: i1, bucket: i1, state: i1,
+                 count: ti.i32, width: ti.f32, first: ti.i64):
+        """The work list (``nvos_kernels._sweeps``) as one serial loop."""
         nz, ny, nx = d.shape[0], d.shape[1], d.shape[2]
-        left = 0
         ti.loop_config(serialize=True)
         for _ in range(1):
-            head, tail = 0, count % m
-            pops = ti.i64(0)
-            while head != tail and pops < max_pops:
-                p = queue[head]
-                head = (head + 1) % m
-                pops += 1
-                k, j, i = p // (ny * nx), p // nx % ny, p % nx
-                queued[k, j, i] = ti.u8(0)
-                v = d[k, j, i]
-                if k > 0:
-                    tail = offer(d, queued, queue, k - 1, j, i, v + lengths[0, k - 1, j, i], tail)
-                if k < nz - 1:
-                    tail = offer(d, queued, queue, k + 1, j, i, v + lengths[0, k, j, i], tail)
-                if j > 0:
-                    tail = offer(d, queued, queue, k, j - 1, i, v + lengths[1, k, j - 1, i], tail)
-                if j < ny - 1:
-                    tail = offer(d, queued, queue, k, j + 1, i, v + lengths[1, k, j, i], tail)
-                if i > 0:
-                    tail = offer(d, queued, queue, k, j, i - 1, v + lengths[2, k, j, i - 1], tail)
-                if i < nx - 1:
-                    tail = offer(d, queued, queue, k, j, i + 1, v + lengths[2, k, j, i], tail)
-            left = (tail - head + m) % m
-        return left
+            for s in range(count):
+                p = start[s]
+                enqueue(voxel, value, link, bucket, state, p, d[p // (ny * nx), p // nx % ny, p % nx], width)
+            current = first
+            while state[1] > 0 and state[2] == 0:
+                b = ti.cast(current & (bucket.shape[0] - 1), ti.i32)
+                e = bucket[b]
+                if e < 0:
+                    current += 1
+                else:
+                    bucket[b], link[e], state[0] = link[e], state[0], e  # off the bucket, back to the pool
+                    state[1] -= 1
+                    p = voxel[e]
+                    k, j, i = p // (ny * nx), p // nx % ny, p % nx
+                    v = d[k, j, i]
+                    if v >= value[e]:  # else stale: the voxel fell since, and a later entry has it
+                        if k > 0:
+                            offer(d, voxel, value, link, bucket, state, k - 1, j, i, v + lengths[0, k - 1, j, i], width)
+                        if k < nz - 1:
+                            offer(d, voxel, value, link, bucket, state, k + 1, j, i, v + lengths[0, k, j, i], width)
+                        if j > 0:
+                            offer(d, voxel, value, link, bucket, state, k, j - 1, i, v + lengths[1, k, j - 1, i], width)
+                        if j < ny - 1:
+                            offer(d, voxel, value, link, bucket, state, k, j + 1, i, v + lengths[1, k, j, i], width)
+                        if i > 0:
+                            offer(d, voxel, value, link, bucket, state, k, j, i - 1, v + lengths[2, k, j, i - 1], width)
+                        if i < nx - 1:
+                            offer(d, voxel, value, link, bucket, state, k, j, i + 1, v + lengths[2, k, j, i], width)
 
     return raster, lines, worklist
 
@@ -258,10 +271,11 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
     order = sweep_order(start.device, sweep, resumed)
     if order == "worklist":
-        queue, queued, count = worklist_start(d, lengths)
-        if worklist(d, lengths, queued, queue, count, int(WORKLIST_POPS * d.numel())) == 0:
+        arrays, count, width, first = worklist_start(d, lengths)
+        worklist(d, lengths, *arrays, count, width, first)
+        if int(arrays[-1][2]) == 0:
             return d
-        order = "raster"  # the passes finish from the list's upper bound
+        order = "raster"  # the pool ran out: the passes finish from the list's upper bound
     for _ in passes(max_passes, changed):
         if order == "raster":
             for up in OCTANTS:

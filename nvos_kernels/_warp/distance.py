@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from .._sweeps import LINE_SWEEPS, OCTANTS, WORKLIST_POPS, passes, sweep_order, worklist_start
+from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order, worklist_start
 from . import common
 
 wp.set_module_options({"enable_backward": False})
@@ -174,51 +174,70 @@ def _lines(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32
 
 
 @wp.func
-def _offer(d: wp.array3d(dtype=wp.float32), queued: wp.array3d(dtype=wp.uint8), queue: wp.array(dtype=wp.int32),
-           k: int, j: int, i: int, value: float, tail: int) -> int:
-    """Lower voxel (k, j, i) to ``value`` if that is lower, queuing it (at ``tail``) unless it is queued: the
-    new tail."""
-    out = tail
-    if value < d[k, j, i]:
-        d[k, j, i] = value
-        if queued[k, j, i] == wp.uint8(0):
-            queued[k, j, i] = wp.uint8(1)
-            queue[tail] = (k * d.shape[1] + j) * d.shape[2] + i
-            out = (tail + 1) % queue.shape[0]
-    return out
+def _enqueue(voxel: wp.array(dtype=wp.int32), value: wp.array(dtype=wp.float32), link: wp.array(dtype=wp.int32),
+             bucket: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32), p: int, distance: float,
+             width: float):
+    """Queue voxel ``p`` at ``distance`` in its bucket (``nvos_kernels._sweeps.worklist_start``'s state)."""
+    e = state[0]
+    if e < 0:
+        state[2] = 1  # the pool ran out
+    else:
+        state[0] = link[e]
+        b = int(wp.int64(distance / width) & wp.int64(bucket.shape[0] - 1))
+        voxel[e] = p
+        value[e] = distance
+        link[e] = bucket[b]
+        bucket[b] = e
+        state[1] = state[1] + 1
+
+
+@wp.func
+def _offer(d: wp.array3d(dtype=wp.float32), voxel: wp.array(dtype=wp.int32), value: wp.array(dtype=wp.float32),
+           link: wp.array(dtype=wp.int32), bucket: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
+           k: int, j: int, i: int, distance: float, width: float):
+    """Lower voxel (k, j, i) to ``distance`` if that is lower, and queue it."""
+    if distance < d[k, j, i]:
+        d[k, j, i] = distance
+        _enqueue(voxel, value, link, bucket, state, (k * d.shape[1] + j) * d.shape[2] + i, distance, width)
 
 
 @wp.kernel
-def _worklist(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32),
-              queued: wp.array3d(dtype=wp.uint8), queue: wp.array(dtype=wp.int32), count: int, max_pops: wp.int64,
-              left: wp.array(dtype=wp.int32)):
-    """The work list as one serial loop (one thread: the CPU); ``left[0]``: the voxels still queued after
-    ``max_pops`` pops."""
-    m = queue.shape[0]
+def _worklist(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.float32), start: wp.array(dtype=wp.int32),
+              voxel: wp.array(dtype=wp.int32), value: wp.array(dtype=wp.float32), link: wp.array(dtype=wp.int32),
+              bucket: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32), count: int, width: float,
+              first: wp.int64):
+    """The work list as one serial loop (one thread: the CPU)."""
     nz, ny, nx = d.shape[0], d.shape[1], d.shape[2]
-    head = int(0)  # noqa: UP018 - a mutable Warp variable (a literal would be a constant in the loop)
-    tail = count % m
-    pops = wp.int64(0)
-    while head != tail and pops < max_pops:
-        p = queue[head]
-        head = (head + 1) % m
-        pops += wp.int64(1)
-        k, j, i = p // (ny * nx), p // nx % ny, p % nx
-        queued[k, j, i] = wp.uint8(0)
-        v = d[k, j, i]
-        if k > 0:
-            tail = _offer(d, queued, queue, k - 1, j, i, v + lengths[0, k - 1, j, i], tail)
-        if k < nz - 1:
-            tail = _offer(d, queued, queue, k + 1, j, i, v + lengths[0, k, j, i], tail)
-        if j > 0:
-            tail = _offer(d, queued, queue, k, j - 1, i, v + lengths[1, k, j - 1, i], tail)
-        if j < ny - 1:
-            tail = _offer(d, queued, queue, k, j + 1, i, v + lengths[1, k, j, i], tail)
-        if i > 0:
-            tail = _offer(d, queued, queue, k, j, i - 1, v + lengths[2, k, j, i - 1], tail)
-        if i < nx - 1:
-            tail = _offer(d, queued, queue, k, j, i + 1, v + lengths[2, k, j, i], tail)
-    left[0] = (tail - head + m) % m
+    for s in range(count):
+        p = start[s]
+        _enqueue(voxel, value, link, bucket, state, p, d[p // (ny * nx), p // nx % ny, p % nx], width)
+    current = wp.int64(first)
+    while state[1] > 0 and state[2] == 0:
+        b = int(current & wp.int64(bucket.shape[0] - 1))
+        e = bucket[b]
+        if e < 0:
+            current = current + wp.int64(1)
+        else:
+            bucket[b] = link[e]  # off the bucket, back to the pool
+            link[e] = state[0]
+            state[0] = e
+            state[1] = state[1] - 1
+            p = voxel[e]
+            k, j, i = p // (ny * nx), p // nx % ny, p % nx
+            v = d[k, j, i]
+            if v >= value[e]:  # else stale: the voxel fell since, and a later entry has it
+                if k > 0:
+                    _offer(d, voxel, value, link, bucket, state, k - 1, j, i, v + lengths[0, k - 1, j, i], width)
+                if k < nz - 1:
+                    _offer(d, voxel, value, link, bucket, state, k + 1, j, i, v + lengths[0, k, j, i], width)
+                if j > 0:
+                    _offer(d, voxel, value, link, bucket, state, k, j - 1, i, v + lengths[1, k, j - 1, i], width)
+                if j < ny - 1:
+                    _offer(d, voxel, value, link, bucket, state, k, j + 1, i, v + lengths[1, k, j, i], width)
+                if i > 0:
+                    _offer(d, voxel, value, link, bucket, state, k, j, i - 1, v + lengths[2, k, j, i - 1], width)
+                if i < nx - 1:
+                    _offer(d, voxel, value, link, bucket, state, k, j, i + 1, v + lengths[2, k, j, i], width)
 
 
 def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
@@ -231,12 +250,11 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
     order = sweep_order(dev, sweep, resumed)
     if order == "worklist":
-        queue, queued, count = worklist_start(d, lengths)
-        left = torch.zeros(1, dtype=torch.int32, device=dev)
-        common.launch(_worklist, (1,), [d, lengths, queued, queue, count, int(WORKLIST_POPS * d.numel()), left], dev)
-        if int(left.item()) == 0:
+        arrays, count, width, first = worklist_start(d, lengths)
+        common.launch(_worklist, (1,), [d, lengths, *arrays, count, width, first], dev)
+        if int(arrays[-1][2]) == 0:
             return d
-        order = "raster"  # the passes finish from the list's upper bound
+        order = "raster"  # the pool ran out: the passes finish from the list's upper bound
     for _ in passes(max_passes, changed):
         if order == "raster":
             for up in OCTANTS:
