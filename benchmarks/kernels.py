@@ -36,7 +36,9 @@ report times, not bandwidth.
 
 The geodesic row: ``geodesic_to_seeds`` over the MPI's grid from one stroke across the middle plane,
 edge lengths the contrast of a smooth random field (as a scene's: paths that wind little), run to
-convergence (``tolerance=0``; selections stop at 1 % of ``contrast_falloff``); reported as time.
+convergence (``tolerance=0``; selections stop at 1 % of ``contrast_falloff``); reported as time. The
+resumed row adds a second stroke and starts from the first one's field (a correction: the CPU's work
+list, ``nvos_kernels._sweeps``).
 
 Sizes:
     small  CPU-sized: 96×128 images, 32 planes, 16-px margin (MPI 128×160×32); cost volume
@@ -217,7 +219,7 @@ def cases(size: str, device: str):
 
         return make
 
-    def geodesic():
+    def geodesic(resumed=False):
         def make():
             # edge lengths |Δ| of a smooth random [α, RGB] field (natural scenes' contrast, not noise: noise
             # makes every path wind), seeds a horizontal stroke across the middle plane
@@ -230,7 +232,13 @@ def cases(size: str, device: str):
             del field, coarse
             seeds = torch.zeros((d, mh, mw), dtype=torch.bool, device=device)
             seeds[d // 2, mh // 2, mw // 4 : 3 * mw // 4] = True
-            return (lambda b: K.geodesic_to_seeds(seeds, lengths, backend=b)), 0, True
+            if not resumed:
+                return (lambda b: K.geodesic_to_seeds(seeds, lengths, backend=b)), 0, True
+            # a correction: a second stroke (down the left quarter of a nearer plane) added to the first one's
+            initial = K.geodesic_to_seeds(seeds, lengths, backend="torch", max_passes=256)
+            more = seeds.clone()
+            more[d // 4, mh // 4 : 3 * mh // 4, mw // 4] = True
+            return (lambda b: K.geodesic_to_seeds(more, lengths, initial=initial, backend=b)), 0, True
 
         return make
 
@@ -318,6 +326,7 @@ def cases(size: str, device: str):
         ("composite fwd+bwd", f"ref view, C=3, MPI {mpi}", comp(3, False, grad=True)),
         ("composite fwd+bwd", f"camera {cam}, C=3", comp(3, True, grad=True)),
         ("geodesic_to_seeds", f"MPI {mpi}, smooth contrast, one stroke, exact", geodesic()),
+        ("geodesic_to_seeds resumed", f"MPI {mpi}, a second stroke added, exact", geodesic(resumed=True)),
         ("warp_planes", f"C=32, {cv}", warp(32)),
         ("warp_mean_var", f"M=3, C=32, {cv}", mean_var(32)),
         ("warp_mean_var", f"M=3, C=80, {cv}", mean_var(80)),

@@ -177,8 +177,8 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
     exact minimiser of the whole energy, usually from a much smaller graph. When the undecided
     voxels are scattered (:data:`PACK_RATIO`), each 6-connected group of them is a problem of its
     own (no edge joins two groups once the decided voxels are folded in): a single voxel takes its
-    cheaper folded label, larger groups are cut in their own boxes, packed along x into one grid
-    per class of extent (a few grids) with no edges between them.
+    cheaper folded label, larger groups are cut in their own boxes, laid out on shelves in one grid
+    per class of depth (:func:`_shelves`: a few grids, each cut by one solve) with no edges between them.
     """
     diff = cost_fg - cost_bg
     wsum = incident_weight(edges)
