@@ -3,7 +3,8 @@
 1. Lift: each view's stroke pixels go to the voxel of largest rendering weight ``T·α`` along
    their rays in that view's camera (or, the paper's rule, the first voxel after which the
    transmittance is below γ); pixels whose ray is (nearly) empty are dropped. The views' voxels
-   are united; a voxel reached by strokes of both kinds is dropped from both.
+   are united; a voxel reached by strokes of both kinds is dropped from both. Background strokes
+   also label every voxel carrying ≥ ``background_share`` of their pixels' rendering weight.
 2. Features ``v_IBR`` + ``v_XYZ`` (+ ``v_MVS`` when given) per voxel (:mod:`nvos.features`).
 3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
@@ -61,6 +62,10 @@ class SelectConfig:
                                  "weight T*alpha), 'median' (where the ray's summed weight reaches half its opacity) "
                                  "or 'first-surface' (the paper's: first voxel after which T < gamma)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
+    background_share: float = option(0.2, "lifting: background strokes also label every voxel that carries at least "
+                                          "this share of a stroked pixel's rendering weight (what the pixel shows "
+                                          "is not the object, faint voxels in front of the surface included); "
+                                          "0: only each pixel's lifted voxel")
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
                                   "planes; axes 1 and 2); empty: the volume's (the paper's 8,10)")
@@ -104,8 +109,8 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        for name in ("fenced", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
-                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
+        for name in ("fenced", "background_share", "min_alpha", "update_steps", "connected_alpha", "connected_grow",
+                     "refine_views", "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("max_steps", "lr", "refine_iterations"):
@@ -123,7 +128,7 @@ Strokes = Sequence[tuple[Camera, Scribbles]]
 
 
 def lift(volume: Volume, scribbles: Scribbles, camera: Camera, gamma: float = 0.01, *, rule: str = "weight",
-         min_opacity: float = 0.5, backend: str | None = None) -> Lifted:
+         min_opacity: float = 0.5, background_share: float = 0.0, backend: str | None = None) -> Lifted:
     """Lift scribble pixels of ``camera``'s view to the volume's voxels, one voxel per pixel.
 
     Rules:
@@ -138,15 +143,23 @@ def lift(volume: Volume, scribbles: Scribbles, camera: Camera, gamma: float = 0.
         ``first-surface`` (the paper's): the first voxel after which ``T < γ``; right on opaque
         volumes, far behind the surface where a fit left it semi-transparent.
 
+    With ``background_share`` > 0 the background strokes also label every voxel whose rendering weight in
+    their pixels (:meth:`Volume.splat` of the stroke mask) reaches that share: a pixel that shows no object
+    shows none of its voxels either, and a fit's faint voxels in front of the backdrop are not the object
+    (``benchmarks/RESULTS.md`` ``## evaluation``). A foreground stroke's voxel stays foreground.
+
     Raises:
         ValueError: wrong scribble size, empty scribbles, unknown rule, or every scribble of a kind
         in empty space.
     """
-    return lift_views(volume, [(camera, scribbles)], gamma, rule=rule, min_opacity=min_opacity, backend=backend)
+    return lift_views(volume, [(camera, scribbles)], gamma, rule=rule, min_opacity=min_opacity,
+                      background_share=background_share, backend=backend)
 
 
 def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: str = "weight", min_opacity: float = 0.5,
-               backend: str | None = None, surfaces: Callable[[Camera], torch.Tensor] | None = None) -> Lifted:
+               background_share: float = 0.0, backend: str | None = None,
+               surfaces: Callable[[Camera], torch.Tensor] | None = None,
+               splat: Callable[[Camera, torch.Tensor], torch.Tensor] | None = None) -> Lifted:
     """:func:`lift` of every view's strokes, united: a voxel reached by both kinds (from any views) is dropped.
 
     One view must carry strokes of both kinds; of several, each needs one stroke of either kind and all
@@ -155,6 +168,9 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
     Args:
         strokes: (camera, scribbles drawn in it) per view.
         surfaces: ``camera -> (H, W, 3)`` :meth:`Volume.surface_voxels` (a cache of them); default: computed.
+        background_share: :func:`lift`'s.
+        splat: ``(camera, (1, H, W) pixels) -> (1, *shape)`` :meth:`Volume.splat` (e.g. by a kept
+            :class:`RenderingOperator`); default: the volume's.
 
     Raises:
         ValueError: no views, a scribble image of the wrong size, a view without strokes, no stroke of a
@@ -195,6 +211,15 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
     fg_keys, bg_keys = fg_keys[~both_fg], bg_keys[~both_bg]
     if len(fg_keys) == 0:
         raise ValueError("every foreground scribble voxel is also a background scribble voxel")
+    if background_share > 0:  # and every voxel that carries a share of a background stroke's pixels, but fg's
+        splat = splat or (lambda c, x: volume.splat(c, x, backend=backend))
+        rays = [bg_keys]
+        for camera, scribbles in strokes:
+            if scribbles.negative.any():
+                weight = splat(camera, torch.from_numpy(scribbles.negative).to(volume.device, torch.float32)[None])
+                rays.append(torch.nonzero(weight.reshape(-1) >= background_share).flatten())
+        bg_keys = torch.unique(torch.cat(rays))
+        bg_keys = bg_keys[~torch.isin(bg_keys, fg_keys)]
 
     def voxels(k: torch.Tensor) -> torch.Tensor:
         return torch.stack([k // (h * w), k // w % h, k % w], 1)
@@ -325,8 +350,9 @@ class Selector:
             else:
                 definite.append((cam, scribbles))
             lifted_views.append((cam, scribbles))
-        lifted = lift_views(volume, lifted_views, config.gamma, rule=config.lift, backend=config.backend,
-                            surfaces=self.surface)
+        lifted = lift_views(volume, lifted_views, config.gamma, rule=config.lift,
+                            background_share=config.background_share, backend=config.backend, surfaces=self.surface,
+                            splat=lambda c, pixels: self.operator(c).splat(pixels))
         t = stage("lift", t)
 
         index = torch.cat([lifted.foreground, lifted.background])

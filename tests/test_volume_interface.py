@@ -136,6 +136,35 @@ def test_median_lift_stays_in_a_faint_layer_the_largest_weight_passes(kind):
     assert not bool(fog[tuple(by_rule["weight"])])
 
 
+@pytest.mark.parametrize("kind", sorted(KINDS))
+def test_background_strokes_label_the_faint_voxels_their_pixels_show(kind):
+    """A background stroke over a faint layer in front of a wall: its lifted voxels are the wall's; with a share,
+    also the layer's voxels that carry that share of the stroke's pixels (they render into a background pixel).
+    A foreground voxel is never made background."""
+    from nvos.scribbles import Scribbles
+    from nvos.select import lift
+
+    volume, camera, fog = _fog_before_a_wall(kind)
+    h, w = camera.size
+    positive, negative = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    positive[h // 4, 3 * w // 4] = True
+    negative[h // 2, w // 4 : w // 2] = True
+    scribbles = Scribbles(positive, negative)
+    plain = lift(volume, scribbles, camera, backend="torch")
+    rays = lift(volume, scribbles, camera, background_share=0.05, backend="torch")
+    in_fog = lambda voxels: int(fog[tuple(voxels.T)].sum())  # noqa: E731
+    assert in_fog(plain.background) <= 1 and in_fog(rays.background) >= negative.sum()  # (a grid's tap may be fog)
+    assert torch.equal(plain.foreground, rays.foreground)
+    keys = lambda v: set(map(tuple, v.tolist()))  # noqa: E731
+    assert keys(plain.background) <= keys(rays.background) and not keys(rays.background) & keys(rays.foreground)
+    # the stroke's own rays only: rendered back into the camera, the added voxels show on the stroke, not far off it
+    added = torch.zeros((1, *volume.shape))
+    added[(0, *rays.background.T)] = 1.0
+    shown, _ = volume.render(camera, added, backend="torch")
+    assert float(shown[0, h // 2, w // 4 : w // 2].mean()) > 0.2
+    assert float(shown[0, : h // 2 - 3].max()) < 0.05 and float(shown[0, h // 2 + 4 :].max()) < 0.05
+
+
 def test_in_front_keeps_the_hit_and_adds_only_voxels_towards_the_camera(volume_and_camera):
     volume, _ = volume_and_camera
     camera = volume.camera
