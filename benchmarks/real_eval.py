@@ -61,7 +61,8 @@ SYNTHETIC = ("easy", "occlusion", "camouflage")
 OURS_VARIANTS = {
     "ours": {},
     "ours_no_multiview": {"refine_views": 0},
-    "ours_paper": {"lift": "first-surface", "refine_views": 0, "frequencies": "8,10", "pp": dict(PAPER_ENERGY)},
+    "ours_paper": {"lift": "first-surface", "background_share": 0.0, "refine_views": 0, "frequencies": "8,10",
+                   "pp": dict(PAPER_ENERGY)},
 }
 
 
