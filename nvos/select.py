@@ -4,7 +4,8 @@
    their rays in that view's camera (or, the paper's rule, the first voxel after which the
    transmittance is below γ); pixels whose ray is (nearly) empty are dropped. The views' voxels
    are united; a voxel reached by strokes of both kinds is dropped from both. Background strokes
-   also label every voxel carrying ≥ ``background_share`` of their pixels' rendering weight.
+   on the reference view also label every voxel carrying ≥ ``background_share`` of their pixels'
+   rendering weight.
 2. Features ``v_IBR`` + ``v_XYZ`` (+ ``v_MVS`` when given) per voxel (:mod:`nvos.features`).
 3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
@@ -62,10 +63,10 @@ class SelectConfig:
                                  "weight T*alpha), 'median' (where the ray's summed weight reaches half its opacity) "
                                  "or 'first-surface' (the paper's: first voxel after which T < gamma)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
-    background_share: float = option(0.2, "lifting: background strokes also label every voxel that carries at least "
-                                          "this share of a stroked pixel's rendering weight (what the pixel shows "
-                                          "is not the object, faint voxels in front of the surface included); "
-                                          "0: only each pixel's lifted voxel")
+    background_share: float = option(0.2, "lifting: background strokes on the reference view also label every voxel "
+                                          "that carries at least this share of a stroked pixel's rendering weight "
+                                          "(what the pixel shows is not the object, faint voxels in front of the "
+                                          "surface included); 0: only each pixel's lifted voxel")
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
                                   "planes; axes 1 and 2); empty: the volume's (the paper's 8,10)")
@@ -143,10 +144,13 @@ def lift(volume: Volume, scribbles: Scribbles, camera: Camera, gamma: float = 0.
         ``first-surface`` (the paper's): the first voxel after which ``T < γ``; right on opaque
         volumes, far behind the surface where a fit left it semi-transparent.
 
-    With ``background_share`` > 0 the background strokes also label every voxel whose rendering weight in
-    their pixels (:meth:`Volume.splat` of the stroke mask) reaches that share: a pixel that shows no object
-    shows none of its voxels either, and a fit's faint voxels in front of the backdrop are not the object
-    (``benchmarks/RESULTS.md`` ``## evaluation``). A foreground stroke's voxel stays foreground.
+    With ``background_share`` > 0 the background strokes drawn in the volume's reference camera also label
+    every voxel whose rendering weight in their pixels (:meth:`Volume.splat` of the stroke mask) reaches that
+    share: a pixel that shows no object shows none of its voxels either, and a fit's faint voxels in front of
+    the backdrop are not the object (``benchmarks/RESULTS.md`` ``## evaluation``). Not in other views: there a
+    fitted MPI can render the photo's background with the object's voxels (a far view of an object-centric
+    capture), and labelling its rays made such corrections worse (``## corrections``). A foreground stroke's
+    voxel stays foreground.
 
     Raises:
         ValueError: wrong scribble size, empty scribbles, unknown rule, or every scribble of a kind
@@ -211,11 +215,11 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
     fg_keys, bg_keys = fg_keys[~both_fg], bg_keys[~both_bg]
     if len(fg_keys) == 0:
         raise ValueError("every foreground scribble voxel is also a background scribble voxel")
-    if background_share > 0:  # and every voxel that carries a share of a background stroke's pixels, but fg's
+    if background_share > 0:  # and every voxel carrying a share of the reference view's background pixels, but fg's
         splat = splat or (lambda c, x: volume.splat(c, x, backend=backend))
         rays = [bg_keys]
         for camera, scribbles in strokes:
-            if scribbles.negative.any():
+            if scribbles.negative.any() and volume.is_reference(camera):
                 weight = splat(camera, torch.from_numpy(scribbles.negative).to(volume.device, torch.float32)[None])
                 rays.append(torch.nonzero(weight.reshape(-1) >= background_share).flatten())
         bg_keys = torch.unique(torch.cat(rays))

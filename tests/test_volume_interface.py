@@ -163,6 +163,11 @@ def test_background_strokes_label_the_faint_voxels_their_pixels_show(kind):
     shown, _ = volume.render(camera, added, backend="torch")
     assert float(shown[0, h // 2, w // 4 : w // 2].mean()) > 0.2
     assert float(shown[0, : h // 2 - 3].max()) < 0.05 and float(shown[0, h // 2 + 4 :].max()) < 0.05
+    # strokes on another view lift as before (a fitted MPI can render a far view's background with the object)
+    other = Camera(camera.K, camera.R, camera.t + np.array([0.01, 0.0, 0.0]), camera.width, camera.height)
+    assert not volume.is_reference(other)
+    assert torch.equal(lift(volume, scribbles, other, background_share=0.05, backend="torch").background,
+                       lift(volume, scribbles, other, backend="torch").background)
 
 
 def test_in_front_keeps_the_hit_and_adds_only_voxels_towards_the_camera(volume_and_camera):
