@@ -728,3 +728,23 @@ def test_samples_bad_min_weight(backend, min_weight):
     args = list(_call().values())
     with pytest.raises(ValueError, match=r"min_weight must be a finite number >= 0, got"):
         grid_samples(*args, min_weight=min_weight, backend=backend)
+
+
+def test_counted_entries_leave_no_garbage_when_the_writing_pass_keeps_fewer():
+    """The two passes of grid_samples are compiled apart (Taichi) and may round a weight at ``min_weight`` the
+    other way: slots the writing pass leaves are weight-0 entries with in-range indices, never stale memory."""
+    from nvos_kernels._torch.grid import counted_entries
+
+    density = torch.zeros(1, 2, 2, 2)
+
+    def run(write, counts, offsets, ray, voxel, weight, depth):
+        if not write:
+            counts.copy_(torch.tensor([2, 3], dtype=torch.int32))
+            return
+        for n in range(2):  # one entry a ray instead of the 2 and 3 counted
+            at = int(offsets[n])
+            ray[at], voxel[at], weight[at], depth[at] = n, 5, 0.5, 1.0
+
+    ray, voxel, weight, depth = counted_entries(density, 2, run)
+    assert ray.tolist() == [0, 0, 1, 0, 0] and voxel.tolist() == [5, 0, 5, 0, 0]
+    assert weight.tolist() == [0.5, 0.0, 0.5, 0.0, 0.0] and depth.tolist() == [1.0, 0.0, 1.0, 0.0, 0.0]

@@ -336,7 +336,9 @@ def _kernels(dt):
                             for dz in ti.static(range(2)):
                                 e = w * (weight[0, dx] * weight[1, dy] * weight[2, dz])
                                 if e > min_weight:
-                                    if ti.static(write):
+                                    # the write pass is compiled apart from the count and may round a weight at
+                                    # min_weight the other way: it never writes past the ray's counted slots
+                                    if ti.static(write) and m < counts[n]:
                                         ix = ti.cast(index[0, dx], ti.i64)
                                         iy = ti.cast(index[1, dy], ti.i64)
                                         iz = ti.cast(index[2, dz], ti.i64)

@@ -210,10 +210,12 @@ def counted_entries(density: torch.Tensor, rays: int, run) -> tuple[torch.Tensor
     run(False, counts, index, index, index, value, value)
     ends = torch.cumsum(counts, 0)  # int64
     total = int(ends[-1])
-    ray = torch.empty(total, dtype=torch.int64, device=density.device)
-    voxel = torch.empty_like(ray)
-    weight = density.new_empty(total)
-    depth = density.new_empty(total)
+    # Zeros, not empty: should the writing pass keep fewer entries of a ray than its count (a weight within rounding
+    # of min_weight, the two passes compiled apart), the slots left are weight-0 entries of valid indices.
+    ray = torch.zeros(total, dtype=torch.int64, device=density.device)
+    voxel = torch.zeros_like(ray)
+    weight = density.new_zeros(total)
+    depth = density.new_zeros(total)
     if total:  # Taichi cannot take zero-size ndarrays
         run(True, counts, ends - counts, ray, voxel, weight, depth)
     return ray, voxel, weight, depth

@@ -350,7 +350,7 @@ def _samples(
                         v, b = tap(i0, i1, frac, one, dx, dy, dz)
                         e = w * b
                         if e > min_weight:
-                            if write != 0:
+                            if write != 0 and m < wp.int64(counts[n]):  # never past the ray's counted slots
                                 ray_out[at + m] = wp.int64(n)
                                 voxel_out[at + m] = (wp.int64(v[0]) * ny + wp.int64(v[1])) * nz + wp.int64(v[2])
                                 weight_out[at + m] = e
