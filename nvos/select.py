@@ -5,7 +5,7 @@
    transmittance is below γ); pixels whose ray is (nearly) empty are dropped. The views' voxels
    are united; a voxel reached by strokes of both kinds is dropped from both. Background strokes
    on the reference view also label every voxel carrying ≥ ``background_share`` of their pixels'
-   rendering weight.
+   rendering weight (by volume: in an MPI, not in a grid).
 2. Features ``v_IBR`` + ``v_XYZ`` (+ ``v_MVS`` when given) per voxel (:mod:`nvos.features`).
 3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
@@ -63,10 +63,13 @@ class SelectConfig:
                                  "weight T*alpha), 'median' (where the ray's summed weight reaches half its opacity) "
                                  "or 'first-surface' (the paper's: first voxel after which T < gamma)")
     gamma: float = option(0.01, "lifting: transmittance threshold of the first-surface rule (paper: 0.01)")
-    background_share: float = option(0.2, "lifting: background strokes on the reference view also label every voxel "
-                                          "that carries at least this share of a stroked pixel's rendering weight "
-                                          "(what the pixel shows is not the object, faint voxels in front of the "
-                                          "surface included); 0: only each pixel's lifted voxel")
+    background_share: float = option(-1.0, "lifting: background strokes on the reference view also label every "
+                                           "voxel that carries at least this share of a stroked pixel's rendering "
+                                           "weight (what the pixel shows is not the object, faint voxels in front of "
+                                           "the surface included); 0: only each pixel's lifted voxel; -1: by volume, "
+                                           "0.2 in an MPI (a reference pixel's ray is one column of voxels), 0 in a "
+                                           "grid (a pixel's samples spread over trilinear taps, the object's border "
+                                           "among them)")
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
                                   "planes; axes 1 and 2); empty: the volume's (the paper's 8,10)")
@@ -110,8 +113,8 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        for name in ("fenced", "background_share", "min_alpha", "update_steps", "connected_alpha", "connected_grow",
-                     "refine_views", "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
+        for name in ("fenced", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
+                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("max_steps", "lr", "refine_iterations"):
@@ -119,6 +122,9 @@ class SelectConfig:
                 raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"SelectConfig.gamma must be in (0, 1), got {self.gamma!r}")
+        if not (self.background_share == -1 or 0 <= self.background_share <= 1):
+            raise ValueError(f"SelectConfig.background_share must be in [0, 1] or -1 (by volume), got "
+                             f"{self.background_share!r}")
         if not (self.refine_agreement == -1 or 0 <= self.refine_agreement <= 1):
             raise ValueError(f"SelectConfig.refine_agreement must be in [0, 1] or -1 (by volume), got "
                              f"{self.refine_agreement!r}")
@@ -355,7 +361,8 @@ class Selector:
                 definite.append((cam, scribbles))
             lifted_views.append((cam, scribbles))
         lifted = lift_views(volume, lifted_views, config.gamma, rule=config.lift,
-                            background_share=config.background_share, backend=config.backend, surfaces=self.surface,
+                            background_share=background_share(config, volume), backend=config.backend,
+                            surfaces=self.surface,
                             splat=lambda c, pixels: self.operator(c).splat(pixels))
         t = stage("lift", t)
 
@@ -427,6 +434,21 @@ class Selector:
 #: spread around a grid, a far view shows parts of the object no stroke reached, where the rendered mask is
 #: rightly incomplete and its refinement must be free to add more (measured: ``benchmarks/RESULTS.md``, grid volumes)
 AGREEMENT_NEARBY, AGREEMENT_AROUND = 0.7, 0.5
+
+
+#: the background rays' share when ``background_share`` is -1: in an MPI each reference pixel's ray is one column of
+#: voxels (measured on the fitted presets and real captures, two stroke draws: +0.09 over 15 cells each); in a grid a
+#: pixel's samples spread over trilinear taps, and a background stroke along the object labels its border (the exact
+#: ``orbit`` grid, generated / outline strokes: 0.952 / 0.933 without, 0.871 / 0.549 with; ``benchmarks/RESULTS.md``)
+SHARE_MPI, SHARE_GRID = 0.2, 0.0
+
+
+def background_share(config: SelectConfig, volume: Volume) -> float:
+    """The lift's background-ray share for ``volume`` (``config.background_share``, -1: by volume, :data:`SHARE_MPI`
+    or :data:`SHARE_GRID`)."""
+    if config.background_share >= 0:
+        return config.background_share
+    return SHARE_GRID if volume.any_viewpoint else SHARE_MPI
 
 
 def refine_agreement(config: SelectConfig, volume: Volume) -> float:

@@ -188,6 +188,8 @@ def test_kept_features_give_the_same_selection(scene, scribbles, monkeypatch):
     (dict(refine_prior=-1.0), "refine_prior must be >= 0"),
     (dict(refine_views=-2), "refine_views must be >= 0"),
     (dict(connected_alpha=float("nan")), "connected_alpha must be >= 0"),
+    (dict(background_share=-0.5), "background_share must be in"),
+    (dict(background_share=1.5), "background_share must be in"),
     (dict(max_steps=0), "max_steps must be > 0"),
     (dict(lr=0.0), "lr must be > 0"),
     (dict(gamma=1.0), "gamma must be in"),

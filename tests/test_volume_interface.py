@@ -163,6 +163,10 @@ def test_background_strokes_label_the_faint_voxels_their_pixels_show(kind):
     shown, _ = volume.render(camera, added, backend="torch")
     assert float(shown[0, h // 2, w // 4 : w // 2].mean()) > 0.2
     assert float(shown[0, : h // 2 - 3].max()) < 0.05 and float(shown[0, h // 2 + 4 :].max()) < 0.05
+    # by volume (the default): the rays in an MPI, whose reference pixels are voxel columns; not in a grid
+    from nvos.select import SelectConfig, background_share
+
+    assert background_share(SelectConfig(), volume) == (0.0 if kind == "grid" else 0.2)
     # strokes on another view lift as before (a fitted MPI can render a far view's background with the object)
     other = Camera(camera.K, camera.R, camera.t + np.array([0.01, 0.0, 0.0]), camera.width, camera.height)
     assert not volume.is_reference(other)
