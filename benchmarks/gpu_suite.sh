@@ -3,7 +3,7 @@
 #
 #   benchmarks/gpu_suite.sh OUT_DIR [NAME ...]
 #
-# NAMEs (default: all, in this order): kernels kernels_exact_math kernels_geodesic kernel_tuning gradient_conditioning maxflow
+# NAMEs (default: all, in this order): kernels kernels_exact_math kernels_geodesic geodesic_sweeps kernel_tuning gradient_conditioning maxflow
 # mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections
 # correction_time selection_grid.
 # Each writes OUT_DIR/NAME.json and OUT_DIR/NAME.log and prints the log's tail. Environment:
@@ -20,7 +20,7 @@ cd "$(dirname "$0")/.."
 backends=${BACKENDS:-taichi,warp}
 data=${DATA:-../shared/data}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(kernels kernels_exact_math kernels_geodesic kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)
+[ ${#names[@]} -eq 0 ] && names=(kernels kernels_exact_math kernels_geodesic geodesic_sweeps kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)
 
 command_of() {
   case $1 in
@@ -31,6 +31,8 @@ command_of() {
     # the colour path's geodesic alone (six line sweeps a pass on CUDA), 3 rounds: its twin is slow at this size
     kernels_geodesic) echo benchmarks/kernels.py --size paper --device cuda --only geodesic --backend "$backends" \
                            --repeats 3 --warmup 1 --no-memory ;;
+    # where that field's time goes: each line sweep, and the passes with and without the x sweeps
+    geodesic_sweeps) echo benchmarks/geodesic_sweeps.py --size paper --device cuda ;;
     kernel_tuning) echo benchmarks/kernel_tuning.py --size paper --device cuda ;;
     gradient_conditioning) echo benchmarks/gradient_conditioning.py --device cuda --planes 192 ;;
     maxflow) echo benchmarks/maxflow.py --size 8m,full --energy smooth --device cuda --backend "$backends" ;;
@@ -66,7 +68,7 @@ command_of() {
 failed=0
 for name in "${names[@]}"; do
   if ! cmd=$(command_of "$name"); then
-    echo "unknown benchmark '$name' (known: kernels kernels_exact_math kernels_geodesic kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)" >&2
+    echo "unknown benchmark '$name' (known: kernels kernels_exact_math kernels_geodesic geodesic_sweeps kernel_tuning gradient_conditioning maxflow mvs_features selection fit_fern fit_ablation fit_grid_dtu real_statue real_dtu real_dtu_grid corrections correction_time selection_grid)" >&2
     failed=$((failed + 1))
     continue
   fi

@@ -1,0 +1,109 @@
+"""Where a geodesic field's time goes, sweep by sweep: the line-sweep order of ``geodesic_to_seeds``.
+
+On CUDA a pass of ``nvos_kernels.geodesic_to_seeds`` is six line sweeps (each axis, each way, one thread
+per grid line; ``nvos_kernels/_taichi/distance.py``). At the paper's MPI size one field did not finish
+within 90 s on an H200 (``benchmarks/RESULTS.md`` ``### geodesic_to_seeds``), and a correction's two cuts,
+which hold it, take 14 of its 15 s. This times each of the six sweeps once from the seeds, then runs the
+passes to convergence (tolerance 0.01, as selections use) with all six sweeps and with the z and y sweeps
+only (the x sweeps walk a row a thread, neighbouring threads a row apart in memory; the z and y sweeps
+still relax every voxel from its x neighbours), and compares the two fields. The field is
+``kernels.py``'s: edge lengths the contrast of a smooth random ``[α, RGB]`` field, one stroke across the
+middle plane.
+
+    python benchmarks/geodesic_sweeps.py --size paper --device cuda --json out/geodesic_sweeps.json
+    python benchmarks/geodesic_sweeps.py --size 32,128,160 --device cpu     # a check that it runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks._common import environment, print_table, sync, write_json  # noqa: E402
+
+SIZES = {"paper": (192, 1156, 1408), "small": (32, 128, 160)}
+ALL_SWEEPS = [(axis, up) for axis in (0, 1, 2) for up in (1, 0)]
+
+
+def contrast_field(shape: tuple[int, int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(seeds, lengths)``: ``kernels.py``'s geodesic row (smooth random contrast, a stroke across mid-depth)."""
+    d, h, w = shape
+    g = torch.Generator(device=device).manual_seed(0)
+    coarse = torch.rand((1, 4, max(2, d // 8), max(2, h // 32), max(2, w // 32)), generator=g, device=device)
+    field = torch.nn.functional.interpolate(coarse, size=shape, mode="trilinear")[0]
+    lengths = torch.zeros((3, *shape), device=device)
+    for axis in range(3):
+        step = field.diff(dim=axis + 1).norm(dim=0) * 8
+        lengths[axis].narrow(axis, 0, step.shape[axis]).copy_(step)
+    seeds = torch.zeros(shape, dtype=torch.bool, device=device)
+    seeds[d // 2, h // 2, w // 4 : 3 * w // 4] = True
+    return seeds, lengths
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--size", default="paper", help="paper, small, or D,H,W")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--max-passes", type=int, default=80)
+    p.add_argument("--time-limit", type=float, default=120.0, help="seconds per converging run (then it stops)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    shape = SIZES.get(args.size) or tuple(int(n) for n in args.size.split(","))
+    if len(shape) != 3:
+        raise SystemExit(f"--size {args.size!r}: expected paper, small or D,H,W")
+    device = torch.device(args.device)
+    from nvos_kernels._backend import taichi_init
+    from nvos_kernels._taichi.distance import _sweep_kernels
+
+    taichi_init(device)
+    _, lines, _ = _sweep_kernels()
+    seeds, lengths = contrast_field(shape, device)
+    start = torch.where(seeds, 0.0, float("inf")).contiguous()
+    changed = torch.zeros(1, dtype=torch.int32, device=device)
+    warm = start.clone()
+    for axis, up in ALL_SWEEPS:  # compile
+        lines(warm, lengths, axis, up, 0.0, changed)
+    rows = []
+    field = start.clone()
+    for axis, up in ALL_SWEEPS:
+        sync(device)
+        t = time.perf_counter()
+        lines(field, lengths, axis, up, 0.0, changed)
+        sync(device)
+        rows.append({"run": f"one sweep, axis {'zyx'[axis]} {'up' if up else 'down'}",
+                     "seconds": time.perf_counter() - t})
+        print(rows[-1], flush=True)
+    fields = {}
+    for name, sweeps in (("6 sweeps a pass", ALL_SWEEPS), ("z, y sweeps only", ALL_SWEEPS[:4])):
+        field = start.clone()
+        t = time.perf_counter()
+        passes = 0
+        while passes < args.max_passes and time.perf_counter() - t < args.time_limit:
+            changed.zero_()
+            for axis, up in sweeps:
+                lines(field, lengths, axis, up, 0.01, changed)
+            passes += 1
+            if int(changed.item()) == 0:
+                break
+        sync(device)
+        fields[name] = field
+        rows.append({"run": name, "seconds": time.perf_counter() - t, "passes": passes,
+                     "converged": int(changed.item()) == 0})
+        print(rows[-1], flush=True)
+    diff = float((fields["z, y sweeps only"] - fields["6 sweeps a pass"]).abs().max())
+    rows[-1]["max_diff"] = diff
+    print_table(rows, [("run", "run"), ("seconds", "s"), ("passes", "passes"), ("converged", "converged"),
+                       ("max_diff", "max |Δ| vs 6 sweeps")])
+    if args.json:
+        write_json(args.json, {"shape": list(shape), "rows": rows, **environment(args.device)})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
