@@ -263,3 +263,20 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
     return str(v)
+
+
+def contrast_field(shape: tuple[int, int, int], device: torch.device | str, generator: torch.Generator | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(seeds, lengths)`` of the geodesic benchmarks: edge lengths ``|Δ|`` of a smooth random ``[α, RGB]`` field
+    (natural scenes' contrast, not noise: noise makes every path wind), seeds a stroke across the middle plane."""
+    d, h, w = shape
+    g = generator or torch.Generator(device=device).manual_seed(0)
+    coarse = torch.rand((1, 4, max(2, d // 8), max(2, h // 32), max(2, w // 32)), generator=g, device=device)
+    field = torch.nn.functional.interpolate(coarse, size=tuple(shape), mode="trilinear")[0]
+    lengths = torch.zeros((3, *shape), device=device)
+    for axis in range(3):
+        step = field.diff(dim=axis + 1).norm(dim=0) * 8
+        lengths[axis].narrow(axis, 0, step.shape[axis]).copy_(step)
+    seeds = torch.zeros(tuple(shape), dtype=torch.bool, device=device)
+    seeds[d // 2, h // 2, w // 4 : 3 * w // 4] = True
+    return seeds, lengths

@@ -25,25 +25,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks._common import environment, print_table, sync, write_json  # noqa: E402
+from benchmarks._common import contrast_field, environment, print_table, sync, write_json  # noqa: E402
 
 SIZES = {"paper": (192, 1156, 1408), "small": (32, 128, 160)}
 ALL_SWEEPS = [(axis, up) for axis in (0, 1, 2) for up in (1, 0)]
-
-
-def contrast_field(shape: tuple[int, int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(seeds, lengths)``: ``kernels.py``'s geodesic row (smooth random contrast, a stroke across mid-depth)."""
-    d, h, w = shape
-    g = torch.Generator(device=device).manual_seed(0)
-    coarse = torch.rand((1, 4, max(2, d // 8), max(2, h // 32), max(2, w // 32)), generator=g, device=device)
-    field = torch.nn.functional.interpolate(coarse, size=shape, mode="trilinear")[0]
-    lengths = torch.zeros((3, *shape), device=device)
-    for axis in range(3):
-        step = field.diff(dim=axis + 1).norm(dim=0) * 8
-        lengths[axis].narrow(axis, 0, step.shape[axis]).copy_(step)
-    seeds = torch.zeros(shape, dtype=torch.bool, device=device)
-    seeds[d // 2, h // 2, w // 4 : 3 * w // 4] = True
-    return seeds, lengths
 
 
 def main() -> int:

@@ -72,6 +72,7 @@ import nvos_kernels as K  # noqa: E402 - before torch, as in nvos: its OpenMP id
 # isort: on
 import torch  # noqa: E402
 from _common import (  # noqa: E402
+    contrast_field,
     copy_bandwidth,
     environment,
     installed_backends,
@@ -221,17 +222,7 @@ def cases(size: str, device: str):
 
     def geodesic(resumed=False):
         def make():
-            # edge lengths |Δ| of a smooth random [α, RGB] field (natural scenes' contrast, not noise: noise
-            # makes every path wind), seeds a horizontal stroke across the middle plane
-            coarse = torch.rand((1, 4, max(2, d // 8), max(2, mh // 32), max(2, mw // 32)), generator=g, device=device)
-            field = torch.nn.functional.interpolate(coarse, size=(d, mh, mw), mode="trilinear")[0]
-            lengths = torch.zeros((3, d, mh, mw), device=device)
-            for axis in range(3):
-                step = field.diff(dim=axis + 1).norm(dim=0) * 8
-                lengths[axis].narrow(axis, 0, step.shape[axis]).copy_(step)
-            del field, coarse
-            seeds = torch.zeros((d, mh, mw), dtype=torch.bool, device=device)
-            seeds[d // 2, mh // 2, mw // 4 : 3 * mw // 4] = True
+            seeds, lengths = contrast_field((d, mh, mw), device, g)
             if not resumed:
                 return (lambda b: K.geodesic_to_seeds(seeds, lengths, backend=b)), 0, True
             # a correction: a second stroke (down the left quarter of a nearer plane) added to the first one's
