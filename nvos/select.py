@@ -122,12 +122,10 @@ class SelectConfig:
                 raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"SelectConfig.gamma must be in (0, 1), got {self.gamma!r}")
-        if not (self.background_share == -1 or 0 <= self.background_share <= 1):
-            raise ValueError(f"SelectConfig.background_share must be in [0, 1] or -1 (by volume), got "
-                             f"{self.background_share!r}")
-        if not (self.refine_agreement == -1 or 0 <= self.refine_agreement <= 1):
-            raise ValueError(f"SelectConfig.refine_agreement must be in [0, 1] or -1 (by volume), got "
-                             f"{self.refine_agreement!r}")
+        for name in ("background_share", "refine_agreement"):  # settings chosen by volume (_by_volume) at -1
+            value = getattr(self, name)
+            if not (value == -1 or 0 <= value <= 1):
+                raise ValueError(f"SelectConfig.{name} must be in [0, 1] or -1 (by volume), got {value!r}")
 
 
 #: Strokes on several views: (the camera they were drawn in, its scribbles) per view.
@@ -446,17 +444,21 @@ SHARE_MPI, SHARE_GRID = 0.2, 0.0
 def background_share(config: SelectConfig, volume: Volume) -> float:
     """The lift's background-ray share for ``volume`` (``config.background_share``, -1: by volume, :data:`SHARE_MPI`
     or :data:`SHARE_GRID`)."""
-    if config.background_share >= 0:
-        return config.background_share
-    return SHARE_GRID if volume.any_viewpoint else SHARE_MPI
+    return _by_volume(config.background_share, volume, SHARE_MPI, SHARE_GRID)
 
 
 def refine_agreement(config: SelectConfig, volume: Volume) -> float:
     """The agreement guard of the multi-view refinement for ``volume`` (``config.refine_agreement``, -1: by
     volume, :data:`AGREEMENT_NEARBY` or :data:`AGREEMENT_AROUND`)."""
-    if config.refine_agreement >= 0:
-        return config.refine_agreement
-    return AGREEMENT_AROUND if volume.any_viewpoint else AGREEMENT_NEARBY
+    return _by_volume(config.refine_agreement, volume, AGREEMENT_NEARBY, AGREEMENT_AROUND)
+
+
+def _by_volume(setting: float, volume: Volume, mpi: float, grid: float) -> float:
+    """``setting``, or at -1 the value for ``volume``'s kind: ``mpi`` for a volume seen from near its reference
+    camera, ``grid`` for one seen from any viewpoint."""
+    if setting >= 0:
+        return setting
+    return grid if volume.any_viewpoint else mpi
 
 
 def _cached(cache: list, camera: Camera, make: Callable[[], Any]) -> Any:
