@@ -226,7 +226,7 @@ def cases(size: str, device: str):
             if not resumed:
                 return (lambda b: K.geodesic_to_seeds(seeds, lengths, backend=b)), 0, True
             # a correction: a second stroke (down the left quarter of a nearer plane) added to the first one's
-            initial = K.geodesic_to_seeds(seeds, lengths, backend="torch", max_passes=256)
+            initial = K.geodesic_to_seeds(seeds, lengths)  # the default backend: the twin is slow at the paper size
             more = seeds.clone()
             more[d // 4, mh // 4 : 3 * mh // 4, mw // 4] = True
             return (lambda b: K.geodesic_to_seeds(more, lengths, initial=initial, backend=b)), 0, True
