@@ -1,12 +1,14 @@
-"""Where a geodesic field's time goes, sweep by sweep: the line-sweep order of ``geodesic_to_seeds``.
+"""Where a geodesic field's time goes on CUDA: the line sweeps against the frontier of ``geodesic_to_seeds``.
 
-On CUDA a pass of ``nvos_kernels.geodesic_to_seeds`` is six line sweeps (each axis, each way, one thread
-per grid line; ``nvos_kernels/_taichi/distance.py``). At the paper's MPI size one field did not finish
-within 90 s on an H200 (``benchmarks/RESULTS.md`` ``### geodesic_to_seeds``), and a correction's two cuts,
-which hold it, take 14 of its 15 s. This times each of the six sweeps once from the seeds, then runs the
-passes to convergence (tolerance 0.01, as selections use) with all six sweeps and with the z and y sweeps
-only (the x sweeps walk a row a thread, neighbouring threads a row apart in memory; the z and y sweeps
-still relax every voxel from its x neighbours), and compares the two fields. The field is
+A pass of line sweeps (``nvos_kernels/_taichi/distance.py``, ``sweep="lines"``) is six of them, each axis
+each way, one thread per grid line. At the paper's MPI size one field of them did not finish within 90 s on
+an H200 (``benchmarks/RESULTS.md`` ``### geodesic_to_seeds``), and a correction's two cuts, which hold it,
+took 14 of its 15 s. This times each of the six sweeps once from the seeds, then runs the passes to
+convergence (tolerance 0.01, as selections use, or ``--time-limit``) with all six sweeps and with the z and
+y sweeps only (the x sweeps walk a row a thread, neighbouring threads a row apart in memory), then the
+frontier (``sweep="frontier"``, CUDA's default: rounds of parallel relaxation of the voxels the last round
+lowered, ``nvos_kernels._sweeps``; exact) from scratch and resumed from its own field with a second stroke
+added, as a correction does; each line-sweep field is compared with the exact one. The field is
 ``kernels.py``'s: edge lengths the contrast of a smooth random ``[α, RGB]`` field, one stroke across the
 middle plane.
 
@@ -45,9 +47,10 @@ def main() -> int:
     device = torch.device(args.device)
     from nvos_kernels._backend import taichi_init
     from nvos_kernels._taichi.distance import _sweep_kernels
+    from nvos_kernels._taichi.distance import geodesic_to_seeds as geodesic
 
     taichi_init(device)
-    _, lines, _ = _sweep_kernels()
+    lines = _sweep_kernels()[1]
     seeds, lengths = contrast_field(shape, device)
     start = torch.where(seeds, 0.0, float("inf")).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=device)
@@ -81,10 +84,30 @@ def main() -> int:
         rows.append({"run": name, "seconds": time.perf_counter() - t, "passes": passes,
                      "converged": int(changed.item()) == 0})
         print(rows[-1], flush=True)
-    diff = float((fields["z, y sweeps only"] - fields["6 sweeps a pass"]).abs().max())
-    rows[-1]["max_diff"] = diff
+    # the frontier (CUDA's default, exact): from scratch (the first call compiles), then resumed from that field
+    # with a second stroke added, as a correction does
+    for run in ("frontier, from scratch (compiling)", "frontier, from scratch"):
+        sync(device)
+        t = time.perf_counter()
+        exact = geodesic(start, lengths, 1, 0.0, sweep="frontier")
+        sync(device)
+        rows.append({"run": run, "seconds": time.perf_counter() - t})
+        print(rows[-1], flush=True)
+    later = seeds.clone()
+    later[shape[0] // 4, shape[1] // 4, shape[2] // 4: shape[2] // 2] = True
+    resumed_start = torch.minimum(torch.where(later, 0.0, float("inf")), exact)
+    sync(device)
+    t = time.perf_counter()
+    resumed = geodesic(resumed_start, lengths, 1, 0.0, sweep="frontier")
+    sync(device)
+    rows.append({"run": "frontier, resumed: a second stroke", "seconds": time.perf_counter() - t,
+                 "lowered": float((resumed < exact).float().mean())})
+    print(rows[-1], flush=True)
+    for name, field in fields.items():
+        row = next(r for r in rows if r["run"] == name)
+        row["max_diff"] = float((field - exact).abs().max())
     print_table(rows, [("run", "run"), ("seconds", "s"), ("passes", "passes"), ("converged", "converged"),
-                       ("max_diff", "max |Δ| vs 6 sweeps")])
+                       ("max_diff", "max |Δ| vs exact"), ("lowered", "voxels lowered")])
     if args.json:
         write_json(args.json, {"shape": list(shape), "rows": rows, **environment(args.device)})
     return 0

@@ -16,11 +16,20 @@ entries; an entry whose voxel has since fallen lower is stale and skipped. Measu
 faster than the passes, so fresh fields keep them. Entries come from a pool of :data:`ENTRIES_PER_VOXEL`
 per voxel; should it run out, raster passes finish from what the list reached (an upper bound
 throughout).
+
+The fourth, a frontier (CUDA's): rounds of one launch, each relaxing the six neighbours of every voxel on
+its list in parallel (``atomic_min``) and listing those it lowered for the next round — Bellman–Ford from
+the voxels that can lower a neighbour (the seeds' border from scratch, the new seeds' when resumed),
+exact, the tolerance unused; the host looks at whether a list emptied once every :data:`FRONTIER_CHUNK`
+rounds (a round reads its length on the device). A line sweep walks a grid line a thread, one voxel after
+another, and a path that turns needs another pass of all six sweeps over the whole grid; the frontier
+visits a voxel each time it falls (about twice from scratch) and needs as many rounds as the longest
+shortest path has edges.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -28,18 +37,20 @@ import torch
 OCTANTS = [(z, y, x) for z in (1, 0) for y in (1, 0) for x in (1, 0)]
 #: the six line sweeps of a line pass: (axis, 1 = towards higher indices)
 LINE_SWEEPS = [(axis, up) for axis in (0, 1, 2) for up in (1, 0)]
-SWEEPS = ("raster", "lines", "worklist")
+SWEEPS = ("raster", "lines", "worklist", "frontier")
 #: the work list's ring of distance buckets (a power of two: a bucket's place in the ring is a bit mask)
 BUCKETS = 4096
 #: the work list's pool of queue entries, per grid voxel
 ENTRIES_PER_VOXEL = 2
+#: the frontier's rounds between two looks from the host at whether its list emptied (even: two lists alternate)
+FRONTIER_CHUNK = 64
 
 
 def sweep_order(device: torch.device, sweep: str | None, resumed: bool = False) -> str:
-    """``sweep``, or by device when None: ``"lines"`` on CUDA; elsewhere ``"worklist"`` when ``resumed`` from
-    an earlier field, else ``"raster"``."""
+    """``sweep``, or by device when None: ``"frontier"`` on CUDA; elsewhere ``"worklist"`` when ``resumed``
+    from an earlier field, else ``"raster"``."""
     if sweep is None:
-        return "lines" if device.type == "cuda" else ("worklist" if resumed else "raster")
+        return "frontier" if device.type == "cuda" else ("worklist" if resumed else "raster")
     if sweep not in SWEEPS:
         raise ValueError(f"sweep must be one of {SWEEPS} or None, got {sweep!r}")
     return sweep
@@ -55,13 +66,8 @@ def passes(max_passes: int, changed: torch.Tensor) -> Iterator[int]:
             return
 
 
-def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.Tensor], int, float, int]:
-    """The work list's state over the field ``d`` (Z, Y, X): ``(arrays, count, width, first)`` —
-    ``arrays`` = [the flat int32 indices of the voxels with a neighbour they can lower (``count`` of
-    them), the entries' voxel (int32) and distance (float32) and their links (int32: the free entries
-    chained from 0, -1 ends a list), the buckets' first entries (int32, -1: empty), and the state (int32:
-    first free entry, live entries, 1 once the pool ran out)]; the buckets' ``width`` and the ``first``
-    bucket to look in."""
+def lowering_voxels(d: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """The flat int32 indices of the voxels of the field ``d`` (Z, Y, X) that can lower a neighbour."""
     active = torch.zeros(d.shape, dtype=torch.bool, device=d.device)
     for axis in range(3):
         n = d.shape[axis]
@@ -70,7 +76,17 @@ def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.T
         lo, hi, length = d.narrow(axis, 0, n - 1), d.narrow(axis, 1, n - 1), lengths[axis].narrow(axis, 0, n - 1)
         active.narrow(axis, 0, n - 1).logical_or_(lo + length < hi)
         active.narrow(axis, 1, n - 1).logical_or_(hi + length < lo)
-    start = torch.nonzero(active.view(-1)).flatten().to(torch.int32)
+    return torch.nonzero(active.view(-1)).flatten().to(torch.int32)
+
+
+def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.Tensor], int, float, int]:
+    """The work list's state over the field ``d`` (Z, Y, X): ``(arrays, count, width, first)`` —
+    ``arrays`` = [the flat int32 indices of the voxels with a neighbour they can lower (``count`` of
+    them), the entries' voxel (int32) and distance (float32) and their links (int32: the free entries
+    chained from 0, -1 ends a list), the buckets' first entries (int32, -1: empty), and the state (int32:
+    first free entry, live entries, 1 once the pool ran out)]; the buckets' ``width`` and the ``first``
+    bucket to look in."""
+    start = lowering_voxels(d, lengths)
     entries = ENTRIES_PER_VOXEL * d.numel() + 16
     links = torch.arange(1, entries + 1, dtype=torch.int32, device=d.device)
     links[-1] = -1
@@ -81,3 +97,32 @@ def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.T
               torch.full((BUCKETS,), -1, dtype=torch.int32, device=d.device),
               torch.zeros(3, dtype=torch.int32, device=d.device)]
     return arrays, len(start), width, first
+
+
+def frontier_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """The frontier's state over the field ``d`` (Z, Y, X): ``(lists, marks, counts)`` — two int32 lists of
+    flat voxel indices (a round reads one and writes the other; the first holds the voxels that can lower a
+    neighbour), each voxel's int32 mark (the last round it was listed for: a voxel is listed once a round)
+    and the lists' int32 lengths, one a round of a chunk (``counts[0]`` the first list's)."""
+    start = lowering_voxels(d, lengths)
+    lists = [torch.empty(d.numel(), dtype=torch.int32, device=d.device) for _ in range(2)]
+    lists[0][: len(start)] = start
+    counts = torch.zeros(FRONTIER_CHUNK + 1, dtype=torch.int32, device=d.device)
+    counts[0] = len(start)
+    return lists, torch.zeros(d.numel(), dtype=torch.int32, device=d.device), counts
+
+
+def frontier_rounds(round_: Callable[[int, int], None], counts: torch.Tensor) -> int:
+    """Runs ``round_(slot, mark)`` until a round lists nothing: round ``slot`` of a chunk reads list ``slot % 2``
+    of length ``counts[slot]`` and writes list ``(slot + 1) % 2``, its length ``counts[slot + 1]``; ``mark``
+    counts the rounds from 1. Returns the rounds run."""
+    mark = 0
+    while True:
+        for slot in range(FRONTIER_CHUNK):
+            mark += 1
+            round_(slot, mark)
+        last = int(counts[FRONTIER_CHUNK])
+        if last == 0:
+            return mark
+        counts.zero_()
+        counts[0] = last

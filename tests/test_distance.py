@@ -200,6 +200,32 @@ def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, 
     assert_close(module.geodesic_to_seeds(start, lengths, 64, 0.0, resumed=True), _dijkstra(later, lengths))
 
 
+@pytest.mark.parametrize("backend_name", ["taichi", "warp"])
+def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_name, monkeypatch):
+    """CUDA's order (rounds of parallel relaxation from the voxels that can lower a neighbour, each round listing
+    the voxels it lowered), exact from scratch and from an earlier field; two rounds a chunk, so the host's
+    look at the list's length and the lists' restart between chunks run many times."""
+    requires(backend_name, "distance")
+    import importlib
+
+    import nvos_kernels._sweeps as sweeps
+
+    module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
+    monkeypatch.setattr(sweeps, "FRONTIER_CHUNK", 2)
+    shape = (5, 8, 9)
+    lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(14)) ** 4 * 10
+    earlier = _seeds(shape, 15, p=0.01)
+    earlier[0, 0, 0] = True
+    later = earlier.clone()
+    later[4, 6, 7] = later[2, 7, 1] = True
+    fresh = module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), lengths, 64, 0.0, sweep="frontier")
+    assert_close(fresh, _dijkstra(earlier, lengths))
+    start = torch.minimum(torch.where(later, 0.0, float("inf")), fresh)
+    got = module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="frontier")
+    assert_close(got, _dijkstra(later, lengths))
+    assert int((fresh > got + 0.1).sum()) > 10  # the new seeds lowered a part of the grid
+
+
 def test_geodesic_is_an_upper_bound_when_passes_run_out(backend):
     """A serpentine corridor turns more often than one pass's octant orders can follow: one pass cannot finish,
     and what it returns is never too short."""

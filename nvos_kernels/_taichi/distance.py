@@ -27,7 +27,7 @@ import functools
 import torch
 
 from .._backend import taichi_init
-from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order, worklist_start
+from .._sweeps import LINE_SWEEPS, OCTANTS, frontier_rounds, frontier_start, passes, sweep_order, worklist_start
 
 
 @functools.cache
@@ -258,18 +258,58 @@ def _sweep_kernels():
                         if i < nx - 1:
                             offer(d, voxel, value, link, bucket, state, k, j, i + 1, v + lengths[2, k, j, i], width)
 
-    return raster, lines, worklist
+    f2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
+
+    @ti.func
+    def lower(d: ti.template(), listed: ti.template(), counts: ti.template(), marks: ti.template(), q, distance,
+              slot, mark):
+        """Lower voxel ``q`` (flat) to ``distance`` if that is lower, and list it for the next round once."""
+        if distance < d[q]:
+            if distance < ti.atomic_min(d[q], distance):
+                if ti.atomic_max(marks[q], mark) < mark:
+                    listed[ti.atomic_add(counts[slot + 1], 1)] = q
+
+    @ti.kernel
+    def frontier(d: f1, lengths: f2, nz: ti.i32, ny: ti.i32, nx: ti.i32, listed: i1, to_list: i1, counts: i1,
+                 marks: i1, slot: ti.i32, mark: ti.i32):
+        """One round of the frontier (``nvos_kernels._sweeps``) over the flat field: the listed voxels' six
+        neighbours relaxed in parallel, the lowered ones listed in ``to_list``."""
+        plane = ny * nx
+        for s in range(counts[slot]):
+            p = listed[s]
+            v = d[p]
+            k, j, i = p // plane, p // nx % ny, p % nx
+            if k > 0:
+                lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
+            if k < nz - 1:
+                lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
+            if j > 0:
+                lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
+            if j < ny - 1:
+                lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
+            if i > 0:
+                lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
+            if i < nx - 1:
+                lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+
+    return raster, lines, worklist, frontier
 
 
 def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
-    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``
-    or ``"worklist"`` (``nvos_kernels._sweeps``; None: lines on CUDA, on the CPU the work list when
-    ``resumed`` from an earlier field, else raster)."""
+    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``,
+    ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, on the CPU the
+    work list when ``resumed`` from an earlier field, else raster)."""
     taichi_init(start.device)
-    raster, lines, worklist = _sweep_kernels()
+    raster, lines, worklist, frontier = _sweep_kernels()
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
     order = sweep_order(start.device, sweep, resumed)
+    if order == "frontier":
+        lists, marks, counts = frontier_start(d, lengths)
+        flat, flat_lengths = d.view(-1), lengths.reshape(3, -1)
+        frontier_rounds(lambda slot, mark: frontier(flat, flat_lengths, *d.shape, lists[slot % 2],
+                                                    lists[(slot + 1) % 2], counts, marks, slot, mark), counts)
+        return d
     if order == "worklist":
         arrays, count, width, first = worklist_start(d, lengths)
         worklist(d, lengths, *arrays, count, width, first)

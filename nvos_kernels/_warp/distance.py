@@ -3,7 +3,7 @@ shortest paths over the 6-connected grid by directional sweeps (the Taichi backe
 
 Geodesic: raster sweeps in the eight octant orders, one serial scan on the CPU; line sweeps on CUDA,
 one thread per grid line (as the Taichi backend, whose module docstring says why); resumed on the CPU,
-the serial work list of ``nvos_kernels._sweeps``.
+the serial work list of ``nvos_kernels._sweeps``; on CUDA its frontier.
 
 The algorithm of the Taichi backend (``nvos_kernels._taichi.distance``): one thread per grid line
 per axis runs the Felzenszwalb–Huttenlocher lower envelope of the parabolas
@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from .._sweeps import LINE_SWEEPS, OCTANTS, passes, sweep_order, worklist_start
+from .._sweeps import LINE_SWEEPS, OCTANTS, frontier_rounds, frontier_start, passes, sweep_order, worklist_start
 from . import common
 
 wp.set_module_options({"enable_backward": False})
@@ -240,15 +240,59 @@ def _worklist(d: wp.array3d(dtype=wp.float32), lengths: wp.array4d(dtype=wp.floa
                     _offer(d, voxel, value, link, bucket, state, k, j, i + 1, v + lengths[2, k, j, i], width)
 
 
+@wp.func
+def _lower(d: wp.array(dtype=wp.float32), to_list: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+           marks: wp.array(dtype=wp.int32), q: int, distance: float, slot: int, mark: int):
+    """Lower voxel ``q`` (flat) to ``distance`` if that is lower, and list it for the next round once."""
+    if distance < d[q]:
+        if distance < wp.atomic_min(d, q, distance):
+            if wp.atomic_max(marks, q, mark) < mark:
+                to_list[wp.atomic_add(counts, slot + 1, 1)] = q
+
+
+@wp.kernel
+def _frontier(d: wp.array(dtype=wp.float32), lengths: wp.array2d(dtype=wp.float32), nz: int, ny: int, nx: int,
+              listed: wp.array(dtype=wp.int32), to_list: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+              marks: wp.array(dtype=wp.int32), slot: int, mark: int):
+    """One round of the frontier (``nvos_kernels._sweeps``), a thread per listed voxel."""
+    p = listed[wp.tid()]
+    v = d[p]
+    plane = ny * nx
+    k, j, i = p // plane, p // nx % ny, p % nx
+    if k > 0:
+        _lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
+    if k < nz - 1:
+        _lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
+    if j > 0:
+        _lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
+    if j < ny - 1:
+        _lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
+    if i > 0:
+        _lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
+    if i < nx - 1:
+        _lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+
+
 def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
-    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``
-    or ``"worklist"`` (``nvos_kernels._sweeps``; None: lines on CUDA, on the CPU the work list when
-    ``resumed`` from an earlier field, else raster)."""
+    """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``,
+    ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, on the CPU the
+    work list when ``resumed`` from an earlier field, else raster). The frontier reads each round's length
+    on the host (Warp launches a fixed number of threads)."""
     common.init(start.device)
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
     order = sweep_order(dev, sweep, resumed)
+    if order == "frontier":
+        lists, marks, counts = frontier_start(d, lengths)
+        flat, flat_lengths = d.view(-1), lengths.reshape(3, -1)
+
+        def round_(slot: int, mark: int) -> None:
+            common.launch(_frontier, (int(counts[slot]),), [flat, flat_lengths, *d.shape, lists[slot % 2],
+                                                             lists[(slot + 1) % 2], counts, marks, slot, mark], dev)
+
+        frontier_rounds(round_, counts)
+        return d
     if order == "worklist":
         arrays, count, width, first = worklist_start(d, lengths)
         common.launch(_worklist, (1,), [d, lengths, *arrays, count, width, first], dev)
