@@ -21,10 +21,11 @@ The fourth, a frontier (CUDA's): rounds of one launch, each relaxing the six nei
 its list in parallel (``atomic_min``) and listing those it lowered for the next round — Bellman–Ford from
 the voxels that can lower a neighbour (the seeds' border from scratch, the new seeds' when resumed),
 exact, the tolerance unused; the host looks at whether a list emptied once every :data:`FRONTIER_CHUNK`
-rounds (a round reads its length on the device). A line sweep walks a grid line a thread, one voxel after
-another, and a path that turns needs another pass of all six sweeps over the whole grid; the frontier
-visits a voxel each time it falls (about twice from scratch) and needs as many rounds as the longest
-shortest path has edges.
+rounds (a round reads its length on the device). In near–far order (:class:`Frontier`): a round relaxes
+only the voxels within a bound of distance and keeps the rest aside until the bound passes them, so a
+voxel is seldom lowered twice (a correction's field of a fitted MPI: 2.7 visits per lowered voxel where
+the plain frontier took 14.7). A line sweep walks a grid line a thread, one voxel after another, and a
+path that turns needs another pass of all six sweeps over the whole grid.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ BUCKETS = 4096
 ENTRIES_PER_VOXEL = 2
 #: the frontier's rounds between two looks from the host at whether its list emptied (even: two lists alternate)
 FRONTIER_CHUNK = 64
+#: the frontier's step of distance between two epochs, in mean edge lengths (measured on a correction's field
+#: of a fitted MPI: 5 visits a lowered voxel 2.7 times, no bound 14.7 times, 1.5 times 1.7 in 2.6× the rounds)
+FRONTIER_SPAN = 5.0
 
 
 def sweep_order(device: torch.device, sweep: str | None, resumed: bool = False) -> str:
@@ -99,30 +103,60 @@ def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.T
     return arrays, len(start), width, first
 
 
-def frontier_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
-    """The frontier's state over the field ``d`` (Z, Y, X): ``(lists, marks, counts)`` — two int32 lists of
-    flat voxel indices (a round reads one and writes the other; the first holds the voxels that can lower a
-    neighbour), each voxel's int32 mark (the last round it was listed for: a voxel is listed once a round)
-    and the lists' int32 lengths, one a round of a chunk (``counts[0]`` the first list's)."""
-    start = lowering_voxels(d, lengths)
-    lists = [torch.empty(d.numel(), dtype=torch.int32, device=d.device) for _ in range(2)]
-    lists[0][: len(start)] = start
-    counts = torch.zeros(FRONTIER_CHUNK + 1, dtype=torch.int32, device=d.device)
-    counts[0] = len(start)
-    return lists, torch.zeros(d.numel(), dtype=torch.int32, device=d.device), counts
+class Frontier:
+    """The frontier's state over a field ``d`` (Z, Y, X) and its host loop (module docstring), near–far: a round
+    relaxes the listed voxels at or below the current ``bound`` and moves the others to the far list; once
+    the near lists empty, the bound rises by :data:`FRONTIER_SPAN` mean edge lengths (at least to the far
+    list's lowest distance) and the far list is listed again.
 
+    Arrays (the kernels' arguments, in this order after the flat field and lengths): ``lists`` — two int32
+    lists of flat voxel indices (a round reads one and writes the other; the first starts with the voxels
+    that can lower a neighbour); ``counts`` — their int32 lengths, one a round of a chunk (``counts[slot]``
+    is read by round ``slot``, which writes ``counts[slot + 1]``); ``marks`` — each voxel's last round
+    listed (a voxel is listed once a round); ``far``, ``far_count``, ``far_marks`` — the far list, its
+    length and each voxel's last epoch in it.
+    """
 
-def frontier_rounds(round_: Callable[[int, int], None], counts: torch.Tensor) -> int:
-    """Runs ``round_(slot, mark)`` until a round lists nothing: round ``slot`` of a chunk reads list ``slot % 2``
-    of length ``counts[slot]`` and writes list ``(slot + 1) % 2``, its length ``counts[slot + 1]``; ``mark``
-    counts the rounds from 1. Returns the rounds run."""
-    mark = 0
-    while True:
-        for slot in range(FRONTIER_CHUNK):
-            mark += 1
-            round_(slot, mark)
-        last = int(counts[FRONTIER_CHUNK])
-        if last == 0:
-            return mark
-        counts.zero_()
-        counts[0] = last
+    def __init__(self, d: torch.Tensor, lengths: torch.Tensor):
+        self.field = d.view(-1)  # the kernels lower it in place
+        start = lowering_voxels(d, lengths)
+        n, device = d.numel(), d.device
+        self.lists = [torch.empty(n, dtype=torch.int32, device=device) for _ in range(2)]
+        self.lists[0][: len(start)] = start
+        self.counts = torch.zeros(FRONTIER_CHUNK + 1, dtype=torch.int32, device=device)
+        self.counts[0] = len(start)
+        self.marks = torch.zeros(n, dtype=torch.int32, device=device)
+        self.far = torch.empty(n, dtype=torch.int32, device=device)
+        self.far_count = torch.zeros(1, dtype=torch.int32, device=device)
+        self.far_marks = torch.zeros(n, dtype=torch.int32, device=device)
+        self.span = FRONTIER_SPAN * float(lengths.mean()) if lengths.numel() else 1.0
+        self.bound = (float(d.view(-1)[start.long()].min()) if len(start) else 0.0) + self.span
+        self.epoch = 1
+        self.rounds = 0
+
+    def arrays(self, slot: int) -> list[torch.Tensor]:
+        """The arrays of round ``slot`` of a chunk: read list, written list, counts, marks, far list, its count
+        and marks."""
+        return [self.lists[slot % 2], self.lists[(slot + 1) % 2], self.counts, self.marks, self.far,
+                self.far_count, self.far_marks]
+
+    def run(self, round_: Callable[[int, int, int, float], None]) -> None:
+        """Runs ``round_(slot, mark, epoch, bound)`` until no list, near or far, holds a voxel; ``mark`` counts
+        the rounds from 1."""
+        counts = self.counts
+        while True:
+            for slot in range(FRONTIER_CHUNK):
+                self.rounds += 1
+                round_(slot, self.rounds, self.epoch, self.bound)
+            last = int(counts[FRONTIER_CHUNK])
+            if last == 0:
+                last = int(self.far_count[0])
+                if last == 0:
+                    return
+                self.lists[0][:last] = self.far[:last]
+                self.far_count.zero_()
+                self.epoch += 1
+                lowest = float(self.field[self.lists[0][:last].long()].min())
+                self.bound = max(self.bound, lowest) + self.span
+            counts.zero_()
+            counts[0] = last

@@ -201,10 +201,12 @@ def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, 
 
 
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
-def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_name, monkeypatch):
+@pytest.mark.parametrize("span", [None, 0.2])
+def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_name, span, monkeypatch):
     """CUDA's order (rounds of parallel relaxation from the voxels that can lower a neighbour, each round listing
-    the voxels it lowered), exact from scratch and from an earlier field; two rounds a chunk, so the host's
-    look at the list's length and the lists' restart between chunks run many times."""
+    the voxels it lowered, near–far), exact from scratch and from an earlier field; two rounds a chunk, so the
+    host's look at the list's length and the lists' restart between chunks run many times, and with a span of
+    0.2 mean edges dozens of epochs move voxels through the far list."""
     requires(backend_name, "distance")
     import importlib
 
@@ -212,6 +214,8 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
 
     module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
     monkeypatch.setattr(sweeps, "FRONTIER_CHUNK", 2)
+    if span is not None:
+        monkeypatch.setattr(sweeps, "FRONTIER_SPAN", span)
     shape = (5, 8, 9)
     lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(14)) ** 4 * 10
     earlier = _seeds(shape, 15, p=0.01)

@@ -27,7 +27,7 @@ import functools
 import torch
 
 from .._backend import taichi_init
-from .._sweeps import LINE_SWEEPS, OCTANTS, frontier_rounds, frontier_start, passes, sweep_order, worklist_start
+from .._sweeps import LINE_SWEEPS, OCTANTS, Frontier, passes, sweep_order, worklist_start
 
 
 @functools.cache
@@ -271,26 +271,32 @@ def _sweep_kernels():
 
     @ti.kernel
     def frontier(d: f1, lengths: f2, nz: ti.i32, ny: ti.i32, nx: ti.i32, listed: i1, to_list: i1, counts: i1,
-                 marks: i1, slot: ti.i32, mark: ti.i32):
-        """One round of the frontier (``nvos_kernels._sweeps``) over the flat field: the listed voxels' six
-        neighbours relaxed in parallel, the lowered ones listed in ``to_list``."""
+                 marks: i1, far: i1, far_count: i1, far_marks: i1, slot: ti.i32, mark: ti.i32, epoch: ti.i32,
+                 bound: ti.f32):
+        """One round of the frontier (``nvos_kernels._sweeps.Frontier``) over the flat field: the listed voxels
+        within ``bound`` relax their six neighbours in parallel, the lowered ones listed in ``to_list``; those
+        beyond it go to the far list."""
         plane = ny * nx
         for s in range(counts[slot]):
             p = listed[s]
             v = d[p]
-            k, j, i = p // plane, p // nx % ny, p % nx
-            if k > 0:
-                lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
-            if k < nz - 1:
-                lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
-            if j > 0:
-                lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
-            if j < ny - 1:
-                lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
-            if i > 0:
-                lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
-            if i < nx - 1:
-                lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+            if v > bound:
+                if ti.atomic_max(far_marks[p], epoch) < epoch:
+                    far[ti.atomic_add(far_count[0], 1)] = p
+            else:
+                k, j, i = p // plane, p // nx % ny, p % nx
+                if k > 0:
+                    lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
+                if k < nz - 1:
+                    lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
+                if j > 0:
+                    lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
+                if j < ny - 1:
+                    lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
+                if i > 0:
+                    lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
+                if i < nx - 1:
+                    lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
 
     return raster, lines, worklist, frontier
 
@@ -305,10 +311,9 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
     order = sweep_order(start.device, sweep, resumed)
     if order == "frontier":
-        lists, marks, counts = frontier_start(d, lengths)
-        flat, flat_lengths = d.view(-1), lengths.reshape(3, -1)
-        frontier_rounds(lambda slot, mark: frontier(flat, flat_lengths, *d.shape, lists[slot % 2],
-                                                    lists[(slot + 1) % 2], counts, marks, slot, mark), counts)
+        state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
+        state.run(lambda slot, mark, epoch, bound: frontier(state.field, flat_lengths, *d.shape, *state.arrays(slot),
+                                                            slot, mark, epoch, bound))
         return d
     if order == "worklist":
         arrays, count, width, first = worklist_start(d, lengths)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from .._sweeps import LINE_SWEEPS, OCTANTS, frontier_rounds, frontier_start, passes, sweep_order, worklist_start
+from .._sweeps import LINE_SWEEPS, OCTANTS, Frontier, passes, sweep_order, worklist_start
 from . import common
 
 wp.set_module_options({"enable_backward": False})
@@ -253,10 +253,15 @@ def _lower(d: wp.array(dtype=wp.float32), to_list: wp.array(dtype=wp.int32), cou
 @wp.kernel
 def _frontier(d: wp.array(dtype=wp.float32), lengths: wp.array2d(dtype=wp.float32), nz: int, ny: int, nx: int,
               listed: wp.array(dtype=wp.int32), to_list: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
-              marks: wp.array(dtype=wp.int32), slot: int, mark: int):
-    """One round of the frontier (``nvos_kernels._sweeps``), a thread per listed voxel."""
+              marks: wp.array(dtype=wp.int32), far: wp.array(dtype=wp.int32), far_count: wp.array(dtype=wp.int32),
+              far_marks: wp.array(dtype=wp.int32), slot: int, mark: int, epoch: int, bound: float):
+    """One round of the frontier (``nvos_kernels._sweeps.Frontier``), a thread per listed voxel."""
     p = listed[wp.tid()]
     v = d[p]
+    if v > bound:
+        if wp.atomic_max(far_marks, p, epoch) < epoch:
+            far[wp.atomic_add(far_count, 0, 1)] = p
+        return
     plane = ny * nx
     k, j, i = p // plane, p // nx % ny, p % nx
     if k > 0:
@@ -284,14 +289,13 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
     order = sweep_order(dev, sweep, resumed)
     if order == "frontier":
-        lists, marks, counts = frontier_start(d, lengths)
-        flat, flat_lengths = d.view(-1), lengths.reshape(3, -1)
+        state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
 
-        def round_(slot: int, mark: int) -> None:
-            common.launch(_frontier, (int(counts[slot]),), [flat, flat_lengths, *d.shape, lists[slot % 2],
-                                                             lists[(slot + 1) % 2], counts, marks, slot, mark], dev)
+        def round_(slot: int, mark: int, epoch: int, bound: float) -> None:
+            common.launch(_frontier, (int(state.counts[slot]),), [state.field, flat_lengths, *d.shape,
+                                                                   *state.arrays(slot), slot, mark, epoch, bound], dev)
 
-        frontier_rounds(round_, counts)
+        state.run(round_)
         return d
     if order == "worklist":
         arrays, count, width, first = worklist_start(d, lengths)
