@@ -28,10 +28,10 @@ command_of() {
     # the grid rows with Taichi's fast math off (NVOS_TAICHI_FAST_MATH=0, below): is it what the twin mismatch is?
     kernels_exact_math) echo benchmarks/kernels.py --size paper --device cuda --only grid_march,grid_composite \
                              --backend taichi --no-memory ;;
-    # the colour path's geodesic alone (six line sweeps a pass on CUDA), 3 rounds: its twin is slow at this size
+    # the colour path's geodesic alone (the frontier on CUDA), 3 rounds: its twin is slow at this size
     kernels_geodesic) echo benchmarks/kernels.py --size paper --device cuda --only geodesic --backend "$backends" \
                            --repeats 3 --warmup 1 --no-memory ;;
-    # where that field's time goes: each line sweep, and the passes with and without the x sweeps
+    # that field by each line sweep, by passes with and without the x sweeps, and by the frontier (CUDA's default)
     geodesic_sweeps) echo benchmarks/geodesic_sweeps.py --size paper --device cuda ;;
     kernel_tuning) echo benchmarks/kernel_tuning.py --size paper --device cuda ;;
     gradient_conditioning) echo benchmarks/gradient_conditioning.py --device cuda --planes 192 ;;
