@@ -50,13 +50,19 @@ FRONTIER_CHUNK = 64
 FRONTIER_SPAN = 5.0
 
 
-def sweep_order(device: torch.device, sweep: str | None, resumed: bool = False) -> str:
+def sweep_order(device: torch.device, sweep: str | None, resumed: bool = False, voxels: int = 0) -> str:
     """``sweep``, or by device when None: ``"frontier"`` on CUDA; elsewhere ``"worklist"`` when ``resumed``
-    from an earlier field, else ``"raster"``."""
+    from an earlier field, else ``"raster"`` — the orders that index voxels by one int32 (the frontier, the
+    work list) only for grids of fewer than 2³¹ ``voxels`` (else the line sweeps or the raster scans)."""
     if sweep is None:
-        return "frontier" if device.type == "cuda" else ("worklist" if resumed else "raster")
+        flat = voxels < 2**31
+        if device.type == "cuda":
+            return "frontier" if flat else "lines"
+        return "worklist" if resumed and flat else "raster"
     if sweep not in SWEEPS:
         raise ValueError(f"sweep must be one of {SWEEPS} or None, got {sweep!r}")
+    if sweep in ("frontier", "worklist") and voxels >= 2**31:
+        raise ValueError(f"sweep {sweep!r} indexes voxels by int32: at most 2^31 - 1 of them, got {voxels}")
     return sweep
 
 

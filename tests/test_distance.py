@@ -152,6 +152,20 @@ def test_geodesic_matches_dijkstra(shape, p, backend):
     assert bool((got[seeds] == 0).all())
 
 
+def test_sweep_order_by_device_and_size():
+    """The default order by device and whether the field is resumed; the int32-indexed orders only below 2³¹
+    voxels (chosen: the sweeps instead; asked for: a clear error)."""
+    from nvos_kernels._sweeps import sweep_order
+
+    cpu, cuda, big = torch.device("cpu"), torch.device("cuda"), 2**31
+    assert [sweep_order(cpu, None), sweep_order(cpu, None, True), sweep_order(cuda, None)] == [
+        "raster", "worklist", "frontier"]
+    assert [sweep_order(cpu, None, True, big), sweep_order(cuda, None, False, big)] == ["raster", "lines"]
+    assert sweep_order(cpu, "lines", True, big) == "lines"
+    with pytest.raises(ValueError, match="int32"):
+        sweep_order(cuda, "frontier", False, big)
+
+
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
 def test_geodesic_line_sweeps_of_cuda_match_the_serial_scans(backend_name):
     """The CUDA order (six line sweeps a pass, one thread per line, neighbours read while others write them)

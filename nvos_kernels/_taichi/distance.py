@@ -309,7 +309,7 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed
     raster, lines, worklist, frontier = _sweep_kernels()
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
-    order = sweep_order(start.device, sweep, resumed)
+    order = sweep_order(start.device, sweep, resumed, start.numel())
     if order == "frontier":
         state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
         state.run(lambda slot, mark, epoch, bound: frontier(state.field, flat_lengths, *d.shape, *state.arrays(slot),

@@ -287,7 +287,7 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
-    order = sweep_order(dev, sweep, resumed)
+    order = sweep_order(dev, sweep, resumed, start.numel())
     if order == "frontier":
         state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
 
