@@ -1,19 +1,21 @@
 """The orders of the geodesic sweeps, shared by the Taichi and Warp backends.
 
-A pass is either the eight octant raster scans (the CPU's serial order: a path monotone in one octant
-is found in one pass) or six line sweeps (CUDA's: along each axis, each way, one thread per grid line);
-passes repeat until one lowers no distance by more than the tolerance.
+A pass is either the eight octant raster scans (serial: a path monotone in one octant is found in one
+pass; the CPU's for grids of 2³¹ voxels or more) or six line sweeps (along each axis, each way, one thread
+per grid line; CUDA's for such grids); passes repeat until one lowers no distance by more than the
+tolerance.
 
-The third order, a work list (the CPU's when resuming from an earlier field: a correction's added strokes
-lower the distances of a part of the grid, 30–70 % on a fitted MPI, where every pass scans all of it):
+The third order, a work list (the CPU's; resumed from an earlier field, a correction's added strokes lower
+the distances of a part of the grid, 30–70 % on a fitted MPI, where every pass scans all of it):
 the voxels that can lower a neighbour are queued, and each voxel taken from the queue relaxes its six
 neighbours, queuing those it lowered — exact, the tolerance unused. The queue is a ring of buckets of
 distance (Dial's algorithm: the lowest bucket first, :data:`BUCKETS` of them, each as wide as the longest
 edge over ``BUCKETS - 2``, so a relaxation never laps the ring), each a linked list of (voxel, distance)
 entries; an entry whose voxel has since fallen lower is stale and skipped. Measured on fitted MPIs
 (1.9M voxels): 0.4–0.7 voxels taken per grid voxel, 0.13–0.37 s, where the passes took 0.25–1.2 s
-(a first-in-first-out list took 2–8 a voxel). From scratch the same voxels-per-pop cost makes it no
-faster than the passes, so fresh fields keep them. Entries come from a pool of :data:`ENTRIES_PER_VOXEL`
+(a first-in-first-out list took 2–8 a voxel). From scratch, on the same fitted MPIs' fields: 0.35–0.50 s
+where the passes (to a tolerance of 0.01) took 0.49–0.77 s; on the smooth random field of
+``benchmarks/kernels.py`` the same time as the passes. Entries come from a pool of :data:`ENTRIES_PER_VOXEL`
 per voxel; should it run out, raster passes finish from what the list reached (an upper bound
 throughout).
 
@@ -50,15 +52,15 @@ FRONTIER_CHUNK = 64
 FRONTIER_SPAN = 5.0
 
 
-def sweep_order(device: torch.device, sweep: str | None, resumed: bool = False, voxels: int = 0) -> str:
-    """``sweep``, or by device when None: ``"frontier"`` on CUDA; elsewhere ``"worklist"`` when ``resumed``
-    from an earlier field, else ``"raster"`` — the orders that index voxels by one int32 (the frontier, the
-    work list) only for grids of fewer than 2³¹ ``voxels`` (else the line sweeps or the raster scans)."""
+def sweep_order(device: torch.device, sweep: str | None, voxels: int = 0) -> str:
+    """``sweep``, or by device when None: ``"frontier"`` on CUDA, ``"worklist"`` elsewhere — the orders that
+    index voxels by one int32, so only for grids of fewer than 2³¹ ``voxels`` (else the line sweeps on CUDA,
+    the raster scans elsewhere)."""
     if sweep is None:
         flat = voxels < 2**31
         if device.type == "cuda":
             return "frontier" if flat else "lines"
-        return "worklist" if resumed and flat else "raster"
+        return "worklist" if flat else "raster"
     if sweep not in SWEEPS:
         raise ValueError(f"sweep must be one of {SWEEPS} or None, got {sweep!r}")
     if sweep in ("frontier", "worklist") and voxels >= 2**31:

@@ -103,11 +103,13 @@ def geodesic_to_seeds(
 
     ``G[p] = min over 6-connected paths p → seed of the sum of the lengths of the edges crossed``,
     where ``lengths[a, k, j, i] ≥ 0`` is the length of the edge from voxel ``(k, j, i)`` to its +
-    neighbour along axis ``a`` (0 = Z, 1 = Y, 2 = X; the last slice along ``a`` is unused). Computed
-    by passes of raster sweeps in the eight octant orders (a path monotone along each axis is found
-    in one pass; one that winds round obstacles needs more), repeated until no distance falls by more
-    than ``tolerance`` in a pass: with ``tolerance=0`` exact. After ``max_passes`` the result is an
-    upper bound on the distance.
+    neighbour along axis ``a`` (0 = Z, 1 = Y, 2 = X; the last slice along ``a`` is unused). The kernel
+    backends compute it exactly from the voxels that can lower a neighbour — on the CPU a serial work
+    list in distance order, on CUDA rounds of parallel relaxation (``nvos_kernels._sweeps``) — the
+    tolerance and passes unused; for grids of 2³¹ voxels or more, and in the torch twin, by passes of
+    sweeps (a path monotone along each axis is found in one pass; one that winds round obstacles needs
+    more), repeated until no distance falls by more than ``tolerance`` in a pass: with ``tolerance=0``
+    exact; after ``max_passes`` the result is an upper bound on the distance.
 
     Args:
         seeds: (Z, Y, X) bool, True at seed voxels.
@@ -115,9 +117,8 @@ def geodesic_to_seeds(
         max_passes: most passes (≥ 1).
         tolerance: stop once a pass lowers no distance by more than this (≥ 0, in the lengths' units).
         initial: (Z, Y, X) float32 distances to start from: this function's result for a subset of ``seeds``
-            (strokes only added since); the same result, to ``tolerance``. On the CPU the kernel backends then
-            run a work list from the voxels the new seeds lower instead of passes over the whole grid
-            (``nvos_kernels._sweeps``; exact).
+            (strokes only added since); the same result, to ``tolerance``. The kernel backends then visit only
+            the voxels the new seeds lower.
         backend: ``"taichi"`` (default), ``"warp"`` or ``"torch"`` (the twin: axis sweeps, a whole-slice op
             per step; the same distances once converged).
 
@@ -156,7 +157,7 @@ def geodesic_to_seeds(
             raise ValueError("initial must be non-negative distances (inf where unreached)")
         start = torch.minimum(start, initial)
     return dispatch("distance", "geodesic_to_seeds", backend)(start.contiguous(), lengths, max_passes,
-                                                              float(tolerance), resumed=initial is not None)
+                                                              float(tolerance))
 
 
 __all__ = ["distance_to_seeds", "geodesic_to_seeds"]

@@ -153,17 +153,16 @@ def test_geodesic_matches_dijkstra(shape, p, backend):
 
 
 def test_sweep_order_by_device_and_size():
-    """The default order by device and whether the field is resumed; the int32-indexed orders only below 2³¹
-    voxels (chosen: the sweeps instead; asked for: a clear error)."""
+    """The default order by device; the int32-indexed orders only below 2³¹ voxels (chosen: the sweeps
+    instead; asked for: a clear error)."""
     from nvos_kernels._sweeps import sweep_order
 
     cpu, cuda, big = torch.device("cpu"), torch.device("cuda"), 2**31
-    assert [sweep_order(cpu, None), sweep_order(cpu, None, True), sweep_order(cuda, None)] == [
-        "raster", "worklist", "frontier"]
-    assert [sweep_order(cpu, None, True, big), sweep_order(cuda, None, False, big)] == ["raster", "lines"]
-    assert sweep_order(cpu, "lines", True, big) == "lines"
+    assert [sweep_order(cpu, None, 10), sweep_order(cuda, None, 10)] == ["worklist", "frontier"]
+    assert [sweep_order(cpu, None, big), sweep_order(cuda, None, big)] == ["raster", "lines"]
+    assert sweep_order(cpu, "lines", big) == "lines"
     with pytest.raises(ValueError, match="int32"):
-        sweep_order(cuda, "frontier", False, big)
+        sweep_order(cuda, "frontier", big)
 
 
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
@@ -208,10 +207,10 @@ def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, 
     got = module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="worklist")
     assert_close(got, _dijkstra(later, lengths))
     assert int((before > got + 0.1).sum()) > 10  # the new seeds lowered a part of the grid
-    # from scratch too (the seeds queued), and what resuming on the CPU picks by default
+    # from scratch too (the seeds queued), and what the CPU picks by default
     assert_close(module.geodesic_to_seeds(torch.where(later, 0.0, float("inf")), lengths, 64, 0.0,
                                           sweep="worklist"), _dijkstra(later, lengths))
-    assert_close(module.geodesic_to_seeds(start, lengths, 64, 0.0, resumed=True), _dijkstra(later, lengths))
+    assert_close(module.geodesic_to_seeds(start, lengths, 64, 0.0), _dijkstra(later, lengths))
 
 
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
@@ -244,23 +243,37 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
     assert int((fresh > got + 0.1).sum()) > 10  # the new seeds lowered a part of the grid
 
 
-def test_geodesic_is_an_upper_bound_when_passes_run_out(backend):
+def test_geodesic_passes_are_an_upper_bound_when_they_run_out(backend):
     """A serpentine corridor turns more often than one pass's octant orders can follow: one pass cannot finish,
-    and what it returns is never too short."""
+    and what it returns is never too short — the passes of the torch twin and of the kernel backends' raster
+    order (theirs for grids of 2³¹ voxels or more). The kernel backends' default order (the work list) is
+    exact whatever the passes and tolerance."""
+    import importlib
+
     seeds = torch.zeros(1, 33, 5, dtype=torch.bool)
     seeds[0, 0, 0] = True
     lengths = torch.ones(3, 1, 33, 5)
     lengths[1, 0, ::2, 1:] = 100.0  # walls between rows, open at alternating ends: a serpentine path
     lengths[1, 0, 2::4, 1:], lengths[1, 0, 2::4, :-1] = 1.0, 100.0
     exact = _dijkstra(seeds, lengths)
-    once = geodesic_to_seeds(seeds, lengths, max_passes=1, backend=backend)
+
+    def by_passes(max_passes: int = 64, tolerance: float = 0.0) -> torch.Tensor:
+        if backend == "torch":
+            return geodesic_to_seeds(seeds, lengths, max_passes=max_passes, tolerance=tolerance, backend=backend)
+        module = importlib.import_module(f"nvos_kernels._{backend}.distance")
+        return module.geodesic_to_seeds(torch.where(seeds, 0.0, float("inf")), lengths, max_passes, tolerance,
+                                        sweep="raster")
+
+    once = by_passes(max_passes=1)
     assert bool((once >= exact - 1e-4).all()) and bool((once > exact + 1).any())
-    assert_close(geodesic_to_seeds(seeds, lengths, backend=backend), exact)
+    assert_close(by_passes(), exact)
     # a tolerance stops early too, never below the distance: after the first pass (which reaches voxels
     # first, an infinite fall) no voxel falls by 1000, so two passes run
-    loose = geodesic_to_seeds(seeds, lengths, tolerance=1000.0, backend=backend)
+    loose = by_passes(tolerance=1000.0)
     assert bool((loose >= exact - 1e-4).all()) and bool((loose > exact + 1).any())
-    assert torch.equal(loose, geodesic_to_seeds(seeds, lengths, max_passes=2, backend=backend))
+    assert torch.equal(loose, by_passes(max_passes=2))
+    if backend != "torch":
+        assert_close(geodesic_to_seeds(seeds, lengths, max_passes=1, tolerance=1000.0, backend=backend), exact)
 
 
 def test_geodesic_from_the_distances_of_fewer_seeds_is_the_same(backend):

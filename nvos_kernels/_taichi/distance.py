@@ -9,8 +9,9 @@ it relaxing every voxel from all six neighbours — one launch each (a wavefront
 launch per diagonal plane, ~22,000 a pass at the paper's MPI size, each costing more in launch than in
 work). Threads read neighbours that other threads are writing; a distance only ever falls to another
 path's length, so a stale read costs at most an extra pass, and the fixed point is the same.
-Resumed from an earlier field on the CPU (a correction), a serial work list instead
-(``sweep="worklist"``, ``nvos_kernels._sweeps``): only the voxels the new seeds lower are visited.
+Those are the orders for grids of 2³¹ voxels or more: below, the CPU runs a serial work list
+(``sweep="worklist"``, ``nvos_kernels._sweeps``; resumed from an earlier field, only the voxels the new
+seeds lower are visited) and CUDA a frontier of parallel relaxations (``sweep="frontier"``).
 
 One thread per grid line per axis runs the Felzenszwalb–Huttenlocher lower envelope of the
 parabolas ``q -> (c - c_q)² + f(q)`` at the line's actual coordinates ``c_q`` (so any sorted,
@@ -301,15 +302,15 @@ def _sweep_kernels():
     return raster, lines, worklist, frontier
 
 
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
     """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``,
-    ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, on the CPU the
-    work list when ``resumed`` from an earlier field, else raster)."""
+    ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, the work list on the
+    CPU)."""
     taichi_init(start.device)
     raster, lines, worklist, frontier = _sweep_kernels()
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=start.device)
-    order = sweep_order(start.device, sweep, resumed, start.numel())
+    order = sweep_order(start.device, sweep, start.numel())
     if order == "frontier":
         state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
         state.run(lambda slot, mark, epoch, bound: frontier(state.field, flat_lengths, *d.shape, *state.arrays(slot),

@@ -38,10 +38,10 @@ def _sweep(d: torch.Tensor, lengths: torch.Tensor, dim: int, forward: bool) -> N
         torch.minimum(d.select(dim, i), prev + edge, out=d.select(dim, i))
 
 
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, resumed=False):
+def geodesic_to_seeds(start, lengths, max_passes, tolerance):
     """Passes of six axis sweeps (± along X, Y, Z): simpler than the kernels' octant sweeps, and slower to
-    converge (a staircase path needs a pass per turn); the same distances once converged. Resumed from an
-    earlier field (``resumed``) or not, the same passes."""
+    converge (a staircase path needs a pass per turn); the same distances once converged, from scratch or
+    from an earlier field."""
     d = start.to(torch.float32, copy=True)
     for _ in range(max_passes):
         before = d.clone()

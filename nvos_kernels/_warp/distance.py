@@ -1,9 +1,9 @@
 """Warp distances to seeds (CPU and CUDA): exact separable EDT on rectilinear grids, and
 shortest paths over the 6-connected grid by directional sweeps (the Taichi backend's algorithms).
 
-Geodesic: raster sweeps in the eight octant orders, one serial scan on the CPU; line sweeps on CUDA,
-one thread per grid line (as the Taichi backend, whose module docstring says why); resumed on the CPU,
-the serial work list of ``nvos_kernels._sweeps``; on CUDA its frontier.
+Geodesic: the orders of ``nvos_kernels._sweeps``, as the Taichi backend (whose module docstring says why):
+the serial work list on the CPU and the frontier on CUDA; for grids of 2³¹ voxels or more the raster sweeps
+in the eight octant orders (one serial scan) and the line sweeps (one thread per grid line).
 
 The algorithm of the Taichi backend (``nvos_kernels._taichi.distance``): one thread per grid line
 per axis runs the Felzenszwalb–Huttenlocher lower envelope of the parabolas
@@ -278,16 +278,16 @@ def _frontier(d: wp.array(dtype=wp.float32), lengths: wp.array2d(dtype=wp.float3
         _lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
 
 
-def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None, resumed=False):
+def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
     """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``,
-    ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, on the CPU the
-    work list when ``resumed`` from an earlier field, else raster). The frontier reads each round's length
+    ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, the work list on the
+    CPU). The frontier reads each round's length
     on the host (Warp launches a fixed number of threads)."""
     common.init(start.device)
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
     changed = torch.zeros(1, dtype=torch.int32, device=dev)
-    order = sweep_order(dev, sweep, resumed, start.numel())
+    order = sweep_order(dev, sweep, start.numel())
     if order == "frontier":
         state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
 
