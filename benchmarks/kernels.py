@@ -37,8 +37,8 @@ report times, not bandwidth.
 The geodesic row: ``geodesic_to_seeds`` over the MPI's grid from one stroke across the middle plane,
 edge lengths the contrast of a smooth random field (as a scene's: paths that wind little), run to
 convergence (``tolerance=0``; selections stop at 1 % of ``contrast_falloff``); reported as time. The
-resumed row adds a second stroke and starts from the first one's field (a correction: the CPU's work
-list, ``nvos_kernels._sweeps``).
+resumed row adds a second stroke and starts from the first one's field (a correction: the work list on
+the CPU and the frontier on CUDA visit only what the new stroke lowers, ``nvos_kernels._sweeps``).
 
 Sizes:
     small  CPU-sized: 96×128 images, 32 planes, 16-px margin (MPI 128×160×32); cost volume
