@@ -32,6 +32,7 @@ path that turns needs another pass of all six sweeps over the whole grid.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 
 import torch
@@ -114,8 +115,8 @@ def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.T
 class Frontier:
     """The frontier's state over a field ``d`` (Z, Y, X) and its host loop (module docstring), near–far: a round
     relaxes the listed voxels at or below the current ``bound`` and moves the others to the far list; once
-    the near lists empty, the bound rises by :data:`FRONTIER_SPAN` mean edge lengths (at least to the far
-    list's lowest distance) and the far list is listed again.
+    the near lists empty, the bound rises by :data:`FRONTIER_SPAN` mean edge lengths (at least a sixteenth of
+    the longest edge), from at least the far list's lowest distance, and the far list is listed again.
 
     Arrays (the kernels' arguments, in this order after the flat field and lengths): ``lists`` — two int32
     lists of flat voxel indices (a round reads one and writes the other; the first starts with the voxels
@@ -137,7 +138,10 @@ class Frontier:
         self.far = torch.empty(n, dtype=torch.int32, device=device)
         self.far_count = torch.zeros(1, dtype=torch.int32, device=device)
         self.far_marks = torch.zeros(n, dtype=torch.int32, device=device)
-        self.span = FRONTIER_SPAN * float(lengths.mean()) if lengths.numel() else 1.0
+        # at least a sixteenth of the longest edge (a few long edges among zeros would make epochs without
+        # end); no bound at all when every edge is 0
+        longest = float(lengths.max()) if lengths.numel() else 0.0
+        self.span = max(FRONTIER_SPAN * float(lengths.mean()) if lengths.numel() else 0.0, longest / 16) or math.inf
         self.bound = (float(d.view(-1)[start.long()].min()) if len(start) else 0.0) + self.span
         self.epoch = 1
         self.rounds = 0

@@ -241,6 +241,13 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
     got = module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="frontier")
     assert_close(got, _dijkstra(later, lengths))
     assert int((fresh > got + 0.1).sum()) > 10  # the new seeds lowered a part of the grid
+    # every edge 0 (no bound: one epoch), and a few long edges among zeros (the span's floor)
+    flat = torch.zeros((3, *shape))
+    assert float(module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), flat, 64, 0.0,
+                                          sweep="frontier").max()) == 0
+    flat[2, :, :, 4] = 1000.0
+    assert_close(module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), flat, 64, 0.0, sweep="frontier"),
+                 _dijkstra(earlier, flat))
 
 
 def test_geodesic_passes_are_an_upper_bound_when_they_run_out(backend):
