@@ -1,15 +1,15 @@
 """Taichi distances to seeds (CPU and CUDA): exact separable EDT on rectilinear grids, and
-shortest paths over the 6-connected grid by directional sweeps.
+shortest paths over the 6-connected grid (the orders of ``nvos_kernels._sweeps``).
 
-Geodesic: raster sweeps in the eight octant orders (a pass), each voxel relaxed from its three
-predecessors in that order; a path monotone in one octant is found in one pass, passes repeat until
-one changes nothing. That is the CPU's order: a sweep is one serial raster scan. On CUDA a pass is
-six line sweeps instead (``sweep="lines"``): along each axis, each way, one thread per grid line walks
-it relaxing every voxel from all six neighbours — one launch each (a wavefront order would need one
-launch per diagonal plane, ~22,000 a pass at the paper's MPI size, each costing more in launch than in
-work). Threads read neighbours that other threads are writing; a distance only ever falls to another
-path's length, so a stale read costs at most an extra pass, and the fixed point is the same.
-Those are the orders for grids of 2³¹ voxels or more: below, the CPU runs a serial work list
+Geodesic, for grids of 2³¹ voxels or more: raster sweeps in the eight octant orders (a pass), each voxel
+relaxed from its three predecessors in that order; a path monotone in one octant is found in one pass,
+passes repeat until one changes nothing. That is the CPU's order there: a sweep is one serial raster
+scan. On CUDA a pass is six line sweeps instead (``sweep="lines"``): along each axis, each way, one
+thread per grid line walks it relaxing every voxel from all six neighbours — one launch each (a
+wavefront order would need one launch per diagonal plane, ~22,000 a pass at the paper's MPI size, each
+costing more in launch than in work). Threads read neighbours that other threads are writing; a
+distance only ever falls to another path's length, so a stale read costs at most an extra pass, and the
+fixed point is the same. Below 2³¹ voxels (int32 flat indices) the CPU runs a serial work list
 (``sweep="worklist"``, ``nvos_kernels._sweeps``; resumed from an earlier field, only the voxels the new
 seeds lower are visited) and CUDA a frontier of parallel relaxations (``sweep="frontier"``).
 
