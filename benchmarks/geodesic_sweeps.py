@@ -39,6 +39,8 @@ def main() -> int:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--max-passes", type=int, default=80)
     p.add_argument("--time-limit", type=float, default=120.0, help="seconds per converging run (then it stops)")
+    p.add_argument("--spans", default="", help="comma-separated frontier spans (mean edge lengths) to time "
+                                              "(default: nvos_kernels._sweeps.FRONTIER_SPAN)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     shape = SIZES.get(args.size) or tuple(int(n) for n in args.size.split(","))
@@ -58,6 +60,43 @@ def main() -> int:
     for axis, up in ALL_SWEEPS:  # compile
         lines(warm, lengths, axis, up, 0.0, changed)
     rows = []
+    # the frontier (CUDA's default, exact) first, at each span: from scratch, then resumed from that field with a
+    # second stroke added, as a correction does; its rounds and epochs read off the state
+    import nvos_kernels._sweeps as sweeps
+
+    spans = [float(x) for x in args.spans.split(",")] if args.spans else [sweeps.FRONTIER_SPAN]
+    states: list = []
+    run_frontier = sweeps.Frontier.run
+
+    def counted(state, round_):
+        run_frontier(state, round_)
+        states.append(state)
+
+    sweeps.Frontier.run = counted
+    tiny = (slice(0, 2), slice(0, 4), slice(0, 4))
+    geodesic(start[tiny].contiguous(), lengths[(slice(None), *tiny)].contiguous(), 1, 0.0, sweep="frontier")  # compile
+    later = seeds.clone()
+    later[shape[0] // 4, shape[1] // 4, shape[2] // 4: shape[2] // 2] = True
+    exact = None
+    for span in spans:
+        sweeps.FRONTIER_SPAN = span
+        sync(device)
+        t = time.perf_counter()
+        exact = geodesic(start, lengths, 1, 0.0, sweep="frontier")
+        sync(device)
+        rows.append({"run": f"frontier, span {span:g}, from scratch", "seconds": time.perf_counter() - t,
+                     "rounds": states[-1].rounds, "epochs": states[-1].epoch})
+        print(rows[-1], flush=True)
+        resumed_start = torch.minimum(torch.where(later, 0.0, float("inf")), exact)
+        sync(device)
+        t = time.perf_counter()
+        resumed = geodesic(resumed_start, lengths, 1, 0.0, sweep="frontier")
+        sync(device)
+        rows.append({"run": f"frontier, span {span:g}, resumed: a second stroke", "seconds": time.perf_counter() - t,
+                     "rounds": states[-1].rounds, "epochs": states[-1].epoch,
+                     "lowered": float((resumed < exact).float().mean())})
+        print(rows[-1], flush=True)
+    sweeps.Frontier.run = run_frontier
     field = start.clone()
     for axis, up in ALL_SWEEPS:
         sync(device)
@@ -67,47 +106,24 @@ def main() -> int:
         rows.append({"run": f"one sweep, axis {'zyx'[axis]} {'up' if up else 'down'}",
                      "seconds": time.perf_counter() - t})
         print(rows[-1], flush=True)
-    fields = {}
-    for name, sweeps in (("6 sweeps a pass", ALL_SWEEPS), ("z, y sweeps only", ALL_SWEEPS[:4])):
+    for name, sweeps_run in (("6 sweeps a pass", ALL_SWEEPS), ("z, y sweeps only", ALL_SWEEPS[:4])):
         field = start.clone()
         t = time.perf_counter()
         passes = 0
         while passes < args.max_passes and time.perf_counter() - t < args.time_limit:
             changed.zero_()
-            for axis, up in sweeps:
+            for axis, up in sweeps_run:
                 lines(field, lengths, axis, up, 0.01, changed)
             passes += 1
             if int(changed.item()) == 0:
                 break
         sync(device)
-        fields[name] = field
         rows.append({"run": name, "seconds": time.perf_counter() - t, "passes": passes,
-                     "converged": int(changed.item()) == 0})
+                     "converged": int(changed.item()) == 0, "max_diff": float((field - exact).abs().max())})
         print(rows[-1], flush=True)
-    # the frontier (CUDA's default, exact): from scratch (the first call compiles), then resumed from that field
-    # with a second stroke added, as a correction does
-    for run in ("frontier, from scratch (compiling)", "frontier, from scratch"):
-        sync(device)
-        t = time.perf_counter()
-        exact = geodesic(start, lengths, 1, 0.0, sweep="frontier")
-        sync(device)
-        rows.append({"run": run, "seconds": time.perf_counter() - t})
-        print(rows[-1], flush=True)
-    later = seeds.clone()
-    later[shape[0] // 4, shape[1] // 4, shape[2] // 4: shape[2] // 2] = True
-    resumed_start = torch.minimum(torch.where(later, 0.0, float("inf")), exact)
-    sync(device)
-    t = time.perf_counter()
-    resumed = geodesic(resumed_start, lengths, 1, 0.0, sweep="frontier")
-    sync(device)
-    rows.append({"run": "frontier, resumed: a second stroke", "seconds": time.perf_counter() - t,
-                 "lowered": float((resumed < exact).float().mean())})
-    print(rows[-1], flush=True)
-    for name, field in fields.items():
-        row = next(r for r in rows if r["run"] == name)
-        row["max_diff"] = float((field - exact).abs().max())
-    print_table(rows, [("run", "run"), ("seconds", "s"), ("passes", "passes"), ("converged", "converged"),
-                       ("max_diff", "max |Δ| vs exact"), ("lowered", "voxels lowered")])
+    print_table(rows, [("run", "run"), ("seconds", "s"), ("rounds", "rounds"), ("epochs", "epochs"),
+                       ("passes", "passes"), ("converged", "converged"), ("max_diff", "max |Δ| vs exact"),
+                       ("lowered", "voxels lowered")])
     if args.json:
         write_json(args.json, {"shape": list(shape), "rows": rows, **environment(args.device)})
     return 0

@@ -25,9 +25,9 @@ the voxels that can lower a neighbour (the seeds' border from scratch, the new s
 exact, the tolerance unused; the host looks at whether a list emptied once every :data:`FRONTIER_CHUNK`
 rounds (a round reads its length on the device). In near–far order (:class:`Frontier`): a round relaxes
 only the voxels within a bound of distance and keeps the rest aside until the bound passes them, so a
-voxel is seldom lowered twice (a correction's field of a fitted MPI: 2.7 visits per lowered voxel where
-the plain frontier took 14.7). A line sweep walks a grid line a thread, one voxel after another, and a
-path that turns needs another pass of all six sweeps over the whole grid.
+voxel is lowered fewer times (a correction's field of a fitted MPI: 1.7–2.7 visits per lowered voxel
+where the plain frontier took 14.7; :data:`FRONTIER_SPAN`). A line sweep walks a grid line a thread, one
+voxel after another, and a path that turns needs another pass of all six sweeps over the whole grid.
 """
 
 from __future__ import annotations
@@ -48,9 +48,12 @@ BUCKETS = 4096
 ENTRIES_PER_VOXEL = 2
 #: the frontier's rounds between two looks from the host at whether its list emptied (even: two lists alternate)
 FRONTIER_CHUNK = 64
-#: the frontier's step of distance between two epochs, in mean edge lengths (measured on a correction's field
-#: of a fitted MPI: 5 visits a lowered voxel 2.7 times, no bound 14.7 times, 1.5 times 1.7 in 2.6× the rounds)
-FRONTIER_SPAN = 5.0
+#: the frontier's step of distance between two epochs, in mean edge lengths: fewer rounds (launches) for a wider
+#: step, more visits per voxel. Counted on this CPU (visits per reached voxel, rounds): a fresh field of the fitted
+#: statue MPI at ×0.5 (5M voxels, heavy-tailed lengths) 0.5: 2.7, 16,448; 1: 4.0, 10,048; 2: 6.0, 6,592; 5: 10.4,
+#: 3,648; a correction's resumed field of fitted ``easy`` 1.5: 1.7; 5: 2.7; no bound: 14.7. 2 is a guess between
+#: a GPU's launch cost and its memory traffic (``benchmarks/geodesic_sweeps.py --spans`` times it there).
+FRONTIER_SPAN = 2.0
 
 
 def sweep_order(device: torch.device, sweep: str | None, voxels: int = 0) -> str:
