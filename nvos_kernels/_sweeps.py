@@ -145,9 +145,13 @@ class Frontier:
         # end); no bound at all when every edge is 0
         longest = float(lengths.max()) if lengths.numel() else 0.0
         self.span = max(FRONTIER_SPAN * float(lengths.mean()) if lengths.numel() else 0.0, longest / 16) or math.inf
-        self.bound = (float(d.view(-1)[start.long()].min()) if len(start) else 0.0) + self.span
+        self.bound = self.lowest(start) + self.span
         self.epoch = 1
         self.rounds = 0
+
+    def lowest(self, voxels: torch.Tensor) -> float:
+        """The lowest distance of the field at flat ``voxels`` (0 for none)."""
+        return float(self.field[voxels.long()].min()) if len(voxels) else 0.0
 
     def arrays(self, slot: int) -> list[torch.Tensor]:
         """The arrays of round ``slot`` of a chunk: read list, written list, counts, marks, far list, its count
@@ -171,7 +175,6 @@ class Frontier:
                 self.lists[0][:last] = self.far[:last]
                 self.far_count.zero_()
                 self.epoch += 1
-                lowest = float(self.field[self.lists[0][:last].long()].min())
-                self.bound = max(self.bound, lowest) + self.span
+                self.bound = max(self.bound, self.lowest(self.lists[0][:last])) + self.span
             counts.zero_()
             counts[0] = last

@@ -281,8 +281,7 @@ def _frontier(d: wp.array(dtype=wp.float32), lengths: wp.array2d(dtype=wp.float3
 def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
     """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``,
     ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, the work list on the
-    CPU). The frontier reads each round's length
-    on the host (Warp launches a fixed number of threads)."""
+    CPU). The frontier reads each round's length on the host (a Warp launch has a fixed number of threads)."""
     common.init(start.device)
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
