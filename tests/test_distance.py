@@ -183,6 +183,18 @@ def test_geodesic_line_sweeps_of_cuda_match_the_serial_scans(backend_name):
         module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="wavefronts")
 
 
+def _correction(seed: int, p: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(lengths, earlier, later)`` on a (5, 8, 9) grid: heavy-tailed random edge lengths (``seed``), seeds at
+    rate ``p`` (``seed + 1``) and the voxel (0, 0, 0), and those seeds with two more (a correction's)."""
+    shape = (5, 8, 9)
+    lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(seed)) ** 4 * 10
+    earlier = _seeds(shape, seed + 1, p=p)
+    earlier[0, 0, 0] = True
+    later = earlier.clone()
+    later[4, 6, 7] = later[2, 7, 1] = True
+    return lengths, earlier, later
+
+
 @pytest.mark.parametrize("backend_name", ["taichi", "warp"])
 @pytest.mark.parametrize("pool", [None, 0])
 def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, pool, monkeypatch):
@@ -196,12 +208,7 @@ def test_geodesic_worklist_from_an_earlier_field_matches_dijkstra(backend_name, 
     module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
     if pool is not None:
         monkeypatch.setattr(sweeps, "ENTRIES_PER_VOXEL", pool)
-    shape = (5, 8, 9)
-    lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(12)) ** 4 * 10
-    earlier = _seeds(shape, 13, p=0.02)
-    earlier[0, 0, 0] = True
-    later = earlier.clone()
-    later[4, 6, 7] = later[2, 7, 1] = True
+    lengths, earlier, later = _correction(12, p=0.02)
     before = module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), lengths, 64, 0.0)
     start = torch.minimum(torch.where(later, 0.0, float("inf")), before)
     got = module.geodesic_to_seeds(start, lengths, 64, 0.0, sweep="worklist")
@@ -229,12 +236,7 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
     monkeypatch.setattr(sweeps, "FRONTIER_CHUNK", 2)
     if span is not None:
         monkeypatch.setattr(sweeps, "FRONTIER_SPAN", span)
-    shape = (5, 8, 9)
-    lengths = torch.rand((3, *shape), generator=torch.Generator().manual_seed(14)) ** 4 * 10
-    earlier = _seeds(shape, 15, p=0.01)
-    earlier[0, 0, 0] = True
-    later = earlier.clone()
-    later[4, 6, 7] = later[2, 7, 1] = True
+    lengths, earlier, later = _correction(14, p=0.01)
     fresh = module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), lengths, 64, 0.0, sweep="frontier")
     assert_close(fresh, _dijkstra(earlier, lengths))
     start = torch.minimum(torch.where(later, 0.0, float("inf")), fresh)
@@ -242,7 +244,7 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
     assert_close(got, _dijkstra(later, lengths))
     assert int((fresh > got + 0.1).sum()) > 10  # the new seeds lowered a part of the grid
     # every edge 0 (no bound: one epoch), and a few long edges among zeros (the span's floor)
-    flat = torch.zeros((3, *shape))
+    flat = torch.zeros_like(lengths)
     assert float(module.geodesic_to_seeds(torch.where(earlier, 0.0, float("inf")), flat, 64, 0.0,
                                           sweep="frontier").max()) == 0
     flat[2, :, :, 4] = 1000.0
