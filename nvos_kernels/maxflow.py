@@ -24,7 +24,7 @@ class MaxflowResult:
         sink_side: (Z, Y, X) bool, True where the voxel can still reach the sink in the residual
             graph of the maximum flow (PyMaxflow's ``get_grid_segments`` convention: True = SINK
             side). This is the largest sink side among all minimum cuts, hence unique.
-        push_rounds: parallel push/relabel rounds run.
+        push_rounds: parallel push/relabel rounds run (the CPU's FIFO solver: passes over its queue).
         global_relabels: exact global relabels (BFS from the sink) run, the last one proving
             optimality and giving ``sink_side``.
         converged: True; the solver only returns once no excess can reach the sink.
@@ -138,7 +138,9 @@ def maxflow_grid(
     sent first; then rounds of parallel pushes to admissible neighbours (atomic excess updates,
     no races: see ``nvos_kernels._taichi.maxflow``) and parallel relabels, with an exact global
     relabel (BFS from the sink over residual edges, by alternating line sweeps run to their
-    fixpoint) every few rounds. Nodes that cannot reach the sink get height ∞ (this subsumes the
+    fixpoint) every few rounds; on the CPU one thread runs the same pushes and relabels in
+    first-in first-out order over the voxels that hold excess, with a breadth-first global relabel
+    (``nvos_kernels._taichi.maxflow.CPU_ALGORITHM``). Nodes that cannot reach the sink get height ∞ (this subsumes the
     gap heuristic). It stops when no node with excess can reach the sink, which proves the
     preflow maximum; it never stops after a fixed number of rounds. ``flow`` is then the capacity
     of the resulting cut summed in float64 from the inputs, exact up to float32 rounding of the

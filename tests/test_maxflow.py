@@ -110,6 +110,37 @@ def test_smooth_energy(backend):
     assert float(got.sink_side.float().mean()) not in (0.0, 1.0)  # a real cut
 
 
+@pytest.mark.parametrize("algorithm", ["fifo", "parallel"])
+def test_taichi_cpu_algorithms_match_pymaxflow(algorithm, monkeypatch):
+    """The CPU runs the FIFO solver by default; the parallel rounds (CUDA's) are checked here on the CPU too,
+    on every case, an integer grid (the same labelling) and a large sparse-excess one with many passes."""
+    requires("taichi", "maxflow")
+    from nvos_kernels._taichi import maxflow as taichi_maxflow
+
+    monkeypatch.setattr(taichi_maxflow, "CPU_ALGORITHM", algorithm)
+    for shape, kw in CASES.values():
+        _check_exact(*_grid(shape, 5, **kw), "taichi")
+    got, ref = _check_exact(*_grid((6, 8, 7), 3, term=4.0, edge=3.0, integer=True), "taichi")
+    assert torch.equal(got.sink_side, ref.sink_side)
+    s, t, e = _grid((12, 30, 30), 9, edge=2.0, p_zero=0.6)
+    got, _ = _check_exact(s, t, e, "taichi")
+    assert got.push_rounds > 1 and got.global_relabels >= 1
+
+
+def test_fifo_relabels_often_or_rarely_give_the_same_cut(monkeypatch):
+    """The FIFO solver's global relabel frequency changes its work, never its cut."""
+    requires("taichi", "maxflow")
+    from nvos_kernels._taichi import maxflow as taichi_maxflow
+
+    s, t, e = _grid((10, 20, 24), 4, edge=3.0, p_zero=0.3)
+    ref = pymaxflow_grid(s, t, e)
+    for share in (1e-4, 0.05, 5.0):
+        monkeypatch.setattr(taichi_maxflow, "FIFO_RELABEL_SHARE", share)
+        got = maxflow_grid(s, t, e, backend="taichi")
+        assert _close(got.flow, ref.flow, 3.0)
+        assert _close(grid_cut_energy(s, t, e, got.sink_side), ref.flow, 3.0)
+
+
 def test_backends_agree():
     for b in TWINNED:
         requires(b, "maxflow")

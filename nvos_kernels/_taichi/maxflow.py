@@ -31,6 +31,12 @@ no push ever creates a residual edge out of an ``INF`` node (pushes go only betw
 heights). The solver stops when no node with excess has a finite height, i.e. when no excess can
 reach the sink: the preflow is maximum, and the nodes that can reach the sink in its residual graph
 (the final exact global relabel's finite heights) are the sink side of the minimum cut.
+
+On the CPU (:data:`CPU_ALGORITHM`) one serial kernel runs the same push and relabel operations in
+first-in first-out order instead (Goldberg–Tarjan's FIFO discharge): it visits only the voxels that hold
+excess, where a parallel round scans the whole grid, and its global relabel is a breadth-first search
+from the sink. The same state, the same termination argument, the same sink side; ``push_rounds``
+then counts FIFO passes (each voxel listed at the start of a pass discharged once).
 """
 
 # no ``from __future__ import annotations``: Taichi reads kernel annotations as objects
@@ -46,6 +52,14 @@ INF = 1 << 30
 GLOBAL_RELABEL_EVERY = 24
 #: Safety net against bugs: the algorithm terminates long before this many rounds.
 MAX_ROUNDS = 50_000_000
+
+#: The CPU's algorithm: ``"fifo"`` (one thread discharging a first-in first-out queue of active voxels:
+#: 3–4x faster than the parallel rounds on the cuts of a correction on the 2-core VM, ``benchmarks/RESULTS.md``
+#: ``## corrections``) or ``"parallel"`` (the rounds CUDA runs).
+CPU_ALGORITHM = "fifo"
+#: The FIFO solver's local relabels between two exact global relabels, as a share of the grid's voxels
+#: (0.3: fastest of 0.02–1 on those cuts, the same cut at each).
+FIFO_RELABEL_SHARE = 0.3
 
 _OFF = ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))
 
@@ -191,7 +205,122 @@ def _kernels():
         for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
             out[k, j, i] = ti.u8(1) if h[k, j, i] < INF else ti.u8(0)
 
+    i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+
+    @ti.func
+    def inside(d: ti.template(), k, j, i, nz, ny, nx) -> ti.i32:
+        ok = 1
+        if ti.static(d == 0):
+            ok = k > 0
+        elif ti.static(d == 1):
+            ok = k < nz - 1
+        elif ti.static(d == 2):
+            ok = j > 0
+        elif ti.static(d == 3):
+            ok = j < ny - 1
+        elif ti.static(d == 4):
+            ok = i > 0
+        else:
+            ok = i < nx - 1
+        return ok
+
+    # The serial solver (the CPU's): one thread discharges the active voxels in first-in first-out order,
+    # with an exact global relabel (breadth-first from the sink) at the start and whenever the local
+    # relabels since the last one number ``relabel_after``. ``queue`` is a ring of one slot per voxel
+    # (a voxel is listed at most once: ``queued``); ``state``: FIFO passes, global relabels, discharges.
+    @ti.kernel
+    def fifo(res: res4, exc: f32, tres: f32, h: i32, queue: i1, queued: bool3, state: i1, relabel_after: ti.i32):
+        nz, ny, nx = h.shape[0], h.shape[1], h.shape[2]
+        plane = ny * nx
+        n = nz * plane
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            while True:
+                state[1] += 1  # global relabel: BFS over residual edges into the sink
+                tail = 0
+                for p in range(n):
+                    k, j, i = p // plane, (p // nx) % ny, p % nx
+                    queued[k, j, i] = ti.u8(0)
+                    h[k, j, i] = INF
+                    if tres[k, j, i] > 0:
+                        h[k, j, i] = 1
+                        queue[tail] = p
+                        tail += 1
+                head = 0
+                while head < tail:
+                    p = queue[head]
+                    head += 1
+                    k, j, i = p // plane, (p // nx) % ny, p % nx
+                    up = h[k, j, i] + 1
+                    for d in ti.static(range(6)):
+                        if inside(d, k, j, i, nz, ny, nx):
+                            kk, jj, ii = k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]
+                            if h[kk, jj, ii] == INF and res[d ^ 1, kk, jj, ii] > 0:  # kk, jj, ii -> k, j, i
+                                h[kk, jj, ii] = up
+                                queue[tail] = (kk * ny + jj) * nx + ii
+                                tail += 1
+                size = 0  # the active voxels, in the ring from slot 0
+                for p in range(n):
+                    k, j, i = p // plane, (p // nx) % ny, p % nx
+                    if exc[k, j, i] > 0 and h[k, j, i] < INF:
+                        queue[size] = p
+                        queued[k, j, i] = ti.u8(1)
+                        size += 1
+                if size == 0:
+                    break  # no excess can reach the sink: the preflow is maximum, the heights exact
+                head = 0
+                tail = size % n
+                in_pass = size
+                relabels = 0
+                while size > 0 and relabels < relabel_after:
+                    p = queue[head]
+                    head = (head + 1) % n
+                    size -= 1
+                    k, j, i = p // plane, (p // nx) % ny, p % nx
+                    queued[k, j, i] = ti.u8(0)
+                    state[2] += 1
+                    e = exc[k, j, i]
+                    hv = h[k, j, i]
+                    while e > 0 and hv < INF:
+                        t = tres[k, j, i]
+                        if t > 0:  # a residual edge to the sink: height 1, admissible
+                            delta = ti.min(e, t)
+                            tres[k, j, i] = t - delta
+                            e -= delta
+                        for d in ti.static(range(6)):
+                            if e > 0:
+                                rd = res[d, k, j, i]
+                                if rd > 0:  # zero at the grid border
+                                    kk, jj, ii = k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]
+                                    if h[kk, jj, ii] == hv - 1:
+                                        delta = ti.min(e, rd)
+                                        res[d, k, j, i] = rd - delta
+                                        res[d ^ 1, kk, jj, ii] += delta
+                                        exc[kk, jj, ii] += delta
+                                        e -= delta
+                                        if queued[kk, jj, ii] == 0:
+                                            queued[kk, jj, ii] = ti.u8(1)
+                                            queue[tail] = (kk * ny + jj) * nx + ii
+                                            tail = (tail + 1) % n
+                                            size += 1
+                        if e > 0:  # no admissible edge left: relabel
+                            lowest = INF
+                            for d in ti.static(range(6)):
+                                if res[d, k, j, i] > 0:
+                                    lowest = ti.min(lowest, h[k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]])
+                            hv = ti.min(lowest + 1, INF)
+                            if hv > n:  # above every residual distance: cannot reach the sink
+                                hv = INF
+                            h[k, j, i] = hv
+                            relabels += 1
+                    exc[k, j, i] = e
+                    in_pass -= 1
+                    if in_pass == 0:
+                        state[0] += 1
+                        in_pass = size
+
     return dict(
+        fifo=fifo,
         init=init,
         relabel_init=relabel_init,
         sweep=sweep,
@@ -229,6 +358,16 @@ def maxflow_grid(source: torch.Tensor, sink: torch.Tensor, edges: torch.Tensor):
     tres = torch.empty(shape, dtype=torch.float32, device=dev)
     h = torch.empty(shape, dtype=torch.int32, device=dev)
     k["init"](source, sink, edges, res, exc, tres)
+    if dev.type == "cpu" and CPU_ALGORITHM == "fifo":
+        n = source.numel()
+        queue = torch.empty(n, dtype=torch.int32)
+        queued = torch.empty(shape, dtype=torch.uint8)
+        state = torch.zeros(3, dtype=torch.int32)
+        k["fifo"](res, exc, tres, h, queue, queued, state, max(1, int(FIFO_RELABEL_SHARE * n)))
+        out = torch.empty(shape, dtype=torch.uint8, device=dev)
+        k["sink_side"](h, out)
+        passes, relabels, discharges = state.tolist()
+        return out.bool(), dict(push_rounds=passes, global_relabels=relabels, discharges=discharges)
     # On the GPU a sweep along x would have neighbouring threads stride through memory; z and y
     # sweeps are coalesced and the x neighbours are still relaxed inside every sweep.
     axes = (0, 1) if dev.type == "cuda" else (0, 1, 2)
