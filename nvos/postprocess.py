@@ -173,75 +173,87 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
     incident pairwise weights takes that label in every minimiser (flipping it to the other label
     costs more than any pairwise term can save). Those voxels, and ``fixed_bg``, are decided; each
     pairwise term between an undecided voxel and a decided one is folded into the undecided
-    voxel's unary, and the cut runs on the bounding box of the undecided voxels. The result is the
-    exact minimiser of the whole energy, usually from a much smaller graph. When the undecided
-    voxels are scattered (:data:`PACK_RATIO`), each 6-connected group of them is a problem of its
-    own (no edge joins two groups once the decided voxels are folded in): a single voxel takes its
-    cheaper folded label, larger groups are cut in their own boxes, laid out on shelves in one grid
-    per class of depth (:func:`_shelves`: a few grids, each cut by one solve) with no edges between them.
+    voxel's unary, and the cut runs on the undecided voxels alone (:func:`_folded` works on their list,
+    not on the grid), moved into the bounding box of the undecided voxels. The result is the exact
+    minimiser of the whole energy, usually from a much smaller graph. When the undecided voxels are
+    scattered (:data:`PACK_RATIO`), each 6-connected group of them is a problem of its own (no edge joins
+    two groups once the decided voxels are folded in): a single voxel takes its cheaper folded label,
+    larger groups are cut in their own boxes, laid out on shelves in one grid per class of depth
+    (:func:`_shelves`: a few grids, each cut by one solve) with no edges between them. A grid's cells that
+    hold no undecided voxel are padding: background, without edges.
     """
     diff = cost_fg - cost_bg
     wsum = incident_weight(edges)
-    decided_bg = diff > wsum
     decided_fg = -diff > wsum
+    undecided = diff <= wsum
+    undecided &= ~decided_fg
     if fixed_bg is not None:
-        decided_bg |= fixed_bg
         decided_fg &= ~fixed_bg
-    undecided = ~(decided_bg | decided_fg)
+        undecided &= ~fixed_bg
     labels = decided_fg.clone()
-    n_undecided = int(undecided.sum())
+    voxels = torch.nonzero(undecided)  # (N, 3)
+    n_undecided = len(voxels)
     stats = {"voxels": int(undecided.numel()), "undecided": n_undecided}
     if not n_undecided:
         return labels, None, stats
-    hard = hard_gap(diff, wsum)
-    fg, bg, inner = _folded(cost_fg, cost_bg, edges, decided_fg, undecided)
-    box = _bounding_box(undecided)
-    stats["box"] = [(b.start, b.stop) for b in box]
-    if int(np.prod([b.stop - b.start for b in box])) <= PACK_RATIO * n_undecided:
-        # Decided voxels inside the box: isolated (their edges are folded), their label made hard.
-        box_fg = torch.where(decided_bg[box], fg[box] + hard, fg[box])
-        box_bg = torch.where(decided_fg[box], bg[box] + hard, bg[box])
-        # A voxel on the sink side pays its source capacity, so source = cost of background.
-        result = nk.maxflow_grid(box_bg.float().contiguous(), box_fg.float().contiguous(),
-                                 inner[(slice(None), *box)].contiguous(), backend=backend)
-        labels[box] = ~result.sink_side
-        return labels, result, stats
-    from scipy import ndimage
-
-    groups_np, n = ndimage.label(undecided.cpu().numpy())  # 6-connected
-    sizes = np.bincount(groups_np.ravel())
-    voxels = torch.nonzero(undecided)  # (N, 3), every undecided voxel
-    group = torch.from_numpy(groups_np[tuple(voxels.T.cpu().numpy())].astype(np.int64)).to(voxels.device)
-    single = torch.from_numpy(sizes == 1).to(voxels.device)[group]
-    lone = tuple(voxels[single].T)
-    labels[lone] = fg[lone] < bg[lone]  # a lone undecided voxel: every term it has is folded into its unary
-    # Each larger group's box in a pack of its depth class (rounded up to a power of 4), laid out on shelves
-    # (:func:`_shelves`). Only the groups' own voxels are moved there: their edges lead only to each other
-    # (the rest are folded), so the pack's other cells are padding, background with no edges.
-    origin, extents = _group_boxes(voxels, group, n)
-    pack_of, place, shapes = _shelves(extents, np.flatnonzero(sizes[1:] > 1) + 1)
-    moved = voxels[~single]
-    g = group[~single]
-    dest = moved - torch.from_numpy(origin).to(moved.device)[g] + torch.from_numpy(place).to(moved.device)[g]
-    which = torch.from_numpy(pack_of).to(moved.device)[g]
+    fg, bg, inner, neighbour = _folded(cost_fg, cost_bg, edges, decided_fg, undecided, voxels)
+    low, high = voxels.amin(0), voxels.amax(0) + 1
+    stats["box"] = [(int(a), int(b)) for a, b in zip(low.tolist(), high.tolist(), strict=True)]
+    if int((high - low).prod()) <= PACK_RATIO * n_undecided:
+        moved, dest = torch.arange(n_undecided, device=voxels.device), voxels - low
+        packs = [(moved, dest, tuple(int(x) for x in high - low))]
+    else:
+        packs = _packs(voxels, neighbour, fg, bg, labels, stats)
     results = []
-    for index, (d, h, width) in enumerate(shapes):
-        mine = which == index
-        src, dst = tuple(moved[mine].T), tuple(dest[mine].T)
-        packed_fg = torch.full((d, h, width), hard, dtype=fg.dtype, device=fg.device)  # padding: background
-        packed_bg = torch.zeros_like(packed_fg)
-        packed_edges = torch.zeros((3, d, h, width), dtype=inner.dtype, device=inner.device)
-        packed_fg[dst], packed_bg[dst] = fg[src], bg[src]
-        packed_edges[(slice(None), *dst)] = inner[(slice(None), *src)]
-        result = nk.maxflow_grid(packed_bg.float().contiguous(), packed_fg.float().contiguous(), packed_edges,
-                                 backend=backend)
-        labels[src] = ~result.sink_side[dst]
+    for moved, dest, shape in packs:
+        # Padding cells: background (their only capacity runs to the sink), no edges.
+        packed_sink = torch.ones(shape, dtype=fg.dtype, device=fg.device)
+        packed_source = torch.zeros_like(packed_sink)
+        packed_edges = torch.zeros((3, *shape), dtype=inner.dtype, device=inner.device)
+        at = tuple(dest.T)
+        packed_sink[at], packed_source[at] = fg[moved], bg[moved]  # a voxel on the sink side pays its source
+        packed_edges[(slice(None), *at)] = inner[:, moved]
+        result = nk.maxflow_grid(packed_source.float().contiguous(), packed_sink.float().contiguous(),
+                                 packed_edges, backend=backend)
+        labels[tuple(voxels[moved].T)] = ~result.sink_side[at]
         results.append(result)
-    stats.update(groups=n, packs=len(results), packed_voxels=sum(r.sink_side.numel() for r in results))
+    if len(results) == 1 and "groups" not in stats:
+        return labels, results[0], stats
+    stats.update(packs=len(results), packed_voxels=sum(r.sink_side.numel() for r in results))
     # The packs' flows and rounds summed; ``sink_side`` the background of the whole grid.
     combined = nk.MaxflowResult(sum(r.flow for r in results), ~labels, sum(r.push_rounds for r in results),
                                 sum(r.global_relabels for r in results))
     return labels, combined, stats
+
+
+def _packs(voxels, neighbour, fg, bg, labels, stats):
+    """The undecided ``voxels``' 6-connected groups (``neighbour``: (3, N) index of each voxel's undecided
+    +neighbour, −1 where none), lone voxels labelled in place by their folded unaries; each larger group's box
+    in a pack of its depth class (rounded up to a power of 4), laid out on shelves (:func:`_shelves`). Only the
+    groups' own voxels are moved there: their edges lead only to each other (the rest are folded). A list of
+    ``(voxel indices, their cells, pack shape)``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(voxels)
+    has = neighbour >= 0
+    rows = torch.arange(n, device=voxels.device).expand(3, n)[has].cpu().numpy()
+    cols = neighbour[has].cpu().numpy()
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+    count, group_np = connected_components(graph, directed=False)
+    sizes = np.bincount(group_np, minlength=count)
+    group = torch.from_numpy(group_np.astype(np.int64) + 1).to(voxels.device)  # labels 1..count, as _shelves
+    single = torch.from_numpy(sizes == 1).to(voxels.device)[group - 1]
+    lone = voxels[single]
+    labels[tuple(lone.T)] = fg[single] < bg[single]  # a lone undecided voxel: every term it has is folded
+    stats["groups"] = int(count)
+    origin, extents = _group_boxes(voxels, group, count)
+    pack_of, place, shapes = _shelves(extents, np.flatnonzero(sizes > 1) + 1)
+    moved = torch.nonzero(~single).flatten()
+    g = group[moved]
+    dest = voxels[moved] - torch.from_numpy(origin).to(voxels.device)[g] + torch.from_numpy(place).to(voxels.device)[g]
+    which = torch.from_numpy(pack_of).to(voxels.device)[g]
+    return [(moved[which == index], dest[which == index], shape) for index, shape in enumerate(shapes)]
 
 
 def _shelves(extents: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, int]]]:
@@ -292,26 +304,37 @@ def _bounding_box(mask: torch.Tensor) -> tuple[slice, slice, slice]:
     return tuple(slice(int(i[0]), int(i[-1]) + 1) for i in nz)  # type: ignore[return-value]
 
 
-def _folded(cost_fg, cost_bg, edges, decided_fg, undecided):
-    """Unaries with every pairwise term between an undecided voxel and a decided one folded into the undecided
-    voxel's (the cost of the label that cuts the edge), and the edges between undecided voxels only:
-    ``(fg, bg, edges)`` of the undecided voxels' problem, exact given the decided labels."""
-    fg, bg = cost_fg.clone(), cost_bg.clone()
-    inner = torch.zeros_like(edges)
-    for axis, n in enumerate(cost_fg.shape):
-        if n < 2:
-            continue
-        w = edges[axis].narrow(axis, 0, n - 1)  # edge p -> q = p + e_axis, stored at p
-        ends = []
-        for first in (True, False):  # the undecided end p (q decided), then the undecided end q (p decided)
-            mine, other = (0, 1) if first else (1, 0)
-            here = undecided.narrow(axis, mine, n - 1) & ~undecided.narrow(axis, other, n - 1)
-            other_fg = decided_fg.narrow(axis, other, n - 1)
-            fg.narrow(axis, mine, n - 1).add_(torch.where(here & ~other_fg, w, 0))  # neighbour bg: fg cuts it
-            bg.narrow(axis, mine, n - 1).add_(torch.where(here & other_fg, w, 0))  # neighbour fg: bg cuts it
-            ends.append(undecided.narrow(axis, mine, n - 1))
-        inner[axis].narrow(axis, 0, n - 1).copy_(torch.where(ends[0] & ends[1], w, 0))
-    return fg, bg, inner
+def _folded(cost_fg, cost_bg, edges, decided_fg, undecided, voxels):
+    """The undecided ``voxels``' problem (N, 3), exact given the decided labels: their unaries with every
+    pairwise term to a decided neighbour folded in (the cost of the label that cuts the edge), and each
+    voxel's edge to its +neighbour along each axis where that neighbour is undecided too.
+    ``(fg (N,), bg (N,), inner (3, N), neighbour (3, N))``, ``neighbour`` the index of that +neighbour in
+    ``voxels`` (−1: none, or decided)."""
+    shape = undecided.shape
+    index = torch.full(shape, -1, dtype=torch.int64, device=voxels.device)
+    n = len(voxels)
+    index[tuple(voxels.T)] = torch.arange(n, device=voxels.device)
+    at = tuple(voxels.T)
+    fg, bg = cost_fg[at].clone(), cost_bg[at].clone()
+    inner = torch.zeros((3, n), dtype=edges.dtype, device=edges.device)
+    neighbour = torch.full((3, n), -1, dtype=torch.int64, device=voxels.device)
+    for axis in range(3):
+        for step in (1, -1):
+            q = voxels.clone()
+            q[:, axis] += step
+            inside = (q[:, axis] >= 0) & (q[:, axis] < shape[axis])
+            q = q[inside]
+            mine = torch.nonzero(inside).flatten()
+            w = edges[axis][tuple((voxels[mine] if step == 1 else q).T)]  # edge p -> p + e_axis, stored at p
+            other = index[tuple(q.T)]
+            decided = other < 0
+            other_fg = decided_fg[tuple(q.T)]
+            fg.index_add_(0, mine, torch.where(decided & ~other_fg, w, 0))  # neighbour bg: fg cuts the edge
+            bg.index_add_(0, mine, torch.where(decided & other_fg, w, 0))  # neighbour fg: bg cuts it
+            if step == 1:
+                inner[axis, mine] = torch.where(decided, 0, w)
+                neighbour[axis, mine] = other
+    return fg, bg, inner, neighbour
 
 
 class EnergyTerms:
