@@ -225,7 +225,7 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
         for camera, scribbles in strokes:
             if scribbles.negative.any() and volume.is_reference(camera):
                 weight = splat(camera, torch.from_numpy(scribbles.negative).to(volume.device, torch.float32)[None])
-                rays.append(torch.nonzero(weight.reshape(-1) >= background_share).flatten())
+                rays.append(torch.nonzero(weight.reshape(-1) >= background_share).flatten().to(bg_keys.device))
         bg_keys = torch.unique(torch.cat(rays))
         bg_keys = bg_keys[~torch.isin(bg_keys, fg_keys)]
 
