@@ -51,9 +51,10 @@ FRONTIER_CHUNK = 64
 #: the frontier's step of distance between two epochs, in mean edge lengths: fewer rounds (launches) for a wider
 #: step, more visits per voxel. Counted on this CPU (visits per reached voxel, rounds): a fresh field of the fitted
 #: statue MPI at ×0.5 (5M voxels, heavy-tailed lengths) 0.5: 2.7, 16,448; 1: 4.0, 10,048; 2: 6.0, 6,592; 5: 10.4,
-#: 3,648; a correction's resumed field of fitted ``easy`` 1.5: 1.7; 5: 2.7; no bound: 14.7. 2 is a guess between
-#: a GPU's launch cost and its memory traffic (``benchmarks/geodesic_sweeps.py --spans`` times it there).
-FRONTIER_SPAN = 2.0
+#: 3,648; a correction's resumed field of fitted ``easy`` 1.5: 1.7; 5: 2.7; no bound: 14.7. On an H200 the rounds
+#: set the time (paper-size field from scratch, ``benchmarks/geodesic_sweeps.py --spans 1,2,5``: 9.99 / 4.95 / 2.59 s;
+#: ``benchmarks/RESULTS.md`` ``### geodesic_to_seeds``), so the widest step measured.
+FRONTIER_SPAN = 5.0
 
 
 def sweep_order(device: torch.device, sweep: str | None, voxels: int = 0) -> str:
