@@ -20,6 +20,14 @@
   coloured thing it stands on (``β`` = 0: the paper's term; default 1: over three stroke draws × three
   styles, real captures +0.030 IoU, fitted presets −0.002, exact +0.001; ``benchmarks/RESULTS.md``
   ``### a scribble pull that stops at colour edges``).
+- the depth prior (``depth_prior`` ``w_z``, default by volume: 1 in an MPI, 0 in a grid): ``φ_p(fg) +=
+  w_z · min(1, max(0, z_p / z_hi − 1, z_lo / z_p − 1) / r)``, ``z_p`` the voxel's depth in the volume's reference
+  camera, ``z_lo`` / ``z_hi`` the 5th / 95th percentiles of the foreground stroke voxels' depths, ``r`` =
+  ``depth_range`` (1: full at twice the strokes' farthest depth or half their nearest). What lies far in front of
+  or behind everything the foreground strokes touch is foreground only where the strokes' pull or the pairwise
+  term carries it there (at full ramp the classifier alone cannot: its unary differs by at most ``w1``); a stroke
+  on it widens the range. It keeps a classifier trained on a few strokes from extrapolating onto the backdrop
+  (``benchmarks/RESULTS.md`` ``### a depth prior``).
 - ``ψ_pq = Dist(p, q)⁻¹ · exp(−‖v_p − v_q‖² / σ)``, ``v = [α, RGB]`` (``v_IBR``), ``Dist`` the
   metric distance between the voxel centres in units of the lateral voxel size at the middle
   plane (so an in-plane neighbour at mid depth has ``Dist = 1``).
@@ -53,7 +61,7 @@ from .selection import Lifted, Selection
 from .volumes import Volume
 
 #: the paper's energy as changes to :class:`PostprocessConfig`: the pull fades with distance only, λ 4 % of the width
-PAPER_ENERGY = {"contrast_falloff": 0.0, "falloff": 0.04}
+PAPER_ENERGY = {"contrast_falloff": 0.0, "falloff": 0.04, "depth_prior": 0.0}
 
 
 @dataclass
@@ -69,6 +77,10 @@ class PostprocessConfig:
     far: float = option(0.0, "far-field prior: cost of foreground at distance far_range or more from every "
                              "foreground scribble voxel (rising linearly from 0 on them); 0: off")
     far_range: float = option(0.25, "far-field prior: its range, as a fraction of the grid's width")
+    depth_prior: float = option(-1.0, "depth prior: cost of foreground at depths (in the volume's reference camera) "
+                                      "depth_range or more outside the foreground strokes' (relative: 1 = twice as "
+                                      "far, or half as near); 0: off; -1: by volume (MPI 1, grid 0)")
+    depth_range: float = option(1.0, "depth prior: its range, relative to the foreground strokes' depths")
     contrast_falloff: float = option(1.0, "beta: the scribble pull also fades by e for every beta of total "
                                           "change in [alpha, RGB] on the way to the scribble; 0: off (the paper's)")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
@@ -83,7 +95,9 @@ class PostprocessConfig:
         for name in ("w1", "w2", "smoothness", "contrast_falloff", "far", "planes"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"PostprocessConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("sigma", "falloff", "far_range", "downsample"):
+        if not (self.depth_prior >= 0 or self.depth_prior == -1):
+            raise ValueError(f"PostprocessConfig.depth_prior must be >= 0 or -1 (by volume), got {self.depth_prior!r}")
+        for name in ("sigma", "falloff", "far_range", "depth_range", "downsample"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PostprocessConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -348,6 +362,7 @@ class EnergyTerms:
         self.volume, self.config, self.backend = volume, config or PostprocessConfig(), backend
         self._edges: torch.Tensor | None = None
         self._contrast_lengths: torch.Tensor | None = None
+        self._depths: torch.Tensor | None = None
         # kind -> (seed voxels, distance, contrast or None)
         self._seeds: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]] = {}
 
@@ -404,8 +419,33 @@ class EnergyTerms:
         cost_fg = config.w1 * unary_fg + config.w2 * pull_bg
         if config.far > 0:  # voxels far from every foreground stroke need the classifier's evidence
             cost_fg = cost_fg + config.far * (d_fg / (config.far_range * width)).clamp(max=1)
+        weight = depth_prior(config, self.volume)
+        if weight > 0 and len(lifted.foreground):  # voxels far in depth from the fg strokes need evidence
+            cost_fg = cost_fg + weight * self.beyond_depths(lifted.foreground)
         cost_bg = config.w1 * unary_bg + config.w2 * pull_fg
         return cost_fg, cost_bg, self.edges
+
+    def beyond_depths(self, foreground: torch.Tensor) -> torch.Tensor:
+        """The depth prior's ramp, broadcastable to the volume's shape: ``min(1, max(0, z / z_hi − 1, z_lo / z − 1)
+        / depth_range)``, ``z`` each voxel's depth in the volume's reference camera, ``z_lo`` / ``z_hi`` the 5th / 95th
+        percentile of the ``foreground`` stroke voxels' (N, 3) (a few stray lifts do not widen it)."""
+        if self._depths is None:
+            self._depths = self.volume.voxel_depths(self.volume.camera).clamp(min=1e-6)
+        z = self._depths
+        strokes = z.expand(self.volume.shape)[tuple(foreground.T)]
+        low, high = torch.quantile(strokes, 0.05), torch.quantile(strokes, 0.95)
+        return (torch.maximum(z / high - 1, low / z - 1).clamp(min=0) / self.config.depth_range).clamp(max=1)
+
+
+#: the depth prior's weight by volume (``PostprocessConfig.depth_prior`` = -1): an MPI's, a grid's (not measured: off)
+DEPTH_PRIOR_MPI, DEPTH_PRIOR_GRID = 1.0, 0.0
+
+
+def depth_prior(config: PostprocessConfig, volume: Volume) -> float:
+    """The depth prior's weight for ``volume``: ``config.depth_prior``, or at -1 by the volume's kind."""
+    if config.depth_prior >= 0:
+        return config.depth_prior
+    return DEPTH_PRIOR_GRID if volume.any_viewpoint else DEPTH_PRIOR_MPI
 
 
 def _energy_terms(volume: Volume, lifted: Lifted, unary_fg: torch.Tensor, unary_bg: torch.Tensor,

@@ -248,3 +248,57 @@ def test_energy_terms_continue_a_kinds_contrast_when_its_strokes_only_grew(pipel
 def test_postprocess_config_rejects_bad_weights_by_name(field, value, rule):
     with pytest.raises(ValueError, match=rf"PostprocessConfig\.{field} must be {rule}, got"):
         pp.PostprocessConfig(**{field: value})
+
+
+def _planes_lifted(volume, plane: int) -> Lifted:
+    """Foreground stroke voxels on one plane's middle rows, background ones in a corner of the nearest plane."""
+    _, h, w = volume.shape
+    fg = torch.tensor([[plane, h // 2, x] for x in range(w // 3, 2 * w // 3)])
+    bg = torch.tensor([[0, 0, x] for x in range(3)])
+    return Lifted(fg, bg)
+
+
+def test_depth_prior_ramps_from_the_strokes_depths_to_its_range():
+    volume = make_scene("easy", "tiny").gt_volume  # an MPI: its voxels' depths are its planes'
+    z = torch.from_numpy(volume.depths).float()
+    plane = len(z) // 3
+    terms = pp.EnergyTerms(volume, pp.PostprocessConfig(depth_range=1.0))
+    ramp = terms.beyond_depths(_planes_lifted(volume, plane).foreground).flatten()
+    assert ramp.shape == z.shape and ramp[plane] == 0
+    want = ((z / z[plane] - 1).clamp(min=0) + (z[plane] / z - 1).clamp(min=0)).clamp(max=1)
+    torch.testing.assert_close(ramp, want)
+    assert ramp[-1] == 1  # the far plane is more than twice as deep as the strokes
+    assert torch.equal(volume.voxel_depths(volume.camera).flatten(), z)
+
+
+def test_depth_prior_leaves_out_what_lies_far_behind_the_strokes_until_a_stroke_reaches_it():
+    """A classifier that says "probably foreground" everywhere (P = 0.8): without the prior the cut keeps the planes
+    far behind the foreground strokes, with it they go to background, and a foreground stroke there brings them
+    back (the strokes' depths span them)."""
+    volume = make_scene("easy", "tiny").gt_volume
+    near = _planes_lifted(volume, len(volume.depths) // 3)
+    far = torch.from_numpy(volume.depths >= 2.2 * volume.depths[len(volume.depths) // 3])
+    behind = _planes_lifted(volume, len(volume.depths) - 1)
+    reached = Lifted(torch.cat([near.foreground, behind.foreground]), near.background)
+    p = torch.full(volume.shape, 0.8)
+
+    def cut(weight, lifted):
+        config = pp.PostprocessConfig(depth_prior=weight, contrast_falloff=0.0)
+        cost_fg, cost_bg, edges = pp.EnergyTerms(volume, config).costs(lifted, 1 - p, p)
+        return pp.solve(cost_fg, cost_bg, edges)[0]
+
+    assert cut(0.0, near)[far].float().mean() > 0.95
+    with_prior = cut(1.0, near)
+    assert with_prior[far].float().mean() < 0.05 and with_prior[tuple(near.foreground.T)].all()
+    assert cut(1.0, reached)[far].float().mean() > 0.95
+
+
+def test_depth_prior_is_by_volume_and_validated():
+    mpi = make_scene("easy", "tiny").gt_volume
+    assert pp.depth_prior(pp.PostprocessConfig(), mpi) == pp.DEPTH_PRIOR_MPI
+    assert pp.depth_prior(pp.PostprocessConfig(depth_prior=0.3), mpi) == 0.3
+    assert pp.depth_prior(pp.PostprocessConfig.paper(), mpi) == 0.0
+    with pytest.raises(ValueError, match="depth_prior"):
+        pp.PostprocessConfig(depth_prior=-0.5)
+    with pytest.raises(ValueError, match="depth_range"):
+        pp.PostprocessConfig(depth_range=0.0)

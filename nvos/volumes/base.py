@@ -145,6 +145,18 @@ class Volume(ABC):
     def world_points(self, index: np.ndarray) -> np.ndarray:
         """(N, 3) float64 world coordinates of (possibly fractional) grid positions (N, 3)."""
 
+    def voxel_depths(self, camera: Camera) -> torch.Tensor:
+        """Each voxel centre's depth along ``camera``'s optical axis, float32, broadcastable to :attr:`shape`
+        (here from :meth:`world_points`, a plane of voxels at a time)."""
+        d, h, w = self.shape
+        jj, ii = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+        plane = np.stack([np.zeros(h * w), jj.ravel(), ii.ravel()], 1)
+        out = np.empty((d, h, w), np.float32)
+        for k in range(d):
+            plane[:, 0] = k
+            out[k] = camera.to_camera(self.world_points(plane))[:, 2].reshape(h, w)
+        return torch.from_numpy(out).to(self.device)
+
     @abstractmethod
     def camera_path(self, n: int = 12, radius: float | None = None) -> list[Camera]:
         """``n`` novel views around what the volume holds (documented per kind)."""

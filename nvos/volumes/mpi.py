@@ -253,6 +253,13 @@ class MPI(Volume):
         return (torch.from_numpy(self.depths / unit).float().to(dev), torch.arange(h, dtype=torch.float32, device=dev),
                 torch.arange(w, dtype=torch.float32, device=dev))
 
+    def voxel_depths(self, camera: Camera) -> torch.Tensor:
+        """:meth:`Volume.voxel_depths`: the plane depths (D, 1, 1) in the reference camera, else from the voxels'
+        points."""
+        if self.is_reference(camera):
+            return torch.from_numpy(self.depths).float().to(self.device).view(-1, 1, 1)
+        return super().voxel_depths(camera)
+
     def world_points(self, index: np.ndarray) -> np.ndarray:
         """:meth:`Volume.world_points`: MPI pixel ``(x, y)`` of :attr:`plane_camera` unprojected to the depth of
         plane ``d`` (module docstring: disparity interpolated between planes)."""
