@@ -16,6 +16,7 @@ import torch
 from nvos import SelectConfig, generate_scribbles, lift, mask_metrics, select
 from nvos.fit import FitConfig, fit
 from nvos.multiview import multiview_votes, plane_cut, refine_mask, refinement_photos
+from nvos.postprocess import PostprocessConfig
 from nvos.scribbles import Scribbles
 from nvos.select import refine_agreement
 from nvos.synthetic import make_scene
@@ -39,9 +40,9 @@ def photos(scene):
     return [(scene.cameras[v], scene.images[v]) for v in range(len(scene)) if v != scene.test]
 
 
-def test_iou(scene, mpi, scribbles, config):
-    mask, _ = select(mpi, scribbles, scene.cameras[scene.reference], config, photos=photos(scene)).render(
-        scene.cameras[scene.test])
+def test_iou(scene, mpi, scribbles, config, postprocess_config=None):
+    mask, _ = select(mpi, scribbles, scene.cameras[scene.reference], config, photos=photos(scene),
+                     postprocess_config=postprocess_config).render(scene.cameras[scene.test])
     return mask_metrics(mask, scene.object_mask(scene.test))["iou"]
 
 
@@ -228,8 +229,8 @@ def test_fog_between_objects_does_not_carry_the_selection(preset):
     """The exact volume with the faint fog a fit leaves in empty space (α = 0.02 everywhere): one short stroke
     of each kind. Joined through the fog, the classifier's guess spreads to the other objects (measured: test
     IoU 0.31 / 0.38); joined only through voxels of α ≥ 0.1, the stroked object alone (0.91 / 0.93). Measured with the
-    paper's positional encoding, kept here: the subject is the connectivity (the MPI's 6 / 6 gives 0.32 / 0.84 on
-    ``camouflage``)."""
+    paper's positional encoding and without the depth prior, kept here: the subject is the connectivity (the MPI's
+    6 / 6 gives 0.32 / 0.84 on ``camouflage``; the depth prior alone keeps the guess off the backdrop there: 0.99)."""
     from nvos.volumes import MPI
 
     scene = make_scene(preset, "tiny")
@@ -237,6 +238,8 @@ def test_fog_between_objects_does_not_carry_the_selection(preset):
     foggy = MPI(torch.where(gt.alpha < 1e-3, torch.full_like(gt.alpha, 0.02), gt.alpha), gt.color, gt.depths,
                 gt.camera, gt.offset)
     strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference, style="sparse")
-    through_fog = test_iou(scene, foggy, strokes, SelectConfig(progress=False, connected_alpha=0.0, frequencies="8,10"))
-    solid = test_iou(scene, foggy, strokes, SelectConfig(progress=False, frequencies="8,10"))
+    no_prior = PostprocessConfig(depth_prior=0.0)
+    through_fog = test_iou(scene, foggy, strokes, SelectConfig(progress=False, connected_alpha=0.0, frequencies="8,10"),
+                           no_prior)
+    solid = test_iou(scene, foggy, strokes, SelectConfig(progress=False, frequencies="8,10"), no_prior)
     assert through_fog < 0.5 and solid >= 0.85, (through_fog, solid)
