@@ -211,6 +211,17 @@ def test_geometry_is_consistent(volume_and_camera):
         assert (pix.min(0) - 0.51 <= [u, v]).all() and ([u, v] <= pix.max(0) + 0.51).all()
 
 
+def test_voxel_depths_are_the_voxel_centres_depths_in_any_camera(volume_and_camera):
+    volume, other = volume_and_camera
+    g = np.random.default_rng(0)
+    index = np.stack([g.integers(0, n, 40) for n in volume.shape], 1)
+    for camera in _cameras(volume, other):
+        depths = volume.voxel_depths(camera).expand(volume.shape)
+        assert depths.dtype == torch.float32 and depths.shape == volume.shape
+        want = camera.to_camera(volume.world_points(index))[:, 2]
+        np.testing.assert_allclose(depths[tuple(torch.from_numpy(index).T)].numpy(), want, rtol=1e-5)
+
+
 def test_camera_path_looks_at_the_volume(volume_and_camera):
     volume, _ = volume_and_camera
     path = volume.camera_path(5)
