@@ -32,7 +32,7 @@ command_of() {
     kernels_geodesic) echo benchmarks/kernels.py --size paper --device cuda --only geodesic --backend "$backends" \
                            --repeats 3 --warmup 1 --no-memory ;;
     # that field by each line sweep, by passes with and without the x sweeps, and by the frontier (CUDA's default)
-    geodesic_sweeps) echo benchmarks/geodesic_sweeps.py --size paper --device cuda --time-limit 30 --spans 1,2,5 ;;
+    geodesic_sweeps) echo benchmarks/geodesic_sweeps.py --size paper --device cuda --time-limit 30 --spans 5,10,20 ;;
     kernel_tuning) echo benchmarks/kernel_tuning.py --size paper --device cuda ;;
     gradient_conditioning) echo benchmarks/gradient_conditioning.py --device cuda --planes 192 ;;
     maxflow) echo benchmarks/maxflow.py --size 8m,full --energy smooth --device cuda --backend "$backends" ;;
