@@ -213,11 +213,12 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
     fg, bg, inner, neighbour = _folded(cost_fg, cost_bg, edges, decided_fg, undecided, voxels)
     low, high = voxels.amin(0), voxels.amax(0) + 1
     stats["box"] = [(int(a), int(b)) for a, b in zip(low.tolist(), high.tolist(), strict=True)]
-    if int((high - low).prod()) <= PACK_RATIO * n_undecided:
+    grouped = int((high - low).prod()) > PACK_RATIO * n_undecided
+    if grouped:
+        packs = _packs(voxels, neighbour, fg, bg, labels, stats)
+    else:
         moved, dest = torch.arange(n_undecided, device=voxels.device), voxels - low
         packs = [(moved, dest, tuple(int(x) for x in high - low))]
-    else:
-        packs = _packs(voxels, neighbour, fg, bg, labels, stats)
     results = []
     for moved, dest, shape in packs:
         # Padding cells: background (their only capacity runs to the sink), no edges.
@@ -231,7 +232,7 @@ def solve(cost_fg: torch.Tensor, cost_bg: torch.Tensor, edges: torch.Tensor, fix
                                  packed_edges, backend=backend)
         labels[tuple(voxels[moved].T)] = ~result.sink_side[at]
         results.append(result)
-    if len(results) == 1 and "groups" not in stats:
+    if not grouped:
         return labels, results[0], stats
     stats.update(packs=len(results), packed_voxels=sum(r.sink_side.numel() for r in results))
     # The packs' flows and rounds summed; ``sink_side`` the background of the whole grid.
@@ -325,10 +326,10 @@ def _folded(cost_fg, cost_bg, edges, decided_fg, undecided, voxels):
     ``(fg (N,), bg (N,), inner (3, N), neighbour (3, N))``, ``neighbour`` the index of that +neighbour in
     ``voxels`` (−1: none, or decided)."""
     shape = undecided.shape
-    index = torch.full(shape, -1, dtype=torch.int64, device=voxels.device)
     n = len(voxels)
-    index[tuple(voxels.T)] = torch.arange(n, device=voxels.device)
     at = tuple(voxels.T)
+    index = torch.full(shape, -1, dtype=torch.int64, device=voxels.device)
+    index[at] = torch.arange(n, device=voxels.device)
     fg, bg = cost_fg[at].clone(), cost_bg[at].clone()
     inner = torch.zeros((3, n), dtype=edges.dtype, device=edges.device)
     neighbour = torch.full((3, n), -1, dtype=torch.int64, device=voxels.device)
@@ -340,9 +341,10 @@ def _folded(cost_fg, cost_bg, edges, decided_fg, undecided, voxels):
             q = q[inside]
             mine = torch.nonzero(inside).flatten()
             w = edges[axis][tuple((voxels[mine] if step == 1 else q).T)]  # edge p -> p + e_axis, stored at p
-            other = index[tuple(q.T)]
+            there = tuple(q.T)
+            other = index[there]
             decided = other < 0
-            other_fg = decided_fg[tuple(q.T)]
+            other_fg = decided_fg[there]
             fg.index_add_(0, mine, torch.where(decided & ~other_fg, w, 0))  # neighbour bg: fg cuts the edge
             bg.index_add_(0, mine, torch.where(decided & other_fg, w, 0))  # neighbour fg: bg cuts it
             if step == 1:

@@ -188,15 +188,21 @@ def _kernels():
                     ti.atomic_sub(exc[k, j, i], ev - rem)  # exactly ev when everything left
         return n
 
+    @ti.func
+    def lowest_neighbour(res: ti.template(), h: ti.template(), k, j, i) -> ti.i32:
+        """The lowest height among the voxel's neighbours across a residual edge (``INF``: none)."""
+        lowest = INF
+        for d in ti.static(range(6)):
+            if res[d, k, j, i] > 0:  # zero at the grid border: never reads out of bounds
+                lowest = ti.min(lowest, h[k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]])
+        return lowest
+
     @ti.kernel
     def relabel(res: res4, exc: f32, tres: f32, h: i32):
         for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
             hv = h[k, j, i]
             if exc[k, j, i] > 0 and hv < INF and tres[k, j, i] <= 0:
-                lowest = INF
-                for d in ti.static(range(6)):
-                    if res[d, k, j, i] > 0:
-                        lowest = ti.min(lowest, h[k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]])
+                lowest = lowest_neighbour(res, h, k, j, i)
                 if lowest >= hv:  # no admissible edge left
                     h[k, j, i] = ti.min(lowest + 1, INF)
 
@@ -304,11 +310,7 @@ def _kernels():
                                             tail = (tail + 1) % n
                                             size += 1
                         if e > 0:  # no admissible edge left: relabel
-                            lowest = INF
-                            for d in ti.static(range(6)):
-                                if res[d, k, j, i] > 0:
-                                    lowest = ti.min(lowest, h[k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]])
-                            hv = ti.min(lowest + 1, INF)
+                            hv = ti.min(lowest_neighbour(res, h, k, j, i) + 1, INF)
                             if hv > n:  # above every residual distance: cannot reach the sink
                                 hv = INF
                             h[k, j, i] = hv
@@ -359,18 +361,30 @@ def maxflow_grid(source: torch.Tensor, sink: torch.Tensor, edges: torch.Tensor):
     h = torch.empty(shape, dtype=torch.int32, device=dev)
     k["init"](source, sink, edges, res, exc, tres)
     if dev.type == "cpu" and CPU_ALGORITHM == "fifo":
-        n = source.numel()
-        queue = torch.empty(n, dtype=torch.int32)
-        queued = torch.empty(shape, dtype=torch.uint8)
-        state = torch.zeros(3, dtype=torch.int32)
-        k["fifo"](res, exc, tres, h, queue, queued, state, max(1, int(FIFO_RELABEL_SHARE * n)))
-        out = torch.empty(shape, dtype=torch.uint8, device=dev)
-        k["sink_side"](h, out)
-        passes, relabels, discharges = state.tolist()
-        return out.bool(), dict(push_rounds=passes, global_relabels=relabels, discharges=discharges)
+        stats = _fifo(k, res, exc, tres, h)
+    else:
+        stats = _rounds(k, res, exc, tres, h)
+    out = torch.empty(shape, dtype=torch.uint8, device=dev)
+    k["sink_side"](h, out)
+    return out.bool(), stats
+
+
+def _fifo(k, res, exc, tres, h) -> dict:
+    """The serial FIFO solver on the CPU (module docstring); its counters."""
+    n = h.numel()
+    queue = torch.empty(n, dtype=torch.int32)
+    queued = torch.empty(h.shape, dtype=torch.uint8)
+    state = torch.zeros(3, dtype=torch.int32)
+    k["fifo"](res, exc, tres, h, queue, queued, state, max(1, int(FIFO_RELABEL_SHARE * n)))
+    passes, relabels, discharges = state.tolist()
+    return dict(push_rounds=passes, global_relabels=relabels, discharges=discharges)
+
+
+def _rounds(k, res, exc, tres, h) -> dict:
+    """Parallel push / relabel rounds between exact global relabels (module docstring); its counters."""
     # On the GPU a sweep along x would have neighbouring threads stride through memory; z and y
     # sweeps are coalesced and the x neighbours are still relaxed inside every sweep.
-    axes = (0, 1) if dev.type == "cuda" else (0, 1, 2)
+    axes = (0, 1) if h.device.type == "cuda" else (0, 1, 2)
     rounds = global_relabels = sweeps = 0
     while True:
         sweeps += _global_relabel(k, res, tres, h, axes)
@@ -384,6 +398,4 @@ def maxflow_grid(source: torch.Tensor, sink: torch.Tensor, edges: torch.Tensor):
             k["relabel"](res, exc, tres, h)
         if rounds > MAX_ROUNDS:  # pragma: no cover - safety net
             raise RuntimeError(f"maxflow_grid did not converge in {MAX_ROUNDS} rounds")
-    out = torch.empty(shape, dtype=torch.uint8, device=dev)
-    k["sink_side"](h, out)
-    return out.bool(), dict(push_rounds=rounds, global_relabels=global_relabels, bfs_sweeps=sweeps)
+    return dict(push_rounds=rounds, global_relabels=global_relabels, bfs_sweeps=sweeps)
