@@ -52,6 +52,21 @@ def sync(device: str | torch.device) -> None:
         pass
 
 
+def stage_seconds(info: dict[str, Any]) -> dict[str, float]:
+    """A selection's seconds per stage (``info["timings"]``) with the parts of its graph-cut stages beside them
+    (``postprocess.energy``, ``.cut``, ``.connected``: :class:`nvos.select.Selector`'s ``stage_parts``)."""
+    times = dict(info["timings"])
+    for stage, parts in info.get("stage_parts", {}).items():
+        times.update({f"{stage}.{part}": seconds for part, seconds in parts.items()})
+    return times
+
+
+def with_parts(stages: tuple[str, ...], parts: tuple[str, ...] = ("energy", "cut", "connected")) -> tuple[str, ...]:
+    """``stages`` with each graph-cut stage (``postprocess*``) followed by its parts (:func:`stage_seconds`)."""
+    return tuple(name for stage in stages
+                 for name in (stage, *((f"{stage}.{p}" for p in parts) if stage.startswith("postprocess") else ())))
+
+
 def time_fn(fn: Callable[[], Any], device: str, *, warmup: int = 2, repeats: int = 10) -> dict:
     """Median and spread of ``repeats`` synchronised runs of ``fn`` after ``warmup`` runs."""
     return time_interleaved({"fn": fn}, device, warmup=warmup, repeats=repeats)["fn"]

@@ -27,7 +27,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks._common import environment, print_table, sync, write_json  # noqa: E402
+from benchmarks._common import environment, print_table, stage_seconds, sync, with_parts, write_json  # noqa: E402
 from nvos.camera import by_distance  # noqa: E402
 from nvos.corrections import Correction, add_stroke  # noqa: E402
 from nvos.metrics import mask_metrics  # noqa: E402
@@ -35,7 +35,8 @@ from nvos.scribbles import generate_scribbles  # noqa: E402
 from nvos.select import SelectConfig, Selector  # noqa: E402
 from nvos.synthetic import make_scene  # noqa: E402
 
-STAGES = ("lift", "features", "train", "inference", "postprocess", "multiview", "postprocess_multiview", "render")
+STAGES = with_parts(("lift", "features", "train", "inference", "postprocess", "multiview", "postprocess_multiview",
+                     "render"))
 
 
 def timed(selector: Selector, strokes, camera, device: str) -> tuple[dict[str, float], object]:
@@ -46,7 +47,7 @@ def timed(selector: Selector, strokes, camera, device: str) -> tuple[dict[str, f
     t1 = time.perf_counter()
     selection.render(camera, backend=selector.config.backend)  # returns numpy: synchronised
     t2 = time.perf_counter()
-    return {**selection.info["timings"], "render": t2 - t1, "total": t2 - t0}, selection
+    return {**stage_seconds(selection.info), "render": t2 - t1, "total": t2 - t0}, selection
 
 
 def main() -> int:

@@ -70,13 +70,16 @@ def runs(args) -> list[tuple[str, str, float, FitConfig | GridFitConfig | None, 
     """(scene name, spec, scale, fit settings, fit?, volume kind) for every scene asked for.
 
     The scenes in :data:`REAL_SCENES` run unless ``--scenes`` names others; ``--volume`` keeps those of one kind.
-    MPI fits: 32 planes, 300 steps or ``--time-limit`` s on the CPU; 64 planes, 3000 steps or ``--paper-time-limit``
-    s at the paper's size. Grid fits: the ``default`` preset in ``--grid-time-limit`` s on the CPU, the ``paper``
-    preset (512 voxels) in ``--paper-time-limit`` s.
+    MPI fits: 32 planes, 300 steps or ``--time-limit`` s on the CPU (both × ``--upscale``); 64 planes, 3000 steps
+    or ``--paper-time-limit`` s at the paper's size. Grid fits: the ``default`` preset in ``--grid-time-limit`` s
+    on the CPU, the ``paper`` preset (512 voxels) in ``--paper-time-limit`` s.
     """
     out = []
+    k = args.upscale
+    if not k > 0:
+        raise SystemExit(f"--upscale must be > 0, got {k}")
     mpi_fit = (FitConfig(planes=64, steps=3000, time_limit=args.paper_time_limit) if args.paper
-               else FitConfig(planes=32, steps=300, time_limit=args.time_limit))
+               else FitConfig(planes=32, steps=round(300 * k), time_limit=args.time_limit * k))
     grid_fit = (GridFitConfig(preset="paper", time_limit=args.paper_time_limit) if args.paper
                 else GridFitConfig(time_limit=args.grid_time_limit))
     for name, (folder, cpu_scale, paper_scale, extra, kind) in REAL_SCENES.items():
@@ -89,7 +92,7 @@ def runs(args) -> list[tuple[str, str, float, FitConfig | GridFitConfig | None, 
             print(f"skipped {name}: {folder} is absent")
             continue
         fit = replace(grid_fit if kind == "grid" else mpi_fit, **extra)
-        out.append((name, str(folder), paper_scale if args.paper else cpu_scale, fit, True, kind))
+        out.append((name, str(folder), paper_scale if args.paper else cpu_scale * k, fit, True, kind))
     if args.synthetic:
         named = [n for n in args.scenes.split(",") if n.split("_")[0] in SYNTHETIC]  # e.g. easy_fitted: only those
         for preset in SYNTHETIC:
@@ -113,6 +116,9 @@ def scene_options(p: argparse.ArgumentParser, out: str) -> None:
     p.add_argument("--paper", action="store_true", help="the paper's size (64 planes, 3000 steps; DTU 800x600, "
                                                         "statue 504x378: its masks' size; GPU)")
     p.add_argument("--time-limit", type=float, default=150.0, help="seconds of fitting per real capture (CPU)")
+    p.add_argument("--upscale", type=float, default=1.0,
+                   help="the real captures at this many times their CPU scale, with their MPI fits' steps and "
+                        "--time-limit as many times longer (2: statue 252x189, DTU 400x300)")
     p.add_argument("--paper-time-limit", type=float, default=240.0, help="seconds of fitting per capture, --paper")
     p.add_argument("--synthetic-time-limit", type=float, default=120.0, help="seconds of fitting per preset")
     p.add_argument("--grid-time-limit", type=float, default=300.0, help="seconds of fitting per grid (CPU)")

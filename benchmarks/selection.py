@@ -36,14 +36,14 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks._common import environment, print_table, sync, write_json  # noqa: E402
+from benchmarks._common import environment, print_table, stage_seconds, sync, with_parts, write_json  # noqa: E402
 from nvos.metrics import mask_metrics  # noqa: E402
 from nvos.postprocess import PostprocessConfig  # noqa: E402
 from nvos.scribbles import generate_scribbles  # noqa: E402
 from nvos.select import SelectConfig, select  # noqa: E402
 from nvos.synthetic import make_scene  # noqa: E402
 
-STAGES = ("lift", "features", "train", "inference", "postprocess", "render")
+STAGES = with_parts(("lift", "features", "train", "inference", "postprocess", "render"))
 
 
 def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, device: str):
@@ -57,7 +57,7 @@ def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, 
     t1 = time.perf_counter()
     mask, _ = selection.render(scene.cameras[test], backend=config.backend)  # returns numpy: synchronised
     t2 = time.perf_counter()
-    times = dict(selection.info["timings"])
+    times = stage_seconds(selection.info)
     times["render"] = t2 - t1
     times["update"] = t2 - t0
     iou = mask_metrics(mask, scene.object_mask(test))["iou"]

@@ -61,6 +61,7 @@ from .camera import Camera, plane_homography
 from .config import option
 from .metrics import psnr, ssim
 from .scene import Scene
+from .timing import synchronize
 from .volumes import MPI, Volume, disparity_depths
 from .volumes.base import combine_basis
 
@@ -530,7 +531,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         color = torch.full((3, config.planes, *hw), 0.5, device=device)
     model = _Model(alpha, color, terms)
     del alpha, color
-    _sync(device)
+    synchronize(device)
     timings["sweep"] = time.perf_counter() - t
 
     history: list[tuple[int, int, float, float]] = []
@@ -588,7 +589,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
                                     f"PSNR {score:.2f} dB")
         del opt
     bar.close()
-    _sync(device)
+    synchronize(device)
     timings["optimise"] = time.perf_counter() - t_opt
 
     t = time.perf_counter()
@@ -626,11 +627,6 @@ def score_views(volume: Volume, scene: Scene, views: list[int], *, backend: str 
         scores[1][name] = ssim(image, scene.images[i])
         scores[2][name] = volume.fog_share(scene.cameras[i], backend=backend)
     return scores
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 @torch.no_grad()

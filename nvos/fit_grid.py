@@ -62,6 +62,7 @@ from .config import option
 from .fit import FitBudget, FitResult, fit_views, resolve_budget, score_views
 from .metrics import psnr
 from .scene import Scene
+from .timing import synchronize
 from .volumes import Grid
 from .volumes.grid import view_colour
 
@@ -473,7 +474,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
         raise ValueError(f"no voxel of the box lo={lo.tolist()}, hi={hi.tolist()} is seen by {config.min_views} "
                          "training cameras; pass another --box or lower --min-views")
     rays = _Rays(scene, train, device, config.seed)
-    _sync(device)
+    synchronize(device)
     timings["load"] = time.perf_counter() - t0
 
     history: list[tuple[int, int, float, float]] = []
@@ -518,7 +519,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     bar.close()
     while level < len(fractions):  # the budget ran out early: the result still has the final resolution
         level = _next_level(model, shapes, level, train_cams, config, device)
-    _sync(device)
+    synchronize(device)
     timings["optimise"] = time.perf_counter() - t_opt
 
     t = time.perf_counter()
@@ -564,11 +565,6 @@ def _next_level(model: _GridModel, shapes, level: int, cameras: list[Camera], co
 def _psnr(grid: Grid, scene: Scene, view: int, backend: str | None) -> float:
     image = grid.render(scene.cameras[view], backend=backend)[0].clamp(0, 1)
     return psnr(image.cpu().numpy().transpose(1, 2, 0), scene.images[view])
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def grid_options() -> list[str]:

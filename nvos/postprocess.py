@@ -49,6 +49,7 @@ distance in ``v_IBR`` from voxel p to the nearest foreground scribble voxel.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,7 @@ import nvos_kernels as nk
 
 from .config import option
 from .selection import Lifted, Selection
+from .timing import synchronize
 from .volumes import Volume
 
 #: the paper's energy as changes to :class:`PostprocessConfig`: the pull fades with distance only, λ 4 % of the width
@@ -147,7 +149,6 @@ def contrast_lengths(volume: Volume, features: torch.Tensor) -> torch.Tensor:
     for axis, squared in _neighbour_differences(features):
         lengths[axis].narrow(axis, 0, squared.shape[axis]).copy_(squared.sqrt())
     return lengths
-
 
 
 def incident_weight(edges: torch.Tensor) -> torch.Tensor:
@@ -554,7 +555,10 @@ def graph_cut_baseline(volume: Volume, lifted: Lifted, config: PostprocessConfig
 
 def _minimise(terms: EnergyTerms, lifted, unary_fg, unary_bg, probability, fixed_bg, info):
     config, backend = terms.config, terms.backend
+    t0 = time.perf_counter()
     cost_fg, cost_bg, edges = terms.costs(lifted, unary_fg, unary_bg)
+    synchronize(cost_fg.device)
+    t1 = time.perf_counter()
     if config.downsample <= 1 and config.planes <= 0:
         labels, result, stats = solve(cost_fg, cost_bg, edges, fixed_bg, backend=backend)
     else:
@@ -569,7 +573,10 @@ def _minimise(terms: EnergyTerms, lifted, unary_fg, unary_bg, probability, fixed
         labels, result, stats = _solve_reduced(cost_fg, cost_bg, edges_fn, probability, config, backend)
         if fixed_bg is not None:
             labels &= ~fixed_bg
+    synchronize(labels.device)
     info["graph_cut"] = dict(stats, flow=None if result is None else result.flow,
                              push_rounds=0 if result is None else result.push_rounds,
-                             global_relabels=0 if result is None else result.global_relabels)
+                             global_relabels=0 if result is None else result.global_relabels,
+                             seconds={"energy": t1 - t0, "cut": time.perf_counter() - t1})
     return labels
+

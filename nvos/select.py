@@ -46,6 +46,7 @@ from .multiview import multiview_votes, refinement_photos
 from .postprocess import EnergyTerms, PostprocessConfig, connected_to_seeds, refine
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
+from .timing import synchronize
 from .volumes import LIFT_RULES, RenderingOperator, Volume
 
 __all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "Selector", "Strokes", "lift",
@@ -336,8 +337,7 @@ class Selector:
         stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
 
         def stage(name: str, t0: float) -> float:
-            if volume.device.type == "cuda":
-                torch.cuda.synchronize(volume.device)  # stage times must include the GPU's work
+            synchronize(volume.device)
             timings[name] = time.perf_counter() - t0
             stages.set_postfix_str(name)
             stages.update(1)
@@ -394,15 +394,20 @@ class Selector:
         )
         selection = Selection(volume, probability, probability > 0.5, info, strokes=strokes)
 
-        def clean(solid: torch.Tensor | None) -> None:  # the graph cut, then only what the fg strokes reach
+        def clean(solid: torch.Tensor | None, name: str) -> None:  # the graph cut, then what the fg strokes reach
+            parts: dict[str, float] = {}
             if config.postprocess:
                 selection.labels = refine(selection, lifted, fixed_bg=self.empty, terms=self.terms)
+                parts.update(info["graph_cut"]["seconds"])  # the energy's terms, the cut
             if config.connected:
+                t0 = time.perf_counter()
                 selection.labels = connected_to_seeds(selection.labels, lifted.foreground, solid,
                                                       config.connected_grow)
+                parts["connected"] = time.perf_counter() - t0
+            info.setdefault("stage_parts", {})[name] = parts
 
         if cleans:
-            clean(self.solid)
+            clean(self.solid, "postprocess")
             t = stage("postprocess", t)
         if config.postprocess:
             info["postprocess"] = asdict(self.postprocess_config)
@@ -419,7 +424,7 @@ class Selector:
                                  "agreement": refine_agreement(config, volume)}
             t = stage("multiview", t)
             if cleans:
-                clean(None)  # the votes put the label where the photos show it: through any voxel
+                clean(None, "postprocess_multiview")  # the votes put the label where the photos show it
                 t = stage("postprocess_multiview", t)
         stages.close()
         info["selected_voxels"] = int(selection.labels.sum())

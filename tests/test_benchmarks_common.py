@@ -71,6 +71,20 @@ def test_real_eval_runs_dtu_in_an_mpi_and_in_a_grid(tmp_path):
     mpis = runs("--volume", "mpi", "--synthetic")
     assert "dtu_scan24_grid" not in mpis and set(mpis) >= {"statue", "dtu_scan24", "easy_exact", "easy_fitted"}
     assert {kind for _, _, kind in mpis.values()} == {"mpi"}
+    twice = runs("--upscale", "2", "--volume", "mpi")
+    assert twice["statue"][0] == 0.5 and twice["dtu_scan24"][0] == 0.25
+    assert twice["statue"][1].steps == 600 and twice["statue"][1].time_limit == 300
+    with pytest.raises(SystemExit, match="--upscale must be > 0"):
+        runs("--upscale", "0")
+
+
+def test_stage_seconds_puts_the_graph_cut_parts_beside_their_stage():
+    info = {"timings": {"lift": 0.1, "postprocess": 2.0},
+            "stage_parts": {"postprocess": {"energy": 1.5, "cut": 0.4, "connected": 0.1}}}
+    assert _common.stage_seconds(info) == {"lift": 0.1, "postprocess": 2.0, "postprocess.energy": 1.5,
+                                           "postprocess.cut": 0.4, "postprocess.connected": 0.1}
+    assert _common.with_parts(("lift", "postprocess", "render")) == (
+        "lift", "postprocess", "postprocess.energy", "postprocess.cut", "postprocess.connected", "render")
 
 
 def test_parse_variant_reads_settings_of_several_dataclasses():

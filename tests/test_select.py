@@ -146,6 +146,18 @@ def test_selection_on_tiny_scene_renders_the_target(scene, scribbles, tmp_path):
                        sel.render(scene.cameras[scene.test], backend="torch")[0])
 
 
+def test_graph_cut_stages_report_their_parts(scene, scribbles):
+    """Each graph-cut stage's seconds split into the energy's terms, the cut and the connectivity, within the stage."""
+    photos = scene.photos(without=scene.test)
+    sel = Selector(scene.gt_volume, SelectConfig(backend="torch", progress=False, max_steps=50, refine_views=2),
+                   photos=photos).select(scribbles, scene.cameras[scene.reference])
+    timings, parts = sel.info["timings"], sel.info["stage_parts"]
+    assert set(parts) == {"postprocess", "postprocess_multiview"}
+    for stage, split in parts.items():
+        assert set(split) == {"energy", "cut", "connected"} and min(split.values()) >= 0
+        assert sum(split.values()) <= timings[stage]
+
+
 def test_occluders_hide_the_mask(scene):
     # Select exactly the target's voxels: the rendered mask equals the visible-object mask,
     # occluded parts excluded (the transmittance is the whole scene's).
