@@ -167,22 +167,21 @@ class MPI(Volume):
         if self.is_reference(camera):  # the reference rays run along the plane axis: one voxel per sample
             voxel = (plane * hp + v + self.offset) * wp + u + self.offset
             return RenderingOperator(camera, self.shape, pixel, voxel, weight)
-        H = self.H_mpi_from_cam(camera).double()[plane]  # (N, 3, 3)
-        p = H @ torch.stack([u.double(), v.double(), torch.ones_like(u, dtype=torch.float64)], 1).unsqueeze(-1)
-        z = p[:, 2, 0]
-        x, y = p[:, 0, 0] / z, p[:, 1, 0] / z
+        H = self.H_mpi_from_cam(camera).double()  # (D, 3, 3)
+        ud, vd = u.double(), v.double()
+        x, y, z = (H[:, r, 0][plane] * ud + H[:, r, 1][plane] * vd + H[:, r, 2][plane] for r in range(3))
+        x, y = x / z, y / z
         # Valid samples only, as the composite samples: 0 <= x <= W'-1, 0 <= y <= H'-1, in front of the camera.
         valid = (z > 0) & (x >= 0) & (x <= wp - 1) & (y >= 0) & (y <= hp - 1)
         plane, pixel, weight, x, y = plane[valid], pixel[valid], weight[valid], x[valid], y[valid]
         x0, y0 = x.floor().long(), y.floor().long()
         fx, fy = (x - x0).to(weight.dtype), (y - y0).to(weight.dtype)
-        pixels, voxels, weights_ = [], [], []
-        for dy, dx, b in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
-            keep = (y0 + dy < hp) & (x0 + dx < wp) & (b * weight > min_weight)  # neighbours outside: zero
-            pixels.append(pixel[keep])
-            voxels.append((plane[keep] * hp + y0[keep] + dy) * wp + x0[keep] + dx)
-            weights_.append((b * weight)[keep])
-        return RenderingOperator(camera, self.shape, torch.cat(pixels), torch.cat(voxels), torch.cat(weights_))
+        # The four bilinear taps, one row each: (0, 0), (0, 1), (1, 0), (1, 1).
+        dy, dx = (torch.tensor(d, device=x0.device).view(4, 1) for d in ((0, 0, 1, 1), (0, 1, 0, 1)))
+        tap = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx]) * weight
+        keep = (y0 + dy < hp) & (x0 + dx < wp) & (tap > min_weight)  # neighbours outside: zero
+        voxel = (plane * hp + y0 + dy) * wp + x0 + dx
+        return RenderingOperator(camera, self.shape, pixel.expand(4, -1)[keep], voxel[keep], tap[keep])
 
     def surface_planes(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
                        *, backend: str | None = None) -> torch.Tensor:
