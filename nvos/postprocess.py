@@ -492,39 +492,63 @@ def refine(selection: Selection, lifted: Lifted, config: PostprocessConfig | Non
 
 
 def connected_to_seeds(labels: torch.Tensor, seeds: torch.Tensor, solid: torch.Tensor | None = None,
-                       grow: int = 0) -> torch.Tensor:
+                       grow: int = 0, *, backend: str | None = None) -> torch.Tensor:
     """(*shape) bool: ``labels`` restricted to their 6-connected components that hold a seed voxel
     (``seeds`` (N, 3) indices, e.g. the foreground strokes'): a part of the selection that no stroke
-    reaches through selected voxels — a look-alike elsewhere in the scene — is dropped. Labelled on the
-    CPU within the selection's bounding box.
+    reaches through selected voxels — a look-alike elsewhere in the scene — is dropped. Found within the
+    selection's bounding box on the labels' device (:func:`nvos_kernels.reached_from_seeds`).
 
     ``solid`` (*shape) bool, optional: only these voxels join parts (a fitted volume's content, not the
     faint fog it leaves between objects, which would join everything): the components are those of the
     selected solid voxels, and a selected voxel that is not solid stays when it lies within ``grow``
     6-steps (through selected voxels) of a kept component. When no seed is solid, ``solid`` is ignored.
     """
-    from scipy import ndimage
-
     if not labels.any() or len(seeds) == 0:
         return torch.zeros_like(labels)
-    if solid is not None:
-        core = connected_to_seeds(labels & solid, seeds)
-        if core.any():
-            if grow <= 0:
-                return core
-            six = ndimage.generate_binary_structure(3, 1)
-            kept = ndimage.binary_dilation(core.cpu().numpy(), six, iterations=grow, mask=labels.cpu().numpy())
-            return torch.from_numpy(kept).to(labels.device)
     nz = [torch.nonzero(labels.any(dim=dims)).flatten() for dims in ((1, 2), (0, 2), (0, 1))]
     box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in nz)
-    components, _ = ndimage.label(labels[box].cpu().numpy())
     start = torch.tensor([b.start for b in box], device=seeds.device)
     stop = torch.tensor([b.stop for b in box], device=seeds.device)
     inside = seeds[((seeds >= start) & (seeds < stop)).all(1)] - start
-    keep = np.unique(components[tuple(inside.cpu().numpy().T)])
+    selected = labels[box]
+    marks = torch.zeros_like(selected)
+    marks[tuple(inside.to(selected.device).T)] = True
+    kept = None
+    if solid is not None:
+        core = _reached(selected & solid[box], marks, backend)
+        if core.any():
+            kept = core if grow <= 0 else _grown(core, grow, selected)
+    if kept is None:
+        kept = _reached(selected, marks, backend)
     out = torch.zeros_like(labels)
-    out[box] = torch.from_numpy(np.isin(components, keep[keep > 0])).to(labels.device)
+    out[box] = kept
     return out
+
+
+def _reached(mask: torch.Tensor, seeds: torch.Tensor, backend: str | None) -> torch.Tensor:
+    """The components of ``mask`` holding a ``seeds`` voxel: on a GPU by :func:`nvos_kernels.reached_from_seeds`
+    (nothing leaves the device: copying a paper-size selection to the host and labelling it there took 4.4 s of a
+    5.1 s graph-cut stage on an H200), on the CPU by SciPy's labelling (2-4x faster there than the work list)."""
+    if mask.device.type != "cpu":
+        return nk.reached_from_seeds(mask, seeds, backend=backend)
+    from scipy import ndimage
+
+    components, _ = ndimage.label(mask.numpy())
+    keep = np.unique(components[seeds.numpy()])
+    return torch.from_numpy(np.isin(components, keep[keep > 0]))
+
+
+def _grown(core: torch.Tensor, steps: int, within: torch.Tensor) -> torch.Tensor:
+    """``core`` grown by ``steps`` 6-neighbour steps through ``within`` (which holds it)."""
+    for _ in range(steps):
+        grown = core.clone()
+        for axis in range(3):
+            n = core.shape[axis]
+            if n > 1:
+                grown.narrow(axis, 1, n - 1).logical_or_(core.narrow(axis, 0, n - 1))
+                grown.narrow(axis, 0, n - 1).logical_or_(core.narrow(axis, 1, n - 1))
+        core = grown & within
+    return core
 
 
 def graph_cut_baseline(volume: Volume, lifted: Lifted, config: PostprocessConfig | None = None,

@@ -402,7 +402,7 @@ class Selector:
             if config.connected:
                 t0 = time.perf_counter()
                 selection.labels = connected_to_seeds(selection.labels, lifted.foreground, solid,
-                                                      config.connected_grow)
+                                                      config.connected_grow, backend=config.backend)
                 parts["connected"] = time.perf_counter() - t0
             info.setdefault("stage_parts", {})[name] = parts
 

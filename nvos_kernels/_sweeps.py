@@ -96,6 +96,12 @@ def lowering_voxels(d: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     return torch.nonzero(active.view(-1)).flatten().to(torch.int32)
 
 
+def finite_lengths(lengths: torch.Tensor) -> tuple[float, float]:
+    """The longest and the mean edge length, over the edges that exist (+inf: none; 0, 0 without any)."""
+    finite = lengths[torch.isfinite(lengths)]
+    return (float(finite.max()), float(finite.mean())) if finite.numel() else (0.0, 0.0)
+
+
 def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.Tensor], int, float, int]:
     """The work list's state over the field ``d`` (Z, Y, X): ``(arrays, count, width, first)`` —
     ``arrays`` = [the flat int32 indices of the voxels with a neighbour they can lower (``count`` of
@@ -107,7 +113,7 @@ def worklist_start(d: torch.Tensor, lengths: torch.Tensor) -> tuple[list[torch.T
     entries = ENTRIES_PER_VOXEL * d.numel() + 16
     links = torch.arange(1, entries + 1, dtype=torch.int32, device=d.device)
     links[-1] = -1
-    width = max(float(lengths.max()) / (BUCKETS - 2), 1e-30) if lengths.numel() else 1.0
+    width = max(finite_lengths(lengths)[0] / (BUCKETS - 2), 1e-30)
     first = int(float(d.view(-1)[start.long()].min()) / width) if len(start) else 0
     arrays = [start, torch.empty(entries, dtype=torch.int32, device=d.device),
               torch.empty(entries, dtype=torch.float32, device=d.device), links,
@@ -144,8 +150,8 @@ class Frontier:
         self.far_marks = torch.zeros(n, dtype=torch.int32, device=device)
         # at least a sixteenth of the longest edge (a few long edges among zeros would make epochs without
         # end); no bound at all when every edge is 0
-        longest = float(lengths.max()) if lengths.numel() else 0.0
-        self.span = max(FRONTIER_SPAN * float(lengths.mean()) if lengths.numel() else 0.0, longest / 16) or math.inf
+        longest, mean = finite_lengths(lengths)
+        self.span = max(FRONTIER_SPAN * mean, longest / 16) or math.inf
         self.bound = self.lowest(start) + self.span
         self.epoch = 1
         self.rounds = 0

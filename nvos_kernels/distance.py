@@ -103,7 +103,8 @@ def geodesic_to_seeds(
 
     ``G[p] = min over 6-connected paths p → seed of the sum of the lengths of the edges crossed``,
     where ``lengths[a, k, j, i] ≥ 0`` is the length of the edge from voxel ``(k, j, i)`` to its +
-    neighbour along axis ``a`` (0 = Z, 1 = Y, 2 = X; the last slice along ``a`` is unused). The kernel
+    neighbour along axis ``a`` (0 = Z, 1 = Y, 2 = X; the last slice along ``a`` is unused; ``+inf``: no edge, so
+    lengths of 0 and ``+inf`` make the field 0 exactly on what the seeds reach, :func:`reached_from_seeds`). The kernel
     backends compute it exactly from the voxels that can lower a neighbour — on the CPU a serial work
     list in distance order, on CUDA rounds of parallel relaxation (``nvos_kernels._sweeps``) — the
     tolerance and passes unused; for grids of 2³¹ voxels or more, and in the torch twin, by passes of
@@ -113,7 +114,7 @@ def geodesic_to_seeds(
 
     Args:
         seeds: (Z, Y, X) bool, True at seed voxels.
-        lengths: (3, Z, Y, X) float32 non-negative finite edge lengths.
+        lengths: (3, Z, Y, X) float32 non-negative edge lengths (``+inf``: no edge).
         max_passes: most passes (≥ 1).
         tolerance: stop once a pass lowers no distance by more than this (≥ 0, in the lengths' units).
         initial: (Z, Y, X) float32 distances to start from: this function's result for a subset of ``seeds``
@@ -143,8 +144,8 @@ def geodesic_to_seeds(
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
     if seeds.numel() == 0:
         return torch.zeros(seeds.shape, dtype=torch.float32, device=seeds.device)
-    if not bool(torch.isfinite(lengths).all()) or bool((lengths < 0).any()):
-        raise ValueError("lengths must be finite and non-negative")
+    if bool(torch.isnan(lengths).any()) or bool((lengths < 0).any()):
+        raise ValueError("lengths must be non-negative (+inf: no edge), without NaN")
     if not bool(seeds.any()):
         return torch.full(seeds.shape, float("inf"), dtype=torch.float32, device=seeds.device)
     start = torch.where(seeds, 0.0, float("inf"))
@@ -160,4 +161,40 @@ def geodesic_to_seeds(
                                                               float(tolerance))
 
 
-__all__ = ["distance_to_seeds", "geodesic_to_seeds"]
+def reached_from_seeds(mask: torch.Tensor, seeds: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
+    """The voxels of ``mask`` joined to a seed voxel of ``mask`` by 6-connected steps through ``mask``: the
+    connected components of ``mask`` that hold a seed.
+
+    :func:`geodesic_to_seeds` over edges of length 0 between two voxels of ``mask`` and none (``+inf``) elsewhere:
+    the frontier (CUDA) and the work list (CPU) visit only what is reached, and the field stays on the device.
+
+    Args:
+        mask: (Z, Y, X) bool.
+        seeds: (Z, Y, X) bool; seeds outside ``mask`` reach nothing.
+        backend: :func:`geodesic_to_seeds`'s.
+
+    Returns:
+        (Z, Y, X) bool, within ``mask``.
+
+    Example:
+        >>> m = torch.tensor([[[True, True, False, True]]])
+        >>> s = torch.tensor([[[True, False, False, False]]])
+        >>> reached_from_seeds(m, s, backend="torch").flatten().tolist()
+        [True, True, False, False]
+    """
+    mask, seeds = _seeds(mask), _seeds(seeds)
+    if mask.shape != seeds.shape:
+        raise ValueError(f"seeds {tuple(seeds.shape)} must have the shape of mask {tuple(mask.shape)}")
+    check.same_device(mask=mask, seeds=seeds)
+    lengths = torch.full((3, *mask.shape), float("inf"), dtype=torch.float32, device=mask.device)
+    for axis in range(3):
+        n = mask.shape[axis]
+        if n > 1:
+            both = mask.narrow(axis, 0, n - 1) & mask.narrow(axis, 1, n - 1)
+            lengths[axis].narrow(axis, 0, n - 1).masked_fill_(both, 0.0)
+    # each pass of the torch twin's sweeps reaches at least one more voxel until none is left
+    field = geodesic_to_seeds(seeds & mask, lengths, max_passes=max(1, mask.numel()), backend=backend)
+    return field == 0
+
+
+__all__ = ["distance_to_seeds", "geodesic_to_seeds", "reached_from_seeds"]

@@ -1,5 +1,6 @@
 """nvos_kernels.distance_to_seeds against scipy's EDT (uniform spacing) and brute force (irregular);
-nvos_kernels.geodesic_to_seeds against Dijkstra on the 6-connected grid.
+nvos_kernels.geodesic_to_seeds against Dijkstra on the 6-connected grid (edges of length +inf: none);
+nvos_kernels.reached_from_seeds against scipy's connected components.
 
 Backends come from the shared ``backend`` fixture of ``tests/conftest.py`` (skipped there).
 """
@@ -12,7 +13,7 @@ import pytest
 import torch
 from conftest import assert_close, requires
 
-from nvos_kernels import distance_to_seeds, geodesic_to_seeds
+from nvos_kernels import distance_to_seeds, geodesic_to_seeds, reached_from_seeds
 
 pytestmark = pytest.mark.family("distance")
 TWINNED = ["torch", "taichi"]
@@ -252,6 +253,48 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
                  _dijkstra(earlier, flat))
 
 
+@pytest.mark.parametrize("backend_name", ["taichi", "warp"])
+@pytest.mark.parametrize("sweep", ["worklist", "frontier", "raster", "lines"])
+def test_geodesic_edges_of_infinite_length_are_no_edges(backend_name, sweep):
+    """Every order of every kernel backend with a third of the edges absent (+inf): Dijkstra's distances, inf
+    where no path is left; the work list's buckets and the frontier's span come from the finite edges."""
+    requires(backend_name, "distance")
+    import importlib
+
+    module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
+    g = torch.Generator().manual_seed(21)
+    lengths = torch.rand((3, 5, 8, 9), generator=g) ** 4 * 10
+    lengths[torch.rand(lengths.shape, generator=g) < 0.35] = float("inf")
+    seeds = _seeds((5, 8, 9), 22, p=0.01)
+    seeds[0, 0, 0] = True
+    got = module.geodesic_to_seeds(torch.where(seeds, 0.0, float("inf")), lengths, 500, 0.0, sweep=sweep)
+    want = _dijkstra(seeds, lengths)
+    assert bool(torch.isinf(want).any()) and bool(torch.isfinite(want).sum() > 20)  # cut off and reached both
+    assert torch.equal(torch.isinf(got), torch.isinf(want))
+    assert_close(got[torch.isfinite(want)], want[torch.isfinite(want)])
+
+
+@pytest.mark.parametrize("shape, p", [((6, 7, 8), 0.55), ((9, 12, 10), 0.4), ((1, 1, 9), 0.7)])
+def test_reached_from_seeds_is_the_components_holding_a_seed(shape, p, backend):
+    """Against scipy's 6-connected components: a component with a seed inside the mask is kept whole, one with
+    none is dropped, a seed outside the mask reaches nothing."""
+    from scipy import ndimage
+
+    g = torch.Generator().manual_seed(31)
+    mask = torch.rand(shape, generator=g) < p
+    seeds = torch.rand(shape, generator=g) < 0.02
+    seeds.view(-1)[0] = True
+    components, _ = ndimage.label(mask.numpy())
+    keep = torch.from_numpy(components[(seeds & mask).numpy()])
+    want = torch.isin(torch.from_numpy(components), keep[keep > 0])
+    got = reached_from_seeds(mask, seeds, backend=backend)
+    assert got.dtype == torch.bool and torch.equal(got, want)
+    assert 0 < int(got.sum()) < int(mask.sum()) or shape == (1, 1, 9)
+    assert not reached_from_seeds(mask, torch.zeros_like(mask), backend=backend).any()
+    with pytest.raises(ValueError, match="must have the shape of mask"):
+        reached_from_seeds(mask, seeds[..., :-1], backend=backend)
+
+
 def test_geodesic_passes_are_an_upper_bound_when_they_run_out(backend):
     """A serpentine corridor turns more often than one pass's octant orders can follow: one pass cannot finish,
     and what it returns is never too short — the passes of the torch twin and of the kernel backends' raster
@@ -324,8 +367,8 @@ def test_geodesic_docstring_example():
         (None, torch.ones(3, 2, 3), {}, r"lengths must be \(3, Z, Y, X\), got shape \(3, 2, 3\)"),
         (None, torch.ones(3, 2, 3, 5), {}, r"lengths must be \(3, Z, Y, X\) = \(3, 2, 3, 4\) for seeds \(2, 3, 4\)"),
         (None, torch.ones(3, 2, 3, 4, dtype=torch.float64), {}, r"lengths must have dtype in \(float32\)"),
-        (None, -torch.ones(3, 2, 3, 4), {}, r"lengths must be finite and non-negative"),
-        (None, torch.full((3, 2, 3, 4), float("nan")), {}, r"lengths must be finite and non-negative"),
+        (None, -torch.ones(3, 2, 3, 4), {}, r"lengths must be non-negative \(\+inf: no edge\), without NaN"),
+        (None, torch.full((3, 2, 3, 4), float("nan")), {}, r"lengths must be non-negative \(\+inf: no edge\)"),
         (None, None, {"max_passes": 0}, r"max_passes must be an int >= 1, got 0"),
         (None, None, {"tolerance": -1.0}, r"tolerance must be a finite number >= 0, got -1.0"),
         (torch.ones(2, 3, 4), None, {}, r"seeds must have dtype bool, got float32"),
