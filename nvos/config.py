@@ -15,27 +15,32 @@ def option(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse
     return field(default=default, metadata={"help": help})
 
 
-def add_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
-    """Add one ``--flag`` per field of dataclass ``cls`` (booleans get ``--x/--no-x``)."""
+def add_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (), prefix: str = "") -> None:
+    """Add one ``--flag`` per field of dataclass ``cls`` (booleans get ``--x/--no-x``); ``prefix`` (e.g.
+    ``"energy_"``) goes before each field's name, in the flag and in its attribute, for a dataclass whose
+    field names others use too."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
-        flag = "--" + f.name.replace("_", "-")
+        dest = prefix + f.name
+        flag = "--" + dest.replace("_", "-")
         help_text = f.metadata.get("help", "")
         kind = hints[f.name]
         if kind is bool:
-            parser.add_argument(flag, default=f.default, action=argparse.BooleanOptionalAction, help=help_text)
+            parser.add_argument(flag, default=f.default, action=argparse.BooleanOptionalAction, dest=dest,
+                                help=help_text)
             continue
         base = _base_type(kind)
-        parser.add_argument(flag, type=base, default=f.default, dest=f.name,
+        parser.add_argument(flag, type=base, default=f.default, dest=dest,
                             help=f"{help_text} (default: {f.default})")
 
 
-def from_args(cls: type, args: argparse.Namespace) -> Any:
-    """Build dataclass ``cls`` from the parsed flags that name its fields."""
+def from_args(cls: type, args: argparse.Namespace, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from the parsed flags that name its fields (after ``prefix``: :func:`add_options`)."""
     names = {f.name for f in dataclasses.fields(cls)}
-    return cls(**{k: v for k, v in vars(args).items() if k in names})
+    given = vars(args)
+    return cls(**{name: given[prefix + name] for name in names if prefix + name in given})
 
 
 def _base_type(kind: Any) -> Any:

@@ -13,6 +13,7 @@ from .config import option
 from .io_utils import write_json, write_png
 from .metrics import cutout_metrics, mask_metrics
 from .mvs import MVSConfig, features_with_mvs
+from .postprocess import PostprocessConfig, add_energy_options, energy_from_args
 from .scribbles import draw_scribbles, generate_scribbles, write_scribbles
 from .select import SelectConfig, Selection, select
 from .synthetic import PRESETS, SIZES, make_scene
@@ -51,7 +52,8 @@ def write_view_pictures(out: Path, prefix: str, image, gt_mask, mask, cutout) ->
 
 
 def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
-             mvs_config: MVSConfig | None = None) -> dict[str, Any]:
+             mvs_config: MVSConfig | None = None,
+             postprocess_config: PostprocessConfig | None = None) -> dict[str, Any]:
     """Generate the scene, scribble on the reference view, select in its exact volume (an MPI, or
     ``orbit``'s grid), score the test view, write files.
 
@@ -74,7 +76,7 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
                                                 scene.images, scene.cameras, ref, backend=select_config.backend)
     select_config = replace(select_config, features=features)
     selection = select(volume, scribbles, scene.cameras[ref], select_config, mvs=mvs,
-                       photos=scene.photos(without=test))
+                       photos=scene.photos(without=test), postprocess_config=postprocess_config)
     metrics, mask, cutout = evaluate_view(selection, scene.images[test], scene.object_mask(test), scene.cameras[test],
                                           backend=select_config.backend)
     ref_metrics, ref_mask, ref_cutout = evaluate_view(selection, scene.images[ref], scene.object_mask(ref),
@@ -112,9 +114,11 @@ def register(subparsers) -> None:
     add_options(p, DemoConfig)
     add_options(p, SelectConfig)
     add_options(p, MVSConfig)
+    add_energy_options(p)
 
     def run(args) -> int:
-        result = run_demo(from_args(DemoConfig, args), from_args(SelectConfig, args), from_args(MVSConfig, args))
+        result = run_demo(from_args(DemoConfig, args), from_args(SelectConfig, args), from_args(MVSConfig, args),
+                          energy_from_args(args))
         print(f"preset {result['preset']}: test view {result['test_view']['name']}  IoU {result['iou']:.3f}  "
               f"Acc {result['acc']:.3f}  PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  "
               f"({result['timings']['total']:.1f} s)")

@@ -52,7 +52,7 @@ from .features import parse_features
 from .io import SYNTHETIC_PREFIX, open_scene, scene_masks
 from .io_utils import write_json, write_png
 from .mvs import MVSConfig, features_with_mvs
-from .postprocess import PostprocessConfig
+from .postprocess import PostprocessConfig, add_energy_options, energy_from_args
 from .scene import Scene
 from .scribbles import Scribbles, draw_scribbles, generate_scribbles, read_scribble_folder, write_scribbles
 from .select import SelectConfig, Selection, Selector
@@ -287,7 +287,8 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
         "features": list(parse_features(select_config.features)) if "ours" in methods else None, **mvs_info,
         "volume": {**volume_info, "shape": list(volume.shape)},
         "seconds": {"scene": t_scene, "total": time.perf_counter() - t0},
-        "config": {"eval": asdict(config), "select": asdict(select_config), "baselines": asdict(baseline_config)},
+        "config": {"eval": asdict(config), "select": asdict(select_config), "baselines": asdict(baseline_config),
+                   "energy": asdict(postprocess_config or PostprocessConfig())},
     }
     write_png(out / "reference_scribbles.png", draw_scribbles(scene.images[ref], scribbles))
     write_scribbles(out / "scribbles", scribbles)
@@ -340,6 +341,7 @@ def register(subparsers) -> None:
     add_options(p, SelectConfig)
     add_options(p, MVSConfig)
     add_options(p, BaselineConfig, skip=("seed", "gamma", "lift"))
+    add_energy_options(p)
     add_fit_options(p)
 
     def run(args) -> int:
@@ -348,7 +350,7 @@ def register(subparsers) -> None:
         baseline_config = from_args(BaselineConfig, args)  # seed, gamma, lift: the selection's flags
         torch.manual_seed(select_config.seed)
         result = run_eval(args.scene, config, select_config, baseline_config, fit_config_from_args(args),
-                          from_args(MVSConfig, args))
+                          from_args(MVSConfig, args), energy_from_args(args))
         run_info = result["_run"]
         print(f"{args.scene}: reference {run_info['reference_view']['name']}, test {run_info['test_view']['name']}, "
               f"{run_info['volume']['kind']} {run_info['volume']['source']} {tuple(run_info['volume']['shape'])}")

@@ -57,7 +57,7 @@ import torch
 
 import nvos_kernels as nk
 
-from .config import option
+from .config import add_options, from_args, option
 from .selection import Lifted, Selection
 from .timing import synchronize
 from .volumes import Volume
@@ -107,6 +107,21 @@ class PostprocessConfig:
 #: the capacity of a hard constraint in a caller's unaries (a stroke pixel's other label): far above any sum of
 #: unary and pairwise costs the 2D cuts here meet
 HARD = 1e6
+
+
+#: the prefix of the energy's CLI flags (``--energy-depth-prior``): some of its field names (``planes``, ``sigma``,
+#: ``smoothness``) are other settings' too
+FLAG_PREFIX = "energy_"
+
+
+def add_energy_options(parser) -> None:
+    """The :class:`PostprocessConfig` fields as ``--energy-*`` flags of ``parser``, in a group of their own."""
+    add_options(parser.add_argument_group("graph-cut energy (ours)"), PostprocessConfig, prefix=FLAG_PREFIX)
+
+
+def energy_from_args(args) -> PostprocessConfig:
+    """The :class:`PostprocessConfig` of parsed ``--energy-*`` flags (:func:`add_energy_options`)."""
+    return from_args(PostprocessConfig, args, FLAG_PREFIX)
 
 
 def ibr_features(volume: Volume) -> torch.Tensor:

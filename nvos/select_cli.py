@@ -35,6 +35,7 @@ from .config import add_options, from_args, option
 from .evaluate import add_fit_options, default_cache_dir, fit_config_from_args, obtain_volume
 from .io import open_scene
 from .io_utils import write_json, write_png
+from .postprocess import PostprocessConfig, add_energy_options, energy_from_args
 from .scene import Scene
 from .scribbles import Scribbles, draw_scribbles, read_scribbles, scribble_files, view_folders
 from .select import SelectConfig, select
@@ -100,7 +101,7 @@ def run_select(spec: str, positive: list[str] | None = None, negative: list[str]
                mpi_path: str | None = None, kind: str = "mpi", out: str = "nvos-select", scale: float = 1.0,
                device: str = "cpu",
                cache_dir: str | None = None, select_config: SelectConfig | None = None,
-               fit_config=None) -> dict[str, Any]:
+               fit_config=None, postprocess_config: PostprocessConfig | None = None) -> dict[str, Any]:
     """Steps 1-4 of the module docstring; returns a summary (also written to ``out/selection.json``).
 
     Strokes: ``positive`` / ``negative`` images on view ``ref``, ``strokes`` (``--strokes`` arguments, see
@@ -124,7 +125,7 @@ def run_select(spec: str, positive: list[str] | None = None, negative: list[str]
     volume, volume_info = obtain_volume(scene, spec, reference, path=mpi_path, kind=kind, fit_config=fit_config,
                                         scale=scale, cache_dir=cache_dir or default_cache_dir(out), device=device)
     selection = select(volume, [(scene.cameras[v], s) for v, s in stroked], config=select_config,
-                       photos=scene.photos())
+                       photos=scene.photos(), postprocess_config=postprocess_config)
     selection.cameras, selection.camera_names = list(scene.cameras), list(scene.names)
     out_dir = Path(out)
     selection.save(out_dir / "selection.npz")
@@ -170,6 +171,7 @@ def register(subparsers) -> None:
                    help="a folder with one subfolder per view, named by the view, holding pos_*.png / neg_*.png")
     add_options(p, _SelectCommand)
     add_options(p, SelectConfig)
+    add_energy_options(p)
     add_fit_options(p)
 
     def run(args) -> int:
@@ -178,7 +180,7 @@ def register(subparsers) -> None:
                              scribbles=args.scribbles, mpi_path=command.mpi, kind=command.volume,
                              out=command.out, scale=command.scale, device=command.device,
                              cache_dir=command.cache_dir, select_config=from_args(SelectConfig, args),
-                             fit_config=fit_config_from_args(args))
+                             fit_config=fit_config_from_args(args), postprocess_config=energy_from_args(args))
         print(f"selected {summary['selected_voxels']} voxels from views {', '.join(summary['stroked_views'])} "
               f"({summary['volume']['kind']} {summary['volume']['source']}) in {summary['seconds']:.1f} s")
         print(f"wrote {command.out}/selection.npz and {summary['views']} views' masks and cut-outs in "

@@ -215,3 +215,28 @@ def test_eval_flags_set_the_grid_fit():
         fit_config_from_args(parse(["eval", "synthetic:orbit:tiny", "--volume", "grid", "--planes", "8"]))
     with pytest.raises(ValueError, match="--resolution apply only to --volume grid"):
         fit_config_from_args(parse(["select", "synthetic:easy:tiny", "--resolution", "16"]))
+
+
+def test_energy_flags_set_ours_graph_cut(tmp_path, capsys):
+    """`--energy-*` flags (every command that selects) set ours' PostprocessConfig, apart from same-named settings
+    of the fit (`--planes`) and the baselines (`--smoothness`); eval records the energy; a bad value is a clear
+    error."""
+    from nvos.cli import build_parser
+    from nvos.postprocess import PostprocessConfig, energy_from_args
+
+    parse = build_parser().parse_args
+    for command in (["eval", "synthetic:easy:tiny"], ["select", "synthetic:easy:tiny"], ["serve", "easy"], ["demo"]):
+        args = parse([*command, "--energy-depth-prior", "0", "--energy-planes", "3", "--energy-smoothness", "0.5"])
+        assert energy_from_args(args) == PostprocessConfig(depth_prior=0.0, planes=3, smoothness=0.5)
+    args = parse(["eval", "synthetic:easy:tiny", "--planes", "8", "--smoothness", "7", "--energy-w2", "4"])
+    assert energy_from_args(args) == PostprocessConfig(w2=4.0) and (args.planes, args.smoothness) == (8, 7.0)
+    out = tmp_path / "ev"
+    assert main(["eval", "synthetic:easy:tiny", "--out", str(out), "--methods", "ours", "--energy-depth-prior", "0",
+                 "--energy-contrast-falloff", "0", *TINY]) == 0
+    energy = json.loads((out / "metrics.json").read_text())["_run"]["config"]["energy"]
+    assert energy["depth_prior"] == 0 and energy["contrast_falloff"] == 0 and energy["w1"] == 1
+    used = Selection.load(out / "ours" / "selection.npz").info["postprocess"]  # what ours' cut ran with
+    assert used["depth_prior"] == 0 and used["contrast_falloff"] == 0
+    assert main(["eval", "synthetic:easy:tiny", "--out", str(out), "--methods", "ours", "--energy-smoothness", "-1",
+                 *TINY]) == 2
+    assert "PostprocessConfig.smoothness must be >= 0, got -1.0" in capsys.readouterr().err

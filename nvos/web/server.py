@@ -53,6 +53,7 @@ from .. import export as ex
 from ..camera import Camera
 from ..config import option
 from ..io_utils import to_uint8
+from ..postprocess import PostprocessConfig, add_energy_options, energy_from_args
 from ..scribbles import Scribbles, _draw
 from ..select import SELECTION_FORMAT, SelectConfig, Selection, Selector, select
 from ..volumes import Volume, load_volume
@@ -290,9 +291,11 @@ class Session:
 class App:
     """The web app without the HTTP layer: ``handle(method, path, query, body)`` → response."""
 
-    def __init__(self, scene: ServedScene, select_config: SelectConfig | None = None):
+    def __init__(self, scene: ServedScene, select_config: SelectConfig | None = None,
+                 postprocess_config: PostprocessConfig | None = None):
         self.scene = scene
         self.select_config = replace(select_config or SelectConfig(), progress=False)
+        self.postprocess_config = postprocess_config or PostprocessConfig()
         self.sessions: OrderedDict[str, Session] = OrderedDict()
         self._sessions_lock = threading.Lock()
         self._compute = threading.Lock()  # one selection / render at a time
@@ -316,7 +319,8 @@ class App:
                     tiny = make_scene("orbit" if self.scene.volume.kind == "grid" else "easy", "tiny")
                     volume = tiny.gt_volume.to(self.scene.volume.device)
                     scribbles = generate_scribbles(tiny.object_mask(tiny.reference), view=tiny.reference)
-                    selection = select(volume, scribbles, volume.camera, replace(self.select_config, max_steps=5))
+                    selection = select(volume, scribbles, volume.camera, replace(self.select_config, max_steps=5),
+                                       postprocess_config=self.postprocess_config)
                     selection.render(volume.camera_path(1)[0], backend=self.select_config.backend)
                 except Exception:  # noqa: BLE001 - warming up is an optimisation only
                     traceback.print_exc(file=sys.stderr)
@@ -463,7 +467,8 @@ class App:
                     session.stage, session.done, session.total = name, done, total
 
                 if session.selector is None:
-                    session.selector = Selector(self.scene.volume, self.select_config, photos=self.scene.photos)
+                    session.selector = Selector(self.scene.volume, self.select_config, photos=self.scene.photos,
+                                                postprocess_config=self.postprocess_config)
                 selection = session.selector.select(strokes, on_stage=on_stage)
                 selection.cameras, selection.camera_names = self.scene.cameras, self.scene.camera_names
                 # Render the reference mask now, inside the job: the overlay then costs nothing.
@@ -880,12 +885,13 @@ def register(subparsers) -> None:
     p.add_argument("--max-steps", type=int, default=INTERACTIVE_MAX_STEPS, dest="max_steps",
                    help="classifier: most Adam steps (a 10%% held-out split picks the number); fewer than "
                         f"`nvos demo` for interactive speed (default: {INTERACTIVE_MAX_STEPS})")
+    add_energy_options(p)
     p.set_defaults(progress=False)
 
     def run(args) -> int:
         config = from_args(ServeConfig, args)
         print(f"nvos serve: loading {args.scene} …", file=sys.stderr)
-        app = App(load_served_scene(args.scene, config), from_args(SelectConfig, args))
+        app = App(load_served_scene(args.scene, config), from_args(SelectConfig, args), energy_from_args(args))
         server = Server(app, config.host, config.port, config.quiet)
         app.warm_up()
         if not server.loopback_only:
