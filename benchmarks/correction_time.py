@@ -45,7 +45,7 @@ def timed(selector: Selector, strokes, camera, device: str) -> tuple[dict[str, f
     t0 = time.perf_counter()
     selection = selector.select(strokes)
     t1 = time.perf_counter()
-    selection.render(camera, backend=selector.config.backend)  # returns numpy: synchronised
+    selection.render_mask(camera, backend=selector.config.backend)  # returns numpy: synchronised
     t2 = time.perf_counter()
     return {**stage_seconds(selection.info), "render": t2 - t1, "total": t2 - t0}, selection
 
@@ -91,7 +91,7 @@ def main() -> int:
         strokes = add_stroke(strokes, scene.cameras[view], Correction(view, kind, stroke, 0, int(stroke.sum())))
         times, selection = timed(selector, strokes, scene.cameras[view], device)
         runs.append(times)
-        mask, _ = selection.render(scene.cameras[test], backend=config.backend)
+        mask = selection.render_mask(scene.cameras[test], backend=config.backend)
         ious.append(mask_metrics(mask, scene.object_mask(test))["iou"])
         split = ", ".join(f"{stage} {times[stage]:.2f}" for stage in STAGES if stage in times)
         print(f"correction {k + 1} ({kind} stroke on view {scene.names[view]}): {times['total']:.3f} s ({split}), "

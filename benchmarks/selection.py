@@ -55,7 +55,7 @@ def one_update(scene, seed: int, config: SelectConfig, post: PostprocessConfig, 
     t0 = time.perf_counter()
     selection = select(scene.gt_volume, scribbles, scene.cameras[ref], config, postprocess_config=post)
     t1 = time.perf_counter()
-    mask, _ = selection.render(scene.cameras[test], backend=config.backend)  # returns numpy: synchronised
+    mask = selection.render_mask(scene.cameras[test], backend=config.backend)  # returns numpy: synchronised
     t2 = time.perf_counter()
     times = stage_seconds(selection.info)
     times["render"] = t2 - t1

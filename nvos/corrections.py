@@ -143,10 +143,10 @@ def run_rounds(select: Callable[[list[tuple[Camera, Scribbles]]], Selection], st
         if selection is None:
             selection = select(strokes)
         if correction is not None:  # what the user waits for: the corrected view's mask on screen
-            selection.render(scene.cameras[correction.view], backend=backend)
+            selection.render_mask(scene.cameras[correction.view], backend=backend)
         seconds = None if k == 0 and first is not None else time.perf_counter() - t0
-        masks = {v: selection.render(scene.cameras[v], backend=backend)[0] for v in views}
-        test_mask, _ = selection.render(scene.cameras[test], backend=backend)
+        masks = {v: selection.render_mask(scene.cameras[v], backend=backend) for v in views}
+        test_mask = selection.render_mask(scene.cameras[test], backend=backend)
         record = {"strokes": k, "view": scene.names[correction.view if correction else _view_index(strokes, scene)],
                   "kind": correction.kind if correction else "initial", "iou": mask_metrics(test_mask,
                                                                                             scene.masks[test])["iou"],

@@ -109,7 +109,7 @@ def mask_pngs(selection: Selection, cameras: list[Camera] | None = None, names: 
     if len(names) != len(cameras):
         raise ValueError(f"got {len(names)} names for {len(cameras)} cameras")
     for name, cam in zip(names, cameras, strict=True):
-        mask, _ = selection.render(cam, backend=backend)
+        mask = selection.render_mask(cam, backend=backend)
         ok, data = cv2.imencode(".png", to_uint8(mask))
         if not ok:
             raise OSError(f"could not encode the mask of {name} as PNG")

@@ -71,6 +71,12 @@ class Selection:
         image = image.cpu().numpy()
         return image[0], np.clip(image[1:].transpose(1, 2, 0), 0, 1)
 
+    def render_mask(self, camera: Camera, *, backend: str | None = None) -> np.ndarray:
+        """The mask of :meth:`render` alone, (H, W) float32 in [0, 1]: one value a voxel composited, not four (a
+        paper-size MPI's cut-out values alone are 3.7 GB)."""
+        image, _ = self.volume.render(camera, self.labels.to(self.volume.alpha.dtype).unsqueeze(0), backend=backend)
+        return image[0].cpu().numpy()
+
     def save(self, path: str | os.PathLike) -> Path:
         """Write the selection with its volume to one ``.npz`` (no pickle), atomically."""
         arrays = dict(

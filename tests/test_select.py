@@ -140,6 +140,7 @@ def test_selection_on_tiny_scene_renders_the_target(scene, scribbles, tmp_path):
         assert mask.shape == scene.size and cutout.shape == (*scene.size, 3)
         assert mask_metrics(mask, scene.object_mask(view))["iou"] > 0.6
         assert (cutout.max(axis=2) <= mask + 1e-5).all(), "the cut-out is black outside the mask"
+        assert np.allclose(sel.render_mask(scene.cameras[view], backend="torch"), mask, atol=1e-6)
     back = Selection.load(sel.save(tmp_path / "sel.npz"))
     assert torch.equal(back.labels, sel.labels) and back.info["features"] == ["ibr", "xyz"]
     assert np.allclose(back.render(scene.cameras[scene.test], backend="torch")[0],

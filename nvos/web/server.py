@@ -472,7 +472,7 @@ class App:
                 selection = session.selector.select(strokes, on_stage=on_stage)
                 selection.cameras, selection.camera_names = self.scene.cameras, self.scene.camera_names
                 # Render the reference mask now, inside the job: the overlay then costs nothing.
-                mask, _ = selection.render(self.scene.volume.camera, backend=self.select_config.backend)
+                mask = selection.render_mask(self.scene.volume.camera, backend=self.select_config.backend)
             session.selection, session.mask_png = selection, _png(mask)
             session.seconds = time.perf_counter() - t0
             session.version += 1
@@ -497,7 +497,7 @@ class App:
             return session.mask_png
         camera = self.camera(view)
         with self._compute:
-            mask, _ = selection.render(camera, backend=self.select_config.backend)
+            mask = selection.render_mask(camera, backend=self.select_config.backend)
         return _png(mask)
 
     def render_view(self, session: Session, t: float) -> bytes:
