@@ -23,7 +23,8 @@ The fourth, a frontier (CUDA's): rounds of one launch, each relaxing the six nei
 its list in parallel (``atomic_min``) and listing those it lowered for the next round — Bellman–Ford from
 the voxels that can lower a neighbour (the seeds' border from scratch, the new seeds' when resumed),
 exact, the tolerance unused; the host looks at whether a list emptied once every :data:`FRONTIER_CHUNK`
-rounds (a round reads its length on the device). In near–far order (:class:`Frontier`): a round relaxes
+rounds (a round reads its length on the device; Taichi runs several rounds a launch, each its own parallel loop,
+as a launch's Python overhead, ~0.3 ms for a dozen arguments, exceeds a small round's work on a GPU). In near–far order (:class:`Frontier`): a round relaxes
 only the voxels within a bound of distance and keeps the rest aside until the bound passes them, so a
 voxel is lowered fewer times (a correction's field of a fitted MPI: 1.7–2.7 visits per lowered voxel
 where the plain frontier took 14.7; :data:`FRONTIER_SPAN`). A line sweep walks a grid line a thread, one
@@ -140,8 +141,8 @@ class Frontier:
         self.field = d.view(-1)  # the kernels lower it in place
         start = lowering_voxels(d, lengths)
         n, device = d.numel(), d.device
-        self.lists = [torch.empty(n, dtype=torch.int32, device=device) for _ in range(2)]
-        self.lists[0][: len(start)] = start
+        self.lists = torch.empty((2, n), dtype=torch.int32, device=device)  # rows contiguous: a round's two lists
+        self.lists[0, : len(start)] = start
         self.counts = torch.zeros(FRONTIER_CHUNK + 1, dtype=torch.int32, device=device)
         self.counts[0] = len(start)
         self.marks = torch.zeros(n, dtype=torch.int32, device=device)
@@ -156,6 +157,15 @@ class Frontier:
         self.epoch = 1
         self.rounds = 0
 
+    @staticmethod
+    def by_round(round_: Callable[[int, int, int, float], None]) -> Callable[[int, int, float], None]:
+        """A chunk for :meth:`run` of :data:`FRONTIER_CHUNK` calls ``round_(slot, mark, epoch, bound)``."""
+        def chunk(mark: int, epoch: int, bound: float) -> None:
+            for slot in range(FRONTIER_CHUNK):
+                round_(slot, mark + slot, epoch, bound)
+
+        return chunk
+
     def lowest(self, voxels: torch.Tensor) -> float:
         """The lowest distance of the field at flat ``voxels`` (0 for none)."""
         return float(self.field[voxels.long()].min()) if len(voxels) else 0.0
@@ -166,22 +176,27 @@ class Frontier:
         return [self.lists[slot % 2], self.lists[(slot + 1) % 2], self.counts, self.marks, self.far,
                 self.far_count, self.far_marks]
 
-    def run(self, round_: Callable[[int, int, int, float], None]) -> None:
-        """Runs ``round_(slot, mark, epoch, bound)`` until no list, near or far, holds a voxel; ``mark`` counts
-        the rounds from 1."""
+    def chunk_arrays(self) -> list[torch.Tensor]:
+        """The arrays of a whole chunk (a kernel that runs its rounds itself): the two lists as one (2, N) array
+        (round ``slot`` reads row ``slot % 2``), then those of :meth:`arrays` after the lists."""
+        return [self.lists, *self.arrays(0)[2:]]
+
+    def run(self, chunk: Callable[[int, int, float], None]) -> None:
+        """Runs ``chunk(mark, epoch, bound)`` — :data:`FRONTIER_CHUNK` rounds, round ``slot`` of them with the mark
+        ``mark + slot`` (:meth:`arrays`) — until no list, near or far, holds a voxel; marks count the rounds
+        from 1. :meth:`by_round` makes a chunk of one launch a round."""
         counts = self.counts
         while True:
-            for slot in range(FRONTIER_CHUNK):
-                self.rounds += 1
-                round_(slot, self.rounds, self.epoch, self.bound)
+            chunk(self.rounds + 1, self.epoch, self.bound)
+            self.rounds += FRONTIER_CHUNK
             last = int(counts[FRONTIER_CHUNK])
             if last == 0:
                 last = int(self.far_count[0])
                 if last == 0:
                     return
-                self.lists[0][:last] = self.far[:last]
+                self.lists[0, :last] = self.far[:last]
                 self.far_count.zero_()
                 self.epoch += 1
-                self.bound = max(self.bound, self.lowest(self.lists[0][:last])) + self.span
+                self.bound = max(self.bound, self.lowest(self.lists[0, :last])) + self.span
             counts.zero_()
             counts[0] = last

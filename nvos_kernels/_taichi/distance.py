@@ -24,9 +24,11 @@ buffers of squared distance.
 # no ``from __future__ import annotations``: Taichi reads kernel annotations as objects
 
 import functools
+import math
 
 import torch
 
+from .. import _sweeps
 from .._backend import taichi_init
 from .._sweeps import LINE_SWEEPS, OCTANTS, Frontier, passes, sweep_order, worklist_start
 
@@ -117,6 +119,11 @@ def _kernels():
             f[k, j, i] = ti.sqrt(f[k, j, i])
 
     return seed_init, envelope, root
+
+
+#: frontier rounds a launch (even; a divisor of the chunk, ``nvos_kernels._sweeps.FRONTIER_CHUNK``): 8 trade ~2 s of
+#: first compilation for an eighth of the launches' Python overhead
+FRONTIER_UNROLL = 8
 
 
 @functools.cache
@@ -262,42 +269,63 @@ def _sweep_kernels():
     f2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 
     @ti.func
-    def lower(d: ti.template(), listed: ti.template(), counts: ti.template(), marks: ti.template(), q, distance,
-              slot, mark):
-        """Lower voxel ``q`` (flat) to ``distance`` if that is lower, and list it for the next round once."""
+    def lower(d: ti.template(), lists: ti.template(), row: ti.template(), counts: ti.template(), marks: ti.template(),
+              q, distance, slot, mark):
+        """Lower voxel ``q`` (flat) to ``distance`` if that is lower, and list it in ``row`` for the next round
+        once."""
         if distance < d[q]:
             if distance < ti.atomic_min(d[q], distance):
                 if ti.atomic_max(marks[q], mark) < mark:
-                    listed[ti.atomic_add(counts[slot + 1], 1)] = q
+                    lists[row, ti.atomic_add(counts[slot + 1], 1)] = q
 
-    @ti.kernel
-    def frontier(d: f1, lengths: f2, nz: ti.i32, ny: ti.i32, nx: ti.i32, listed: i1, to_list: i1, counts: i1,
-                 marks: i1, far: i1, far_count: i1, far_marks: i1, slot: ti.i32, mark: ti.i32, epoch: ti.i32,
-                 bound: ti.f32):
-        """One round of the frontier (``nvos_kernels._sweeps.Frontier``) over the flat field: the listed voxels
-        within ``bound`` relax their six neighbours in parallel, the lowered ones listed in ``to_list``; those
-        beyond it go to the far list."""
+    i2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+
+    @ti.func
+    def relax_listed(d: ti.template(), lengths: ti.template(), nz, ny, nx, lists: ti.template(), row: ti.template(),
+                     counts: ti.template(), marks: ti.template(), far: ti.template(), far_count: ti.template(),
+                     far_marks: ti.template(), s, slot, mark, epoch, bound):
+        """Entry ``s`` of list ``row`` in a round: within ``bound`` it relaxes its six neighbours, those lowered
+        listed in the other row; beyond it, it goes to the far list."""
         plane = ny * nx
-        for s in range(counts[slot]):
-            p = listed[s]
-            v = d[p]
-            if v > bound:
-                if ti.atomic_max(far_marks[p], epoch) < epoch:
-                    far[ti.atomic_add(far_count[0], 1)] = p
-            else:
-                k, j, i = p // plane, p // nx % ny, p % nx
-                if k > 0:
-                    lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
-                if k < nz - 1:
-                    lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
-                if j > 0:
-                    lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
-                if j < ny - 1:
-                    lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
-                if i > 0:
-                    lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
-                if i < nx - 1:
-                    lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+        p = lists[row, s]
+        v = d[p]
+        if v > bound:
+            if ti.atomic_max(far_marks[p], epoch) < epoch:
+                far[ti.atomic_add(far_count[0], 1)] = p
+        else:
+            k, j, i = p // plane, p // nx % ny, p % nx
+            to_list = ti.static(1 - row)
+            if k > 0:
+                lower(d, lists, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
+            if k < nz - 1:
+                lower(d, lists, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
+            if j > 0:
+                lower(d, lists, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
+            if j < ny - 1:
+                lower(d, lists, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
+            if i > 0:
+                lower(d, lists, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
+            if i < nx - 1:
+                lower(d, lists, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+
+    @functools.cache
+    def frontier(rounds: int):
+        """A kernel of ``rounds`` (even) rounds of the frontier (``nvos_kernels._sweeps.Frontier``) over the flat
+        field in one launch from Python, from round ``first`` of a chunk: each round is a parallel loop of its own
+        (the device finishes one before the next starts, and reads each round's list length itself), the two
+        lists swapping rows from round to round. A launch costs ~0.3 ms of Python for its dozen arguments on this
+        CPU, which a frontier of a launch a round paid every round; the rounds' loops are unrolled, so compiling
+        takes longer the more there are (on this CPU 0.9 s for 4, 6.6 s for 16: :data:`FRONTIER_UNROLL`)."""
+
+        @ti.kernel
+        def chunk(d: f1, lengths: f2, nz: ti.i32, ny: ti.i32, nx: ti.i32, lists: i2, counts: i1, marks: i1,
+                  far: i1, far_count: i1, far_marks: i1, first: ti.i32, mark: ti.i32, epoch: ti.i32, bound: ti.f32):
+            for r in ti.static(range(rounds)):
+                for s in range(counts[first + r]):
+                    relax_listed(d, lengths, nz, ny, nx, lists, ti.static(r % 2), counts, marks, far, far_count,
+                                 far_marks, s, first + r, mark + r, epoch, bound)
+
+        return chunk
 
     return raster, lines, worklist, frontier
 
@@ -313,8 +341,14 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
     order = sweep_order(start.device, sweep, start.numel())
     if order == "frontier":
         state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
-        state.run(lambda slot, mark, epoch, bound: frontier(state.field, flat_lengths, *d.shape, *state.arrays(slot),
-                                                            slot, mark, epoch, bound))
+        unroll = math.gcd(FRONTIER_UNROLL, _sweeps.FRONTIER_CHUNK)  # even, as the chunk is
+        kernel = frontier(unroll)
+
+        def chunk(mark: int, epoch: int, bound: float) -> None:
+            for first in range(0, _sweeps.FRONTIER_CHUNK, unroll):
+                kernel(state.field, flat_lengths, *d.shape, *state.chunk_arrays(), first, mark + first, epoch, bound)
+
+        state.run(chunk)
         return d
     if order == "worklist":
         arrays, count, width, first = worklist_start(d, lengths)

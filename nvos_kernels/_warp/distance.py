@@ -294,7 +294,7 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
             common.launch(_frontier, (int(state.counts[slot]),), [state.field, flat_lengths, *d.shape,
                                                                    *state.arrays(slot), slot, mark, epoch, bound], dev)
 
-        state.run(round_)
+        state.run(Frontier.by_round(round_))
         return d
     if order == "worklist":
         arrays, count, width, first = worklist_start(d, lengths)
