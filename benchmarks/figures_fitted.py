@@ -14,18 +14,35 @@ import cv2
 import numpy as np
 
 
-def row(run: Path, height: int) -> np.ndarray:
-    """(height, W, 3) BGR: strokes | ours overlay | ours cut-out | GrabCut overlay."""
-    pictures = [run / "reference_scribbles.png", run / "ours" / "test_overlay.png", run / "ours" / "test_cutout.png",
-                run / "grabcut" / "test_overlay.png"]
+def strip(pictures: list[Path], height: int, missing: str) -> np.ndarray:
+    """(height, W, 3) BGR: the pictures side by side, each scaled to ``height``; ``missing`` says what makes them."""
     tiles = []
     for p in pictures:
         image = cv2.imread(str(p))
         if image is None:
-            raise SystemExit(f"{p}: missing; run benchmarks/real_eval.py first")
+            raise SystemExit(f"{p}: missing; {missing}")
         tiles.append(cv2.resize(image, (round(image.shape[1] * height / image.shape[0]), height),
                                 interpolation=cv2.INTER_NEAREST))
     return np.concatenate(tiles, 1)
+
+
+def stacked(rows: list[np.ndarray]) -> np.ndarray:
+    """Rows one above the other, padded on the right to the widest."""
+    width = max(r.shape[1] for r in rows)
+    return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], 0)
+
+
+def write(path: Path, picture: np.ndarray) -> None:
+    """``picture`` to ``path`` as PNG, atomically."""
+    tmp = path.with_suffix(".tmp.png")
+    cv2.imwrite(str(tmp), picture, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    tmp.replace(path)
+
+
+def row(run: Path, height: int) -> np.ndarray:
+    """(height, W, 3) BGR: strokes | ours overlay | ours cut-out | GrabCut overlay."""
+    return strip([run / "reference_scribbles.png", run / "ours" / "test_overlay.png", run / "ours" / "test_cutout.png",
+                  run / "grabcut" / "test_overlay.png"], height, "run benchmarks/real_eval.py first")
 
 
 def main() -> int:
@@ -37,13 +54,8 @@ def main() -> int:
         styles = sorted(p for p in scene.iterdir() if (p / "ours" / "reference_scribbles.png").is_file())
         if not styles:
             continue
-        rows = [row(s / "ours", 141) for s in styles]
-        width = max(r.shape[1] for r in rows)
-        picture = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], 0)
         path = out / f"fitted_{scene.name}.png"
-        tmp = path.with_suffix(".tmp.png")
-        cv2.imwrite(str(tmp), picture, [cv2.IMWRITE_PNG_COMPRESSION, 9])
-        tmp.replace(path)
+        write(path, stacked([row(s / "ours", 141) for s in styles]))
         print(f"wrote {path} ({', '.join(s.name for s in styles)})")
     return 0
 
