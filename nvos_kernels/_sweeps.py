@@ -99,6 +99,11 @@ def lowering_voxels(d: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
 
 def finite_lengths(lengths: torch.Tensor) -> tuple[float, float]:
     """The longest and the mean edge length, over the edges that exist (+inf: none; 0, 0 without any)."""
+    if lengths.numel() == 0:
+        return 0.0, 0.0
+    longest = float(lengths.max())
+    if longest < math.inf:  # the usual case: every edge exists (no mask to build over the grid)
+        return longest, float(lengths.mean())
     finite = lengths[torch.isfinite(lengths)]
     return (float(finite.max()), float(finite.mean())) if finite.numel() else (0.0, 0.0)
 
