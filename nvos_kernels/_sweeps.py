@@ -19,16 +19,17 @@ where the passes (to a tolerance of 0.01) took 0.49–0.77 s; on the smooth rand
 per voxel; should it run out, raster passes finish from what the list reached (an upper bound
 throughout).
 
-The fourth, a frontier (CUDA's): rounds of one launch, each relaxing the six neighbours of every voxel on
-its list in parallel (``atomic_min``) and listing those it lowered for the next round — Bellman–Ford from
-the voxels that can lower a neighbour (the seeds' border from scratch, the new seeds' when resumed),
-exact, the tolerance unused; the host looks at whether a list emptied once every :data:`FRONTIER_CHUNK`
-rounds (a round reads its length on the device; Taichi runs several rounds a launch, each its own parallel loop,
-as a launch's Python overhead, ~0.3 ms for a dozen arguments, exceeds a small round's work on a GPU). In near–far order (:class:`Frontier`): a round relaxes
-only the voxels within a bound of distance and keeps the rest aside until the bound passes them, so a
-voxel is lowered fewer times (a correction's field of a fitted MPI: 1.7–2.7 visits per lowered voxel
-where the plain frontier took 14.7; :data:`FRONTIER_SPAN`). A line sweep walks a grid line a thread, one
-voxel after another, and a path that turns needs another pass of all six sweeps over the whole grid.
+The fourth, a frontier (CUDA's): rounds, each relaxing the six neighbours of every voxel on its list in
+parallel (``atomic_min``) and listing those it lowered for the next round — Bellman–Ford from the voxels that
+can lower a neighbour (the seeds' border from scratch, the new seeds' when resumed), exact, the tolerance
+unused; the host looks at whether a list emptied once every :data:`FRONTIER_CHUNK` rounds (a round reads its
+length on the device; Taichi runs several rounds a launch, each its own parallel loop, as a launch's Python
+overhead, ~0.3 ms for a dozen arguments, exceeds a small round's work on a GPU; Warp one a launch). In near–far
+order (:class:`Frontier`): a round relaxes only the voxels within a bound of distance and keeps the rest aside
+until the bound passes them, so a voxel is lowered fewer times (a correction's field of a fitted MPI: 1.7–2.7
+visits per lowered voxel where the plain frontier took 14.7; :data:`FRONTIER_SPAN`). A line sweep walks a grid
+line a thread, one voxel after another, and a path that turns needs another pass of all six sweeps over the
+whole grid.
 """
 
 from __future__ import annotations

@@ -50,6 +50,9 @@ from .._backend import taichi_init
 INF = 1 << 30
 #: Push/relabel rounds between two exact global relabels.
 GLOBAL_RELABEL_EVERY = 24
+#: Parallel push/relabel rounds a launch (a divisor of :data:`GLOBAL_RELABEL_EVERY`; unrolled, so compiling takes
+#: longer the more there are).
+ROUNDS_A_LAUNCH = 4
 #: Safety net against bugs: the algorithm terminates long before this many rounds.
 MAX_ROUNDS = 50_000_000
 
@@ -159,34 +162,35 @@ def _kernels():
                 n += 1
         return n
 
-    @ti.kernel
-    def push(res: res4, exc: f32, tres: f32, h: i32) -> ti.i32:
-        n = 0
-        for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
-            ev = exc[k, j, i]
-            hv = h[k, j, i]
-            if ev > 0 and hv < INF:
-                n += 1
-                rem = ev
-                tv = tres[k, j, i]
-                if tv > 0:
-                    delta = ti.min(rem, tv)
-                    tres[k, j, i] = tv - delta
-                    rem -= delta
-                for d in ti.static(range(6)):
-                    if rem > 0:
-                        rd = res[d, k, j, i]
-                        if rd > 0:
-                            kk, jj, ii = k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]
-                            if h[kk, jj, ii] == hv - 1:
-                                delta = ti.min(rem, rd)
-                                res[d, k, j, i] = rd - delta
-                                ti.atomic_add(res[d ^ 1, kk, jj, ii], delta)
-                                ti.atomic_add(exc[kk, jj, ii], delta)
-                                rem -= delta
-                if rem < ev:
-                    ti.atomic_sub(exc[k, j, i], ev - rem)  # exactly ev when everything left
-        return n
+    @ti.func
+    def push_voxel(res: ti.template(), exc: ti.template(), tres: ti.template(), h: ti.template(), k, j, i) -> ti.i32:
+        """A round's push from voxel (k, j, i): its excess to the sink, then down admissible edges; 1 if it was
+        active (excess, finite height)."""
+        active = 0
+        ev = exc[k, j, i]
+        hv = h[k, j, i]
+        if ev > 0 and hv < INF:
+            active = 1
+            rem = ev
+            tv = tres[k, j, i]
+            if tv > 0:
+                delta = ti.min(rem, tv)
+                tres[k, j, i] = tv - delta
+                rem -= delta
+            for d in ti.static(range(6)):
+                if rem > 0:
+                    rd = res[d, k, j, i]
+                    if rd > 0:
+                        kk, jj, ii = k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]
+                        if h[kk, jj, ii] == hv - 1:
+                            delta = ti.min(rem, rd)
+                            res[d, k, j, i] = rd - delta
+                            ti.atomic_add(res[d ^ 1, kk, jj, ii], delta)
+                            ti.atomic_add(exc[kk, jj, ii], delta)
+                            rem -= delta
+            if rem < ev:
+                ti.atomic_sub(exc[k, j, i], ev - rem)  # exactly ev when everything left
+        return active
 
     @ti.func
     def lowest_neighbour(res: ti.template(), h: ti.template(), k, j, i) -> ti.i32:
@@ -197,21 +201,34 @@ def _kernels():
                 lowest = ti.min(lowest, h[k + _OFF[d][0], j + _OFF[d][1], i + _OFF[d][2]])
         return lowest
 
-    @ti.kernel
-    def relabel(res: res4, exc: f32, tres: f32, h: i32):
-        for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
-            hv = h[k, j, i]
-            if exc[k, j, i] > 0 and hv < INF and tres[k, j, i] <= 0:
-                lowest = lowest_neighbour(res, h, k, j, i)
-                if lowest >= hv:  # no admissible edge left
-                    h[k, j, i] = ti.min(lowest + 1, INF)
+    i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+
+    @functools.cache
+    def rounds(n: int):
+        """A kernel of ``n`` parallel push / relabel rounds in one launch from Python (each a parallel loop of its
+        own, unrolled), ``active[r]`` set to 1 where round ``r`` found an active voxel: the host reads them once a
+        launch instead of a push's count every round (a launch and a read cost more than a round's work on a GPU;
+        a round with no active voxel and every one after it change nothing)."""
+
+        @ti.kernel
+        def run(res: res4, exc: f32, tres: f32, h: i32, active: i1):
+            for r in ti.static(range(n)):
+                for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
+                    if push_voxel(res, exc, tres, h, k, j, i):
+                        active[r] = 1  # every writer writes 1
+                for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
+                    hv = h[k, j, i]
+                    if exc[k, j, i] > 0 and hv < INF and tres[k, j, i] <= 0:
+                        lowest = lowest_neighbour(res, h, k, j, i)
+                        if lowest >= hv:  # no admissible edge left
+                            h[k, j, i] = ti.min(lowest + 1, INF)
+
+        return run
 
     @ti.kernel
     def sink_side(h: i32, out: bool3):
         for k, j, i in ti.ndrange(h.shape[0], h.shape[1], h.shape[2]):
             out[k, j, i] = ti.u8(1) if h[k, j, i] < INF else ti.u8(0)
-
-    i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
 
     @ti.func
     def inside(d: ti.template(), k, j, i, nz, ny, nx) -> ti.i32:
@@ -327,8 +344,7 @@ def _kernels():
         relabel_init=relabel_init,
         sweep=sweep,
         count_active=count_active,
-        push=push,
-        relabel=relabel,
+        rounds=rounds,
         sink_side=sink_side,
     )
 
@@ -386,16 +402,19 @@ def _rounds(k, res, exc, tres, h) -> dict:
     # sweeps are coalesced and the x neighbours are still relaxed inside every sweep.
     axes = (0, 1) if h.device.type == "cuda" else (0, 1, 2)
     rounds = global_relabels = sweeps = 0
+    run, active = k["rounds"](ROUNDS_A_LAUNCH), torch.zeros(ROUNDS_A_LAUNCH, dtype=torch.int32, device=h.device)
     while True:
         sweeps += _global_relabel(k, res, tres, h, axes)
         global_relabels += 1
         if k["count_active"](exc, h) == 0:
             break
-        for _ in range(GLOBAL_RELABEL_EVERY):
-            if k["push"](res, exc, tres, h) == 0:
+        for _ in range(GLOBAL_RELABEL_EVERY // ROUNDS_A_LAUNCH):
+            active.zero_()
+            run(res, exc, tres, h, active)
+            done = int(active.sum())  # the rounds that found an active voxel: the leading ones
+            rounds += done
+            if done < ROUNDS_A_LAUNCH:
                 break
-            rounds += 1
-            k["relabel"](res, exc, tres, h)
         if rounds > MAX_ROUNDS:  # pragma: no cover - safety net
             raise RuntimeError(f"maxflow_grid did not converge in {MAX_ROUNDS} rounds")
     return dict(push_rounds=rounds, global_relabels=global_relabels, bfs_sweeps=sweeps)
