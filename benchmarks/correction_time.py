@@ -76,7 +76,11 @@ def main() -> int:
     config = SelectConfig(progress=False, backend=args.backend, refine_views=args.refine_views)
     photos = scene.photos(without=test)
     first = [(scene.cameras[ref], generate_scribbles(scene.object_mask(ref), 0, view=ref))]
-    Selector(volume, config, photos=photos).select(first)  # warm-up: kernels compiled, allocator primed
+    # warm-up: kernels compiled (the masks' composites too, into the reference camera and into another: 0.3-1.5 s
+    # on this CPU), allocator primed
+    warm = Selector(volume, config, photos=photos).select(first)
+    for camera in (scene.cameras[ref], scene.cameras[test]):
+        warm.render_mask(camera, backend=config.backend)
 
     selector = Selector(volume, config, photos=photos)
     fresh, _ = timed(selector, first, scene.cameras[ref], device)
