@@ -122,36 +122,38 @@ def _kernels():
                 changed = 1
         return changed
 
-    # One thread per grid line along ``axis``, relaxing forward then backward along it, so a
-    # sweep carries distances the whole length of the line (fast-sweeping style BFS).
+    # One thread per grid line along each of ``axes`` in turn, relaxing forward then backward along it, so a
+    # sweep carries distances the whole length of the line (fast-sweeping style BFS); the axes' sweeps run one
+    # after the other in one launch, which returns the voxels they lowered (one read from the host a pass).
     @ti.kernel
-    def sweep(res: res4, h: i32, axis: ti.template()) -> ti.i32:
+    def sweeps(res: res4, h: i32, axes: ti.template()) -> ti.i32:
         nz, ny, nx = h.shape[0], h.shape[1], h.shape[2]
         total = 0
-        if ti.static(axis == 0):
-            for j, i in ti.ndrange(ny, nx):
-                c = 0
-                for k in range(nz):
-                    c += relax(res, h, k, j, i)
-                for kk in range(nz):
-                    c += relax(res, h, nz - 1 - kk, j, i)
-                total += c
-        elif ti.static(axis == 1):
-            for k, i in ti.ndrange(nz, nx):
-                c = 0
-                for j in range(ny):
-                    c += relax(res, h, k, j, i)
-                for jj in range(ny):
-                    c += relax(res, h, k, ny - 1 - jj, i)
-                total += c
-        else:
-            for k, j in ti.ndrange(nz, ny):
-                c = 0
-                for i in range(nx):
-                    c += relax(res, h, k, j, i)
-                for ii in range(nx):
-                    c += relax(res, h, k, j, nx - 1 - ii)
-                total += c
+        for axis in ti.static(axes):
+            if ti.static(axis == 0):
+                for j, i in ti.ndrange(ny, nx):
+                    c = 0
+                    for k in range(nz):
+                        c += relax(res, h, k, j, i)
+                    for kk in range(nz):
+                        c += relax(res, h, nz - 1 - kk, j, i)
+                    total += c
+            elif ti.static(axis == 1):
+                for k, i in ti.ndrange(nz, nx):
+                    c = 0
+                    for j in range(ny):
+                        c += relax(res, h, k, j, i)
+                    for jj in range(ny):
+                        c += relax(res, h, k, ny - 1 - jj, i)
+                    total += c
+            else:
+                for k, j in ti.ndrange(nz, ny):
+                    c = 0
+                    for i in range(nx):
+                        c += relax(res, h, k, j, i)
+                    for ii in range(nx):
+                        c += relax(res, h, k, j, nx - 1 - ii)
+                    total += c
         return total
 
     @ti.kernel
@@ -342,7 +344,7 @@ def _kernels():
         fifo=fifo,
         init=init,
         relabel_init=relabel_init,
-        sweep=sweep,
+        sweeps=sweeps,
         count_active=count_active,
         rounds=rounds,
         sink_side=sink_side,
@@ -354,10 +356,8 @@ def _global_relabel(k, res, tres, h, axes) -> int:
     k["relabel_init"](tres, h)
     sweeps = 0
     while True:
-        changed = 0
-        for axis in axes:
-            changed += k["sweep"](res, h, axis)
-            sweeps += 1
+        changed = k["sweeps"](res, h, axes)
+        sweeps += len(axes)
         if changed == 0:
             return sweeps
 
