@@ -85,6 +85,8 @@ class PostprocessConfig:
     depth_range: float = option(1.0, "depth prior: its range, relative to the foreground strokes' depths")
     contrast_falloff: float = option(1.0, "beta: the scribble pull also fades by e for every beta of total "
                                           "change in [alpha, RGB] on the way to the scribble; 0: off (the paper's)")
+    pull_min_alpha: float = option(0.0, "the colour-stopped pull's paths cross only voxels of alpha at least this "
+                                        "(empty space between objects carries no pull); 0: every voxel")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 
@@ -94,7 +96,7 @@ class PostprocessConfig:
         return cls(**{**PAPER_ENERGY, **changes})
 
     def __post_init__(self) -> None:
-        for name in ("w1", "w2", "smoothness", "contrast_falloff", "far", "planes"):
+        for name in ("w1", "w2", "smoothness", "contrast_falloff", "far", "planes", "pull_min_alpha"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"PostprocessConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not (self.depth_prior >= 0 or self.depth_prior == -1):
@@ -394,7 +396,10 @@ class EnergyTerms:
     @property
     def contrast_lengths(self) -> torch.Tensor:
         if self._contrast_lengths is None:
-            self._contrast_lengths = contrast_lengths(self.volume, ibr_features(self.volume))
+            lengths = contrast_lengths(self.volume, ibr_features(self.volume))
+            if self.config.pull_min_alpha > 0:  # no edge into a voxel the pull does not cross
+                lengths.masked_fill_(~nk.edges_within(self.volume.alpha >= self.config.pull_min_alpha), float("inf"))
+            self._contrast_lengths = lengths
         return self._contrast_lengths
 
     def _seed_terms(self, kind: str, seeds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -161,6 +161,18 @@ def geodesic_to_seeds(
                                                               float(tolerance))
 
 
+def edges_within(mask: torch.Tensor) -> torch.Tensor:
+    """(3, Z, Y, X) bool: the edges of :func:`geodesic_to_seeds`' layout (voxel to its + neighbour along each
+    axis; the last slice along it False) whose two voxels are both in ``mask`` (Z, Y, X) bool."""
+    mask = _seeds(mask)
+    within = torch.zeros((3, *mask.shape), dtype=torch.bool, device=mask.device)
+    for axis in range(3):
+        n = mask.shape[axis]
+        if n > 1:
+            within[axis].narrow(axis, 0, n - 1).copy_(mask.narrow(axis, 0, n - 1) & mask.narrow(axis, 1, n - 1))
+    return within
+
+
 def reached_from_seeds(mask: torch.Tensor, seeds: torch.Tensor, *, backend: str | None = None) -> torch.Tensor:
     """The voxels of ``mask`` joined to a seed voxel of ``mask`` by 6-connected steps through ``mask``: the
     connected components of ``mask`` that hold a seed.
@@ -186,15 +198,10 @@ def reached_from_seeds(mask: torch.Tensor, seeds: torch.Tensor, *, backend: str 
     if mask.shape != seeds.shape:
         raise ValueError(f"seeds {tuple(seeds.shape)} must have the shape of mask {tuple(mask.shape)}")
     check.same_device(mask=mask, seeds=seeds)
-    lengths = torch.full((3, *mask.shape), float("inf"), dtype=torch.float32, device=mask.device)
-    for axis in range(3):
-        n = mask.shape[axis]
-        if n > 1:
-            both = mask.narrow(axis, 0, n - 1) & mask.narrow(axis, 1, n - 1)
-            lengths[axis].narrow(axis, 0, n - 1).masked_fill_(both, 0.0)
+    lengths = torch.where(edges_within(mask), 0.0, float("inf"))
     # each pass of the torch twin's sweeps reaches at least one more voxel until none is left
     field = geodesic_to_seeds(seeds & mask, lengths, max_passes=max(1, mask.numel()), backend=backend)
     return field == 0
 
 
-__all__ = ["distance_to_seeds", "geodesic_to_seeds", "reached_from_seeds"]
+__all__ = ["distance_to_seeds", "edges_within", "geodesic_to_seeds", "reached_from_seeds"]

@@ -13,7 +13,7 @@ import pytest
 import torch
 from conftest import assert_close, requires
 
-from nvos_kernels import distance_to_seeds, geodesic_to_seeds, reached_from_seeds
+from nvos_kernels import distance_to_seeds, edges_within, geodesic_to_seeds, reached_from_seeds
 
 pytestmark = pytest.mark.family("distance")
 TWINNED = ["torch", "taichi"]
@@ -272,6 +272,14 @@ def test_geodesic_edges_of_infinite_length_are_no_edges(backend_name, sweep):
     assert bool(torch.isinf(want).any()) and bool(torch.isfinite(want).sum() > 20)  # cut off and reached both
     assert torch.equal(torch.isinf(got), torch.isinf(want))
     assert_close(got[torch.isfinite(want)], want[torch.isfinite(want)])
+
+
+def test_edges_within_a_mask():
+    mask = torch.zeros(2, 3, 4, dtype=torch.bool)
+    mask[1, 1, 1:3] = mask[0, 1, 1] = True
+    within = edges_within(mask)
+    assert within.shape == (3, 2, 3, 4) and int(within.sum()) == 2
+    assert within[2, 1, 1, 1] and within[0, 0, 1, 1]  # along x inside row (1, 1); along z at (·, 1, 1)
 
 
 @pytest.mark.parametrize("shape, p", [((6, 7, 8), 0.55), ((9, 12, 10), 0.4), ((1, 1, 9), 0.7)])
