@@ -31,6 +31,7 @@ from benchmarks._common import environment, print_table, stage_seconds, sync, wi
 from nvos.camera import by_distance  # noqa: E402
 from nvos.corrections import Correction, add_stroke  # noqa: E402
 from nvos.metrics import mask_metrics  # noqa: E402
+from nvos.postprocess import add_energy_options, energy_from_args  # noqa: E402
 from nvos.scribbles import generate_scribbles  # noqa: E402
 from nvos.select import SelectConfig, Selector  # noqa: E402
 from nvos.synthetic import make_scene  # noqa: E402
@@ -60,6 +61,7 @@ def main() -> int:
     parser.add_argument("--refine-views", type=int, default=SelectConfig().refine_views,
                         help="multi-view refinement views (0: off)")
     parser.add_argument("--json", default=None, help="write the results here")
+    add_energy_options(parser)
     args = parser.parse_args()
     if args.corrections < 1:
         parser.error("--corrections must be >= 1")
@@ -78,11 +80,12 @@ def main() -> int:
     first = [(scene.cameras[ref], generate_scribbles(scene.object_mask(ref), 0, view=ref))]
     # warm-up: kernels compiled (the masks' composites too, into the reference camera and into another: 0.3-1.5 s
     # on this CPU), allocator primed
-    warm = Selector(volume, config, photos=photos).select(first)
+    energy = energy_from_args(args)
+    warm = Selector(volume, config, photos=photos, postprocess_config=energy).select(first)
     for camera in (scene.cameras[ref], scene.cameras[test]):
         warm.render_mask(camera, backend=config.backend)
 
-    selector = Selector(volume, config, photos=photos)
+    selector = Selector(volume, config, photos=photos, postprocess_config=energy)
     fresh, _ = timed(selector, first, scene.cameras[ref], device)
     print("fresh selection: " + ", ".join(f"{stage} {v:.2f} s" for stage, v in fresh.items()), flush=True)
     views = [v for v in by_distance(scene.cameras, scene.cameras[ref].center) if v not in (ref, test)]

@@ -30,6 +30,7 @@ import resource
 import statistics
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -38,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks._common import environment, print_table, stage_seconds, sync, with_parts, write_json  # noqa: E402
 from nvos.metrics import mask_metrics  # noqa: E402
-from nvos.postprocess import PostprocessConfig  # noqa: E402
+from nvos.postprocess import PostprocessConfig, add_energy_options, energy_from_args  # noqa: E402
 from nvos.scribbles import generate_scribbles  # noqa: E402
 from nvos.select import SelectConfig, select  # noqa: E402
 from nvos.synthetic import make_scene  # noqa: E402
@@ -85,7 +86,9 @@ def main() -> None:
     parser.add_argument("--fast-max-steps", type=int, default=150, help="fast path: classifier step budget")
     parser.add_argument("--paper-cut", action="store_true", help="fast path: the paper's down-sampled cut")
     parser.add_argument("--json", default=None, help="write the results here")
+    add_energy_options(parser)
     args = parser.parse_args()
+    energy = energy_from_args(args)
 
     device = args.device
     t = time.perf_counter()
@@ -96,9 +99,9 @@ def main() -> None:
           f"{int((scene.gt_volume.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied; built in {build_s:.1f} s on {device}")
     base = dict(progress=False, backend=args.backend, max_steps=args.max_steps)
     paths = {
-        "plain": (SelectConfig(**base, cuda_graph=False), PostprocessConfig()),
+        "plain": (SelectConfig(**base, cuda_graph=False), energy),
         "fast": (SelectConfig(**{**base, "max_steps": args.fast_max_steps}, precision=args.fast_precision),
-                 PostprocessConfig(downsample=4, planes=20) if args.paper_cut else PostprocessConfig()),
+                 replace(energy, downsample=4, planes=20) if args.paper_cut else energy),
     }
     results, masks = {}, {}
     for name, (config, post) in paths.items():
