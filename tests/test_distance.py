@@ -235,6 +235,8 @@ def test_geodesic_frontier_matches_dijkstra_from_scratch_and_resumed(backend_nam
 
     module = importlib.import_module(f"nvos_kernels._{backend_name}.distance")
     monkeypatch.setattr(sweeps, "FRONTIER_CHUNK", 2)
+    if backend_name == "warp":  # threads striding each round's list, as on CUDA
+        monkeypatch.setattr(module, "FRONTIER_CPU_THREADS", 3)
     if span is not None:
         monkeypatch.setattr(sweeps, "FRONTIER_SPAN", span)
     lengths, earlier, later = _correction(14, p=0.01)

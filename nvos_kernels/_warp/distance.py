@@ -250,38 +250,48 @@ def _lower(d: wp.array(dtype=wp.float32), to_list: wp.array(dtype=wp.int32), cou
                 to_list[wp.atomic_add(counts, slot + 1, 1)] = q
 
 
+#: the frontier's threads a launch on CUDA and on the CPU, each walking the round's list with that stride (the
+#: list's length is read on the device, so the host launches a round without waiting for the last; on the CPU
+#: Warp runs a launch's threads one after another)
+FRONTIER_THREADS, FRONTIER_CPU_THREADS = 1 << 16, 1
+
+
 @wp.kernel
 def _frontier(d: wp.array(dtype=wp.float32), lengths: wp.array2d(dtype=wp.float32), nz: int, ny: int, nx: int,
               listed: wp.array(dtype=wp.int32), to_list: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
               marks: wp.array(dtype=wp.int32), far: wp.array(dtype=wp.int32), far_count: wp.array(dtype=wp.int32),
-              far_marks: wp.array(dtype=wp.int32), slot: int, mark: int, epoch: int, bound: float):
-    """One round of the frontier (``nvos_kernels._sweeps.Frontier``), a thread per listed voxel."""
-    p = listed[wp.tid()]
-    v = d[p]
-    if v > bound:
-        if wp.atomic_max(far_marks, p, epoch) < epoch:
-            far[wp.atomic_add(far_count, 0, 1)] = p
-        return
+              far_marks: wp.array(dtype=wp.int32), slot: int, mark: int, epoch: int, bound: float, threads: int):
+    """One round of the frontier (``nvos_kernels._sweeps.Frontier``), ``threads`` threads striding the list."""
     plane = ny * nx
-    k, j, i = p // plane, p // nx % ny, p % nx
-    if k > 0:
-        _lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
-    if k < nz - 1:
-        _lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
-    if j > 0:
-        _lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
-    if j < ny - 1:
-        _lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
-    if i > 0:
-        _lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
-    if i < nx - 1:
-        _lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+    s = wp.tid()
+    n = counts[slot]
+    while s < n:
+        p = listed[s]
+        v = d[p]
+        if v > bound:
+            if wp.atomic_max(far_marks, p, epoch) < epoch:
+                far[wp.atomic_add(far_count, 0, 1)] = p
+        else:
+            k, j, i = p // plane, p // nx % ny, p % nx
+            if k > 0:
+                _lower(d, to_list, counts, marks, p - plane, v + lengths[0, p - plane], slot, mark)
+            if k < nz - 1:
+                _lower(d, to_list, counts, marks, p + plane, v + lengths[0, p], slot, mark)
+            if j > 0:
+                _lower(d, to_list, counts, marks, p - nx, v + lengths[1, p - nx], slot, mark)
+            if j < ny - 1:
+                _lower(d, to_list, counts, marks, p + nx, v + lengths[1, p], slot, mark)
+            if i > 0:
+                _lower(d, to_list, counts, marks, p - 1, v + lengths[2, p - 1], slot, mark)
+            if i < nx - 1:
+                _lower(d, to_list, counts, marks, p + 1, v + lengths[2, p], slot, mark)
+        s += threads
 
 
 def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
     """From the ``start`` field (0 at seeds; not modified). ``sweep``: ``"raster"`` (octant scans), ``"lines"``,
     ``"worklist"`` or ``"frontier"`` (``nvos_kernels._sweeps``; None: the frontier on CUDA, the work list on the
-    CPU). The frontier reads each round's length on the host (a Warp launch has a fixed number of threads)."""
+    CPU). The frontier's rounds stride their lists with a fixed number of threads (:data:`FRONTIER_THREADS`)."""
     common.init(start.device)
     dev = start.device
     d = start.to(torch.float32, copy=True).contiguous()
@@ -290,9 +300,11 @@ def geodesic_to_seeds(start, lengths, max_passes, tolerance, sweep=None):
     if order == "frontier":
         state, flat_lengths = Frontier(d, lengths), lengths.reshape(3, -1)
 
+        threads = FRONTIER_THREADS if dev.type == "cuda" else FRONTIER_CPU_THREADS
+
         def round_(slot: int, mark: int, epoch: int, bound: float) -> None:
-            common.launch(_frontier, (int(state.counts[slot]),), [state.field, flat_lengths, *d.shape,
-                                                                   *state.arrays(slot), slot, mark, epoch, bound], dev)
+            common.launch(_frontier, (threads,), [state.field, flat_lengths, *d.shape, *state.arrays(slot), slot, mark,
+                                                  epoch, bound, threads], dev)
 
         state.run(Frontier.by_round(round_))
         return d
