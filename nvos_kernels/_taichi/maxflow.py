@@ -17,9 +17,10 @@ reverse edge of ``v -> v + off[d]`` is ``res[d ^ 1, v + off[d]]``.
 Why the parallel phases cannot race:
 
 * push: heights are read-only. ``v`` pushes to ``u`` only if ``h[u] == h[v] - 1``, so ``u`` never
-  pushes back to ``v`` in the same launch; ``res[d, v]`` and ``tres[v]`` have a single writer (``v``).
-  Excess arriving from several neighbours is added atomically, and ``v`` subtracts what it sent with
-  one atomic subtraction of at most the excess it read, so excess never goes negative.
+  pushes back to ``v`` in the same round (a round's push is one parallel loop); ``res[d, v]`` and
+  ``tres[v]`` have a single writer (``v``). Excess arriving from several neighbours is added atomically,
+  and ``v`` subtracts what it sent with one atomic subtraction of at most the excess it read, so excess
+  never goes negative.
 * relabel: residuals are read-only, heights only grow. A stale (lower) neighbour height read while
   that neighbour is relabelled yields a lower new height, which keeps the labelling valid.
 * global relabel: heights only shrink, towards the exact residual distance to the sink; stale reads
