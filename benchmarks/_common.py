@@ -53,18 +53,23 @@ def sync(device: str | torch.device) -> None:
 
 
 def stage_seconds(info: dict[str, Any]) -> dict[str, float]:
-    """A selection's seconds per stage (``info["timings"]``) with the parts of its graph-cut stages beside them
-    (``postprocess.energy``, ``.cut``, ``.connected``: :class:`nvos.select.Selector`'s ``stage_parts``)."""
+    """A selection's seconds per stage (``info["timings"]``) with the parts of its stages beside them
+    (``postprocess.energy``, ``multiview.grabcut``, ...: :class:`nvos.select.Selector`'s ``stage_parts``)."""
     times = dict(info["timings"])
     for stage, parts in info.get("stage_parts", {}).items():
         times.update({f"{stage}.{part}": seconds for part, seconds in parts.items()})
     return times
 
 
-def with_parts(stages: tuple[str, ...], parts: tuple[str, ...] = ("energy", "cut", "connected")) -> tuple[str, ...]:
-    """``stages`` with each graph-cut stage (``postprocess*``) followed by its parts (:func:`stage_seconds`)."""
-    return tuple(name for stage in stages
-                 for name in (stage, *((f"{stage}.{p}" for p in parts) if stage.startswith("postprocess") else ())))
+#: the parts :class:`nvos.select.Selector` times within a stage (its ``stage_parts``)
+STAGE_PARTS = {"postprocess": ("energy", "cut", "connected"), "postprocess_multiview": ("energy", "cut", "connected"),
+               "multiview": ("render", "grabcut", "splat")}
+
+
+def with_parts(stages: tuple[str, ...]) -> tuple[str, ...]:
+    """``stages`` with each stage that has parts (:data:`STAGE_PARTS`: the graph-cut stages, the multi-view
+    refinement) followed by them (:func:`stage_seconds`)."""
+    return tuple(name for stage in stages for name in (stage, *(f"{stage}.{p}" for p in STAGE_PARTS.get(stage, ()))))
 
 
 def time_fn(fn: Callable[[], Any], device: str, *, warmup: int = 2, repeats: int = 10) -> dict:

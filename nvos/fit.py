@@ -151,6 +151,9 @@ class FitConfig(FitBudget):
                               "grid) plus this many coarser copies, each half the size of the last, up-sampled and "
                               "added, each its own Adam parameter: a coarse copy moves a whole region per step; 0: "
                               f"off; -1: by volume, {PYRAMID_MPI} in an MPI, {PYRAMID_GRID} in a grid")
+    fine_lr: float = option(1.0, "with coarser copies (pyramid): the planes' own learning rate as a share of "
+                                 "lr_alpha / lr_color (below 1 the full-resolution detail moves more slowly than "
+                                 "the copies' regions); 1: the same")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first bad setting."""
@@ -184,6 +187,8 @@ class FitConfig(FitBudget):
             raise ValueError(f"prune must be in [0, 1), got {self.prune}")
         if not -1 <= self.pyramid <= 8:
             raise ValueError(f"pyramid must be in [0, 8] (or -1: by volume), got {self.pyramid}")
+        if not 0 < self.fine_lr <= 1:
+            raise ValueError(f"fine_lr must be in (0, 1], got {self.fine_lr}")
         for name in ("lr_alpha", "lr_color", "lr_basis", "tv", "sparsity", "distortion", "sample_color"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -610,8 +615,11 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
     for li, ((_, n_steps, seconds), lv) in enumerate(zip(schedule, levels, strict=True)):
         if li > 0:
             model.upsample(lv.plane_camera.size)
-        alpha_params, color_params = model.parameters()
-        params = [{"params": alpha_params, "lr": config.lr_alpha}, {"params": color_params, "lr": config.lr_color}]
+        params = [{"params": group[:1], "lr": lr * (config.fine_lr if model.levels else 1.0)}
+                  for group, lr in zip(model.parameters(), (config.lr_alpha, config.lr_color), strict=True)]
+        params += [{"params": group[1:], "lr": lr}
+                   for group, lr in zip(model.parameters(), (config.lr_alpha, config.lr_color), strict=True)
+                   if len(group) > 1]
         if terms:
             params.append({"params": [model.coef], "lr": config.lr_basis})
         opt = torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")

@@ -29,6 +29,7 @@ disagree where one of them refined wrongly, and the vote settles it by weight: n
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -39,6 +40,7 @@ import torch
 from .camera import Camera, by_distance
 from .postprocess import HARD, solve
 from .scribbles import Scribbles
+from .timing import synchronize
 from .volumes import RenderingOperator, Volume
 
 
@@ -190,6 +192,7 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
                     scribbled: list[tuple[Camera, Scribbles]] | None, *, band: float = 0.15, core: float = 0.03,
                     iterations: int = 5, agreement: float = 0.0, size: int = 0, seed: int = 0, prior: float = 0.0,
                     backend: str | None = None, operators: list[RenderingOperator] | None = None,
+                    seconds: dict[str, float] | None = None,
                     ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
 
@@ -206,16 +209,22 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
             by :func:`nvos.postprocess.solve` on the volume's device); 0: OpenCV's GrabCut.
         operators: each view's :meth:`Volume.operator` (renders and splats), when the caller keeps them
             between selections; built here otherwise.
+        seconds: filled with the seconds of its parts, when given: ``render`` (the rendering operators built
+            when not given, the masks rendered and copied to the host), ``grabcut`` (the views refined),
+            ``splat`` (the refined masks voted back into the volume).
 
     Returns:
         vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
         refined 2D masks in the order of ``views``.
     """
+    t = time.perf_counter()
+    seconds = {} if seconds is None else seconds
     m = labels.to(volume.alpha.dtype).unsqueeze(0)
     votes = torch.zeros(volume.shape, dtype=volume.alpha.dtype, device=volume.device)
     weight = torch.zeros_like(votes)
     operators = operators or [volume.operator(camera, backend=backend) for camera, _ in views]
     rendered = [op.render(m)[0].cpu().numpy() for op in operators]
+    seconds["render"], t = time.perf_counter() - t, time.perf_counter()
 
     def refine(i: int) -> np.ndarray:
         camera, image = views[i]
@@ -233,10 +242,13 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
     workers = 1 if prior > 0 else max(1, min(len(views), os.cpu_count() or 1))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         refined = list(pool.map(refine, range(len(views))))
+    seconds["grabcut"], t = time.perf_counter() - t, time.perf_counter()
     for op, mask in zip(operators, refined, strict=True):
         votes += op.splat(torch.from_numpy(mask)[None].to(volume.device))[0]
         weight += op.coverage()
     vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)
+    synchronize(volume.device)
+    seconds["splat"] = time.perf_counter() - t
     return vote, weight, refined
 
 

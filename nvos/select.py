@@ -416,7 +416,8 @@ class Selector:
                                               core=config.refine_core, iterations=config.refine_iterations,
                                               agreement=refine_agreement(config, volume), size=config.refine_size,
                                               seed=config.seed, prior=config.refine_prior, backend=config.backend,
-                                              operators=[self.operator(c) for c, _ in photos])
+                                              operators=[self.operator(c) for c, _ in photos],
+                                              seconds=info.setdefault("stage_parts", {}).setdefault("multiview", {}))
             seen = weight >= config.refine_min_weight
             selection.probability = torch.where(seen & ~self.empty, vote.float(), probability)
             selection.labels = (selection.probability > 0.5) & ~self.empty

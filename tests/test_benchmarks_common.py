@@ -78,13 +78,14 @@ def test_real_eval_runs_dtu_in_an_mpi_and_in_a_grid(tmp_path):
         runs("--upscale", "0")
 
 
-def test_stage_seconds_puts_the_graph_cut_parts_beside_their_stage():
+def test_stage_seconds_puts_each_stages_parts_beside_it():
     info = {"timings": {"lift": 0.1, "postprocess": 2.0},
             "stage_parts": {"postprocess": {"energy": 1.5, "cut": 0.4, "connected": 0.1}}}
     assert _common.stage_seconds(info) == {"lift": 0.1, "postprocess": 2.0, "postprocess.energy": 1.5,
                                            "postprocess.cut": 0.4, "postprocess.connected": 0.1}
-    assert _common.with_parts(("lift", "postprocess", "render")) == (
-        "lift", "postprocess", "postprocess.energy", "postprocess.cut", "postprocess.connected", "render")
+    assert _common.with_parts(("lift", "postprocess", "multiview", "render")) == (
+        "lift", "postprocess", "postprocess.energy", "postprocess.cut", "postprocess.connected",
+        "multiview", "multiview.render", "multiview.grabcut", "multiview.splat", "render")
 
 
 def test_parse_variant_reads_settings_of_several_dataclasses():

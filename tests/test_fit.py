@@ -189,6 +189,8 @@ def test_pyramid_renders_better_and_crisper(small):
         (dict(distortion=-1), "distortion must be >= 0"),
         (dict(sample_color=-0.1), "sample_color must be >= 0"),
         (dict(pyramid=-2), "pyramid must be in"),
+        (dict(fine_lr=0), "fine_lr must be in"),
+        (dict(fine_lr=1.5), "fine_lr must be in"),
     ],
 )
 def test_bad_inputs_are_clear_errors(tiny, change, message):
