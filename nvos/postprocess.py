@@ -19,7 +19,9 @@
   (``nvos_kernels.geodesic_to_seeds``): a stroke pulls the rest of its object, not the differently
   coloured thing it stands on (``β`` = 0: the paper's term; default 1: over three stroke draws × three
   styles, real captures +0.030 IoU, fitted presets −0.002, exact +0.001; ``benchmarks/RESULTS.md``
-  ``### a scribble pull that stops at colour edges``).
+  ``### a scribble pull that stops at colour edges``). The paths cross only voxels of α ≥ ``pull_min_alpha``
+  (default 1e-3, the selection's emptiness threshold): empty voxels are background whatever their pull, and a
+  field over the occupied voxels alone costs a fifth of one over the whole grid at the paper's size on a GPU.
 - the depth prior (``depth_prior`` ``w_z``, default by volume: 1 in an MPI, 0 in a grid): ``φ_p(fg) +=
   w_z · min(1, max(0, z_p / z_hi − 1, z_lo / z_p − 1) / r)``, ``z_p`` the voxel's depth in the volume's reference
   camera, ``z_lo`` / ``z_hi`` the 5th / 95th percentiles of the foreground stroke voxels' depths, ``r`` =
@@ -85,8 +87,11 @@ class PostprocessConfig:
     depth_range: float = option(1.0, "depth prior: its range, relative to the foreground strokes' depths")
     contrast_falloff: float = option(1.0, "beta: the scribble pull also fades by e for every beta of total "
                                           "change in [alpha, RGB] on the way to the scribble; 0: off (the paper's)")
-    pull_min_alpha: float = option(0.0, "the colour-stopped pull's paths cross only voxels of alpha at least this "
-                                        "(empty space between objects carries no pull); 0: every voxel")
+    pull_min_alpha: float = option(1e-3, "the colour-stopped pull's paths cross only voxels of alpha at least this "
+                                         "(empty space between objects carries no pull, and the field visits "
+                                         "only the occupied voxels: 5x faster at the paper's size on a GPU; the "
+                                         "default is the selection's own emptiness threshold, "
+                                         "SelectConfig.min_alpha); 0: every voxel")
     downsample: int = option(1, "solve on a grid down-sampled this much in x and y (paper: 4)")
     planes: int = option(0, "solve only on this many planes around the object, 0 = all (paper: 20)")
 

@@ -230,8 +230,8 @@ def test_contrast_falloff_keeps_the_seed_from_spilling_onto_a_neighbour_of_anoth
 
 def test_pull_min_alpha_stops_the_pull_at_empty_space(pipeline):
     """Two blocks of one colour with an empty column between them: the colour-stopped pull reaches the far block
-    through the empty voxels (their alpha change, twice); with ``pull_min_alpha`` it does not cross them at all,
-    and nothing changes on the seed's own block."""
+    through the empty voxels (their alpha change, twice) when ``pull_min_alpha`` is 0; with the default it does
+    not cross them at all, and nothing changes on the seed's own block."""
     volume, lifted, near, _ = _two_blocks(pipeline)
     plane, row, gap = near[0], near[1], volume.shape[2] // 2
     alpha, color = volume.alpha.clone(), volume.color.clone()
@@ -239,8 +239,8 @@ def test_pull_min_alpha_stops_the_pull_at_empty_space(pipeline):
     alpha[plane, :, gap : gap + 2] = 0.0
     volume = type(volume)(alpha, color, volume.depths, volume.camera, volume.offset)
     far = (plane, row, gap + 3)
-    through, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig()).pulls(lifted)
-    stopped, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig(pull_min_alpha=1e-3)).pulls(lifted)
+    through, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig(pull_min_alpha=0.0)).pulls(lifted)
+    stopped, _, _ = pp.EnergyTerms(volume, pp.PostprocessConfig()).pulls(lifted)
     assert float(through[far]) > 0 and float(stopped[far]) == 0
     assert float(stopped[near]) == pytest.approx(float(through[near]), rel=1e-5)
     with pytest.raises(ValueError, match="pull_min_alpha must be >= 0"):

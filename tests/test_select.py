@@ -147,15 +147,17 @@ def test_selection_on_tiny_scene_renders_the_target(scene, scribbles, tmp_path):
                        sel.render(scene.cameras[scene.test], backend="torch")[0])
 
 
-def test_graph_cut_stages_report_their_parts(scene, scribbles):
-    """Each graph-cut stage's seconds split into the energy's terms, the cut and the connectivity, within the stage."""
+def test_stages_report_their_parts(scene, scribbles):
+    """Each graph-cut stage's seconds split into the energy's terms, the cut and the connectivity, and the
+    multi-view refinement's into its renders, GrabCuts and splats, within the stage."""
     photos = scene.photos(without=scene.test)
     sel = Selector(scene.gt_volume, SelectConfig(backend="torch", progress=False, max_steps=50, refine_views=2),
                    photos=photos).select(scribbles, scene.cameras[scene.reference])
     timings, parts = sel.info["timings"], sel.info["stage_parts"]
-    assert set(parts) == {"postprocess", "postprocess_multiview"}
+    assert set(parts) == {"postprocess", "multiview", "postprocess_multiview"}
     for stage, split in parts.items():
-        assert set(split) == {"energy", "cut", "connected"} and min(split.values()) >= 0
+        names = {"render", "grabcut", "splat"} if stage == "multiview" else {"energy", "cut", "connected"}
+        assert set(split) == names and min(split.values()) >= 0
         assert sum(split.values()) <= timings[stage]
 
 
