@@ -29,7 +29,8 @@ it converges in minutes.
    are the sum of its planes and ``pyramid`` coarser copies (default 4, :data:`PYRAMID_MPI`), each
    half the size of the last and up-sampled bilinearly, all of them Adam parameters: a
    multi-resolution parametrisation, the same MPIs by another path (crisper surfaces, less fog,
-   better held-out views).
+   better held-out views). The planes themselves learn at ``fine_lr`` (0.3) of the copies' rate:
+   the detail one pixel of one view asks for comes last.
 
 Budget: at most ``steps`` steps and ``time_limit`` seconds of optimisation (shared out over the
 levels). The default ``time_limit`` -1 is chosen by the device (:func:`resolve_budget`,
@@ -151,9 +152,10 @@ class FitConfig(FitBudget):
                               "grid) plus this many coarser copies, each half the size of the last, up-sampled and "
                               "added, each its own Adam parameter: a coarse copy moves a whole region per step; 0: "
                               f"off; -1: by volume, {PYRAMID_MPI} in an MPI, {PYRAMID_GRID} in a grid")
-    fine_lr: float = option(1.0, "with coarser copies (pyramid): the planes' own learning rate as a share of "
-                                 "lr_alpha / lr_color (below 1 the full-resolution detail moves more slowly than "
-                                 "the copies' regions); 1: the same")
+    fine_lr: float = option(0.3, "with coarser copies (pyramid): the planes' own learning rate as a share of "
+                                 "lr_alpha / lr_color: the full-resolution detail moves more slowly than the "
+                                 "copies' regions, so what one view alone asks for is fitted last (synthetic "
+                                 "presets +1.2 to +2.0 dB held out, fern +0.2, fog -18 to -38 %%); 1: the same rate")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first bad setting."""

@@ -166,6 +166,17 @@ def test_pyramid_renders_better_and_crisper(small):
     assert pyramid.heldout_fog[name] < plain.heldout_fog[name] - 0.02, (plain.heldout_fog, pyramid.heldout_fog)
 
 
+def test_a_slower_finest_level_renders_better_and_crisper(small):
+    # the same fit with the planes' own learning rate at 0.3 of the copies': 35.0 -> 35.5 dB held out, fog share
+    # 0.022 -> 0.018 (dev CPU)
+    config = {**FAST, "steps": 150, "levels": 2, "pyramid": 4}
+    name = small.names[small.test]
+    same = fit(small, None, FitConfig(**config, fine_lr=1.0))
+    slower = fit(small, None, FitConfig(**config, fine_lr=0.3))
+    assert slower.heldout_psnr[name] > same.heldout_psnr[name] + 0.25, (same.heldout_psnr, slower.heldout_psnr)
+    assert slower.heldout_fog[name] < same.heldout_fog[name], (same.heldout_fog, slower.heldout_fog)
+
+
 @pytest.mark.parametrize(
     ("change", "message"),
     [
