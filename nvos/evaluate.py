@@ -65,6 +65,8 @@ _NOT_IN_KEY = ("progress", "eval_every")
 #: they existed), so fits cached before then are still found.
 _KEY_ONLY_UNLESS = {"distortion": 0.0, "sample_color": 0.0, "c2f": "image", "sh_degree": 0.0, "pyramid": 0.0,
                     "fine_lr": 1.0}
+#: Fit settings that act only through another one, left out of the key while that one is 0 (off)
+_KEY_ONLY_WITH = {"fine_lr": "pyramid"}
 
 
 @dataclass
@@ -111,8 +113,10 @@ def fit_settings(fit_config) -> dict[str, Any]:
     def norm(v):
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v
 
-    return {k: norm(v) for k, v in asdict(fit_config).items()
-            if k not in _NOT_IN_KEY and not (k in _KEY_ONLY_UNLESS and norm(v) == _KEY_ONLY_UNLESS[k])}
+    settings = asdict(fit_config)
+    return {k: norm(v) for k, v in settings.items()
+            if k not in _NOT_IN_KEY and not (k in _KEY_ONLY_UNLESS and norm(v) == _KEY_ONLY_UNLESS[k])
+            and not (k in _KEY_ONLY_WITH and settings.get(_KEY_ONLY_WITH[k]) == 0)}
 
 
 def cache_path(spec: str, scale: float, reference_name: str, fit_config, cache_dir: str | os.PathLike,

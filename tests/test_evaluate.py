@@ -136,6 +136,9 @@ def test_cache_keys_of_explicit_budgets_are_unchanged():
     earlier = dict(distortion=0.0, sample_color=0.0, c2f="image", init_max_alpha=0.999, pyramid=0)
     assert cache_path(spec, 1.0, ref, FitConfig(time_limit=240, **earlier), "c").name == \
         "mpi-synthetic_easy_tiny-19217ec163d6.npz"
+    # a setting that acts only through the copies (fine_lr) does not move the key while they are off
+    assert cache_path(spec, 1.0, ref, FitConfig(time_limit=240, **earlier, fine_lr=0.5), "c").name == \
+        "mpi-synthetic_easy_tiny-19217ec163d6.npz"
     auto_cuda = resolve_budget(FitConfig(device="cuda", **earlier))
     assert cache_path(spec, 1.0, ref, auto_cuda, "c").name == "mpi-synthetic_easy_tiny-80fabdfd03fc.npz"
     # Today's defaults are another fit: another key.
