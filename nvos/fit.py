@@ -617,11 +617,11 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
     for li, ((_, n_steps, seconds), lv) in enumerate(zip(schedule, levels, strict=True)):
         if li > 0:
             model.upsample(lv.plane_camera.size)
-        params = [{"params": group[:1], "lr": lr * (config.fine_lr if model.levels else 1.0)}
-                  for group, lr in zip(model.parameters(), (config.lr_alpha, config.lr_color), strict=True)]
-        params += [{"params": group[1:], "lr": lr}
-                   for group, lr in zip(model.parameters(), (config.lr_alpha, config.lr_color), strict=True)
-                   if len(group) > 1]
+        params = []  # the planes at fine_lr of the rate when coarse copies share their work, the copies at the rate
+        for (planes, *copies), lr in zip(model.parameters(), (config.lr_alpha, config.lr_color), strict=True):
+            params.append({"params": [planes], "lr": lr * (config.fine_lr if copies else 1.0)})
+            if copies:
+                params.append({"params": copies, "lr": lr})
         if terms:
             params.append({"params": [model.coef], "lr": config.lr_basis})
         opt = torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")
