@@ -60,6 +60,8 @@ def main() -> int:
     parser.add_argument("--corrections", type=int, default=6, help="timed corrections after the fresh selection")
     parser.add_argument("--refine-views", type=int, default=SelectConfig().refine_views,
                         help="multi-view refinement views (0: off)")
+    parser.add_argument("--position-reach", type=float, default=SelectConfig().position_reach,
+                        help="the classifier's reach of v_XYZ (0: one MLP on every feature)")
     parser.add_argument("--json", default=None, help="write the results here")
     add_energy_options(parser)
     args = parser.parse_args()
@@ -75,7 +77,8 @@ def main() -> int:
     print(f"scene {args.preset}/{args.size}: {volume.kind} {d}×{h}×{w} = {d * h * w / 1e6:.1f}M voxels, "
           f"{int((volume.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied, {len(scene)} views of {scene.size[1]}×"
           f"{scene.size[0]}; built in {build_s:.1f} s on {device}")
-    config = SelectConfig(progress=False, backend=args.backend, refine_views=args.refine_views)
+    config = SelectConfig(progress=False, backend=args.backend, refine_views=args.refine_views,
+                          position_reach=args.position_reach)
     photos = scene.photos(without=test)
     first = [(scene.cameras[ref], generate_scribbles(scene.object_mask(ref), 0, view=ref))]
     # warm-up: kernels compiled (the masks' composites too, into the reference camera and into another: 0.3-1.5 s

@@ -62,6 +62,7 @@ OURS_VARIANTS = {
     "ours": {},
     "ours_no_multiview": {"refine_views": 0},
     "ours_paper": {"lift": "first-surface", "background_share": 0.0, "refine_views": 0, "frequencies": "8,10",
+                   "position_reach": 0.0,
                    "pp": dict(PAPER_ENERGY)},
 }
 

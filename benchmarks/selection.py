@@ -83,6 +83,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=5, help="timed updates per path (after one warm-up)")
     parser.add_argument("--max-steps", type=int, default=400, help="classifier step budget")
     parser.add_argument("--fast-precision", default="bfloat16", help="fast path: MLP inference precision")
+    parser.add_argument("--position-reach", type=float, default=SelectConfig().position_reach,
+                        help="the classifier's reach of v_XYZ (0: one MLP on every feature)")
     parser.add_argument("--fast-max-steps", type=int, default=150, help="fast path: classifier step budget")
     parser.add_argument("--paper-cut", action="store_true", help="fast path: the paper's down-sampled cut")
     parser.add_argument("--json", default=None, help="write the results here")
@@ -97,7 +99,7 @@ def main() -> None:
     d, h, w = scene.gt_volume.shape
     print(f"scene {args.preset}/{args.size}: {scene.gt_volume.kind} {d}×{h}×{w} = {d * h * w / 1e6:.1f}M voxels, "
           f"{int((scene.gt_volume.alpha >= 1e-3).sum()) / 1e6:.2f}M occupied; built in {build_s:.1f} s on {device}")
-    base = dict(progress=False, backend=args.backend, max_steps=args.max_steps)
+    base = dict(progress=False, backend=args.backend, max_steps=args.max_steps, position_reach=args.position_reach)
     paths = {
         "plain": (SelectConfig(**base, cuda_graph=False), energy),
         "fast": (SelectConfig(**{**base, "max_steps": args.fast_max_steps}, precision=args.fast_precision),

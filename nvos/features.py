@@ -91,10 +91,15 @@ class VoxelFeatures:
             n += self.mvs.channels if callable(self.mvs) else self.mvs.shape[0]  # type: ignore[union-attr]
         if "ibr" in self.use:
             n += 1 + self.volume.color.shape[0]
-        if "xyz" in self.use:
-            along, across = self.frequencies
-            n += 2 * along + 4 * across
-        return n
+        return n + self.position_dim
+
+    @property
+    def position_dim(self) -> int:
+        """Length of ``v_XYZ``, the last columns of a feature vector (0 when it is not used)."""
+        if "xyz" not in self.use:
+            return 0
+        along, across = self.frequencies
+        return 2 * along + 4 * across
 
     def at(self, index: torch.Tensor) -> torch.Tensor:
         """Features of voxels at (N, 3) integer indices (d, y, x): (N, dim) float32."""

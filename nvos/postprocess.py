@@ -388,8 +388,9 @@ class EnergyTerms:
         self._edges: torch.Tensor | None = None
         self._contrast_lengths: torch.Tensor | None = None
         self._depths: torch.Tensor | None = None
-        # kind -> (seed voxels, distance, contrast or None)
-        self._seeds: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]] = {}
+        # kind -> (the seed voxels, their field): the metric distance, the contrast path (when on)
+        self._distances: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._contrasts: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @property
     def edges(self) -> torch.Tensor:
@@ -407,24 +408,31 @@ class EnergyTerms:
             self._contrast_lengths = lengths
         return self._contrast_lengths
 
-    def _seed_terms(self, kind: str, seeds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``(distance, contrast)`` of one kind's seed voxels (contrast None when off), kept while they stay."""
-        known = self._seeds.get(kind)
+    def seed_distance(self, kind: str, seeds: torch.Tensor) -> torch.Tensor:
+        """(*shape) metric distance of every voxel to one kind's (N, 3) seed voxels (:func:`seed_distance`), kept
+        while they stay."""
+        known = self._distances.get(kind)
+        if known is None or not torch.equal(known[0], seeds):
+            known = (seeds, seed_distance(self.volume, seed_mask(self.volume, seeds), backend=self.backend))
+            self._distances[kind] = known
+        return known[1]
+
+    def _contrast(self, kind: str, seeds: torch.Tensor) -> torch.Tensor | None:
+        """(*shape) the least total [α, RGB] change along a path to one kind's seed voxels (None when
+        ``contrast_falloff`` is 0), kept while they stay."""
+        if self.config.contrast_falloff <= 0:
+            return None
+        known = self._contrasts.get(kind)
         if known is None or not torch.equal(known[0], seeds):
             mask = seed_mask(self.volume, seeds)
-            distance = seed_distance(self.volume, mask, backend=self.backend)
-            contrast = None
-            if self.config.contrast_falloff > 0:
-                # the least total [α, RGB] change along a path to a seed; strokes only added (a correction):
-                # continued from the earlier field, which bounds the new one
-                grew = known is not None and known[2] is not None and bool(mask[tuple(known[0].T)].all())
-                # to 1 % of beta: the pull to within 1 %
-                contrast = nk.geodesic_to_seeds(mask, self.contrast_lengths,
-                                                tolerance=0.01 * self.config.contrast_falloff,
-                                                initial=known[2] if grew else None, backend=self.backend)
-            known = (seeds, distance, contrast)
-            self._seeds[kind] = known
-        return known[1], known[2]
+            # strokes only added (a correction): continued from the earlier field, which bounds the new one
+            grew = known is not None and bool(mask[tuple(known[0].T)].all())
+            contrast = nk.geodesic_to_seeds(mask, self.contrast_lengths,
+                                            tolerance=0.01 * self.config.contrast_falloff,  # the pull to within 1 %
+                                            initial=known[1] if grew else None, backend=self.backend)
+            known = (seeds, contrast)
+            self._contrasts[kind] = known
+        return known[1]
 
     def pulls(self, lifted: Lifted) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(pull_fg, pull_bg, d_fg)``: each kind's seed pull ``exp(−d / λ − c / β)`` (``c`` left out when
@@ -433,7 +441,7 @@ class EnergyTerms:
         lam = config.falloff * self.volume.shape[2]  # in lateral voxel units, like the distances
         out = []
         for kind, seeds in (("foreground", lifted.foreground), ("background", lifted.background)):
-            distance, contrast = self._seed_terms(kind, seeds)
+            distance, contrast = self.seed_distance(kind, seeds), self._contrast(kind, seeds)
             exponent = distance / lam
             if contrast is not None:
                 exponent = exponent + contrast / config.contrast_falloff

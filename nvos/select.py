@@ -7,9 +7,13 @@
    on the reference view also label every voxel carrying ≥ ``background_share`` of their pixels'
    rendering weight (by volume: in an MPI, not in a grid).
 2. Features ``v_IBR`` + ``v_XYZ`` (+ ``v_MVS`` when given) per voxel (:mod:`nvos.features`).
-3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`).
+3. Classifier: MLP trained on the lifted voxels (:mod:`nvos.classifier`); with ``position_reach``, a
+   second MLP on the features without ``v_XYZ``, which answers far from every stroke.
 4. Inference over every non-empty voxel (alpha ≥ ``min_alpha``), in chunks; empty voxels
-   are background: nothing there renders.
+   are background: nothing there renders. Near the strokes the MLP on every feature answers, far
+   from them the one without position: a position encoding interpolates between strokes but
+   guesses beyond them (a short stroke on a large object splits space around it), where the
+   voxel's look still carries the strokes' evidence.
 5. Post-processing: the exact graph cut, then only the parts 6-connected to the foreground strokes'
    voxels — through voxels of α ≥ ``connected_alpha``, so the faint fog a fit leaves between
    objects joins nothing (fog within ``connected_grow`` steps of a kept part stays with it).
@@ -74,6 +78,13 @@ class SelectConfig:
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
                                   "planes; axes 1 and 2); empty: the volume's (the paper's 8,10)")
+    position_reach: float = option(1.0, "classifier: how far v_XYZ reaches from the strokes. A second MLP learns "
+                                        "the strokes without v_XYZ, and a voxel's probability blends from the MLP "
+                                        "on every feature (at a stroke voxel) to that one (far from every stroke), "
+                                        "weight exp(-(d / (reach * s))^2 / 2): d the voxel's distance to the "
+                                        "nearest stroke voxel, s the foreground stroke voxels' spread about their "
+                                        "centre (position interpolates between strokes and guesses beyond them); "
+                                        "0: one MLP on every feature everywhere (the paper's)")
     min_alpha: float = option(1e-3, "voxels more transparent than this are empty: background, not classified")
     max_steps: int = option(400, "classifier: most Adam steps (a 10%% held-out split picks the number)")
     update_steps: int = option(100, "corrections: when the strokes only grew since the last selection, the "
@@ -114,7 +125,7 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        for name in ("fenced", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
+        for name in ("fenced", "position_reach", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
                      "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -287,6 +298,9 @@ class Selector:
         if "mvs" in self.use and mvs is None:
             raise ValueError("features include 'mvs' but no multi-view feature volume was given")
         self.features = VoxelFeatures(volume, self.use, mvs, parse_frequencies(self.config.frequencies))
+        # the features of the MLP without v_XYZ: the first columns (0: one MLP, position_reach off or nothing else)
+        appearance = self.features.dim - self.features.position_dim
+        self.appearance_dim = appearance if self.config.position_reach > 0 and 0 < appearance < self.features.dim else 0
         self.photos = list(photos or [])
         self.postprocess_config = postprocess_config or PostprocessConfig()
         self.terms = EnergyTerms(volume, self.postprocess_config, backend=self.config.backend)
@@ -295,7 +309,8 @@ class Selector:
         self.solid = volume.alpha >= self.config.connected_alpha if self.config.connected_alpha > 0 else None
         self._surfaces: list[tuple[Camera, torch.Tensor]] = []
         self._operators: list[tuple[Camera, RenderingOperator]] = []
-        self._last: tuple[list[tuple[Camera, Scribbles]], VoxelMLP] | None = None
+        # the last strokes and MLPs (every feature; without v_XYZ or None)
+        self._last: tuple[list[tuple[Camera, Scribbles]], tuple[VoxelMLP, VoxelMLP | None]] | None = None
         self._features: torch.Tensor | None = None  # the occupied voxels' features (occupied_features)
 
     def occupied_features(self) -> tuple[Callable[[torch.Tensor], torch.Tensor], torch.Tensor]:
@@ -370,18 +385,28 @@ class Selector:
         t = stage("features", t)
 
         warm = self._last is not None and config.update_steps > 0 and _contains(strokes, self._last[0])
-        net, report = train_classifier(x, labels, max_steps=config.update_steps if warm else config.max_steps,
-                                       lr=config.lr, seed=config.seed, cuda_graph=config.cuda_graph,
-                                       init=self._last[1] if warm else None)
+        starts = self._last[1] if warm else (None, None)
+
+        def train(features: torch.Tensor, init: VoxelMLP | None):
+            return train_classifier(features, labels, max_steps=config.update_steps if warm else config.max_steps,
+                                    lr=config.lr, seed=config.seed, cuda_graph=config.cuda_graph, init=init)
+
+        net, report = train(x, starts[0])
+        k = self.appearance_dim
+        appearance = train(x[:, :k].contiguous(), starts[1])[0] if k else None
         t = stage("train", t)
 
         occupied = self.occupied
         probability = torch.zeros(volume.shape, dtype=torch.float32, device=volume.device)
-        with tqdm(total=len(occupied), desc="classify voxels", unit="vox", unit_scale=True,
+        with tqdm(total=len(occupied) * (2 if k else 1), desc="classify voxels", unit="vox", unit_scale=True,
                   disable=not config.progress, leave=False) as bar:
             features, rows = self.occupied_features()
-            probability.view(-1)[occupied] = predict(net, features, rows, progress=bar.update,
-                                                     precision=config.precision)
+            p = predict(net, features, rows, progress=bar.update, precision=config.precision)
+            if appearance is not None:
+                far = predict(appearance, lambda r: features(r)[:, :k], rows, progress=bar.update,
+                              precision=config.precision)
+                p = torch.lerp(far, p, self.position_weight(lifted, occupied))
+            probability.view(-1)[occupied] = p
         t = stage("inference", t)
 
         info: dict[str, Any] = dict(
@@ -429,8 +454,24 @@ class Selector:
                 t = stage("postprocess_multiview", t)
         stages.close()
         info["selected_voxels"] = int(selection.labels.sum())
-        self._last = (strokes, net)
+        self._last = (strokes, (net, appearance))
         return selection
+
+    def position_weight(self, lifted: Lifted, voxels: torch.Tensor) -> torch.Tensor:
+        """The share of the MLP on every feature in the probability of the voxels at flat indices ``voxels``
+        (``position_reach``): ``exp(−½ (d / (reach · s))²)``, ``d`` each voxel's metric distance to the nearest
+        stroke voxel (the graph cut's seed distances, :meth:`EnergyTerms.seed_distance`), ``s``
+        :func:`spread` of the foreground stroke voxels."""
+        d = torch.minimum(self.terms.seed_distance("foreground", lifted.foreground).reshape(-1)[voxels],
+                          self.terms.seed_distance("background", lifted.background).reshape(-1)[voxels])
+        scale = (self.config.position_reach * spread(self.volume, lifted.foreground)).clamp_min(1e-6)
+        return torch.exp(-0.5 * (d / scale).square())
+
+
+def spread(volume: Volume, voxels: torch.Tensor) -> torch.Tensor:
+    """Root-mean-square metric distance (:meth:`Volume.axis_coordinates`' units) of (N, 3) voxels from their mean."""
+    points = torch.stack([axis[voxels[:, i].to(axis.device)] for i, axis in enumerate(volume.axis_coordinates())], 1)
+    return (points - points.mean(0)).square().sum(1).mean().sqrt()
 
 
 #: the multi-view refinement's agreement guard when ``refine_agreement`` is -1: with the views nearest the stroked

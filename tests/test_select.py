@@ -214,3 +214,51 @@ def test_select_config_refuses_values_out_of_range(changes, message):
     with pytest.raises(ValueError, match=f"SelectConfig.{message}"):
         SelectConfig(**changes)
     SelectConfig(refine_agreement=-1.0, refine_prior=0.0, refine_views=0)  # the sentinels and "off" are fine
+
+
+def test_position_reach_blends_the_two_classifiers(scene, scribbles):
+    """``position_reach``: at a stroke voxel the MLP on every feature answers, far from every stroke the MLP without
+    ``v_XYZ`` (the same as a selection on ``ibr`` alone); a reach beyond the volume is one MLP on every feature, the
+    paper's, and the weight is exp(−½) at one reach × the foreground strokes' spread."""
+    import importlib
+
+    S = importlib.import_module("nvos.select")
+    volume = scene.gt_volume
+    config = dict(backend="torch", progress=False, max_steps=50, refine_views=0, postprocess=False,
+                  connected=False, fenced=0.0)  # the voxels lifted below are then the selection's
+
+    def probability(**changes):
+        return Selector(volume, SelectConfig(**config, **changes)).select(scribbles).probability
+
+    joint = probability(position_reach=0.0)
+    assert torch.allclose(probability(position_reach=1e6), joint, atol=1e-5)
+    selector = Selector(volume, SelectConfig(**config))
+    assert selector.appearance_dim == 4 and Selector(volume, SelectConfig(**config, features="ibr")).appearance_dim == 0
+    lifted = S.lift(volume, scribbles, scene.cameras[scene.reference], background_share=0.2)
+    fg = lifted.foreground
+    strokes = torch.zeros(volume.shape, dtype=torch.bool)
+    strokes[tuple(torch.cat([fg, lifted.background]).T)] = True
+    blended = probability(position_reach=1e-9)  # the stroke voxels' own probability stays the joint MLP's
+    assert torch.allclose(blended[strokes], joint[strokes], atol=1e-5)
+    assert torch.allclose(blended[~strokes], probability(features="ibr")[~strokes], atol=1e-5)
+    d, h, w = volume.shape
+    flat = lambda index: (index[:, 0] * h + index[:, 1]) * w + index[:, 2]  # noqa: E731
+    assert torch.allclose(selector.position_weight(lifted, flat(fg)), torch.ones(len(fg)))
+    weight = selector.position_weight(lifted, torch.arange(d * h * w))
+    distance = torch.minimum(selector.terms.seed_distance("foreground", fg),
+                             selector.terms.seed_distance("background", lifted.background)).reshape(-1)
+    scale = float(S.spread(volume, fg))
+    assert scale > 1 and torch.allclose(weight, torch.exp(-0.5 * (distance / scale) ** 2))
+    order = distance.argsort()
+    assert (weight[order].diff() <= 1e-7).all(), "the weight falls with the distance to the strokes"
+
+
+def test_spread_is_the_rms_distance_from_the_centre(scene):
+    import importlib
+
+    S = importlib.import_module("nvos.select")
+    volume = scene.gt_volume
+    depth, rows, cols = volume.axis_coordinates()
+    voxels = torch.tensor([[2, 10, 10], [2, 10, 16]])  # two voxels 6 columns apart: 3 from their centre
+    assert float(S.spread(volume, voxels)) == pytest.approx(3.0)
+    assert float(S.spread(volume, voxels[:1])) == 0.0
