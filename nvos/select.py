@@ -125,8 +125,8 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        for name in ("fenced", "position_reach", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
-                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
+        for name in ("fenced", "position_reach", "min_alpha", "update_steps", "connected_alpha", "connected_grow",
+                     "refine_views", "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("max_steps", "lr", "refine_iterations"):
