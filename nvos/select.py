@@ -78,13 +78,15 @@ class SelectConfig:
     features: str = option("ibr,xyz", "classifier input, any of mvs,ibr,xyz")
     frequencies: str = option("", "v_XYZ positional encoding: frequency counts 'ALONG,ACROSS' (grid axis 0: an MPI's "
                                   "planes; axes 1 and 2); empty: the volume's (the paper's 8,10)")
-    position_reach: float = option(1.0, "classifier: how far v_XYZ reaches from the strokes. A second MLP learns "
-                                        "the strokes without v_XYZ, and a voxel's probability blends from the MLP "
-                                        "on every feature (at a stroke voxel) to that one (far from every stroke), "
-                                        "weight exp(-(d / (reach * s))^2 / 2): d the voxel's distance to the "
-                                        "nearest stroke voxel, s the foreground stroke voxels' spread about their "
-                                        "centre (position interpolates between strokes and guesses beyond them); "
-                                        "0: one MLP on every feature everywhere (the paper's)")
+    position_reach: float = option(-1.0, "classifier: how far v_XYZ reaches from the strokes. A second MLP learns "
+                                         "the strokes without v_XYZ, and a voxel's probability blends from the MLP "
+                                         "on every feature (at a stroke voxel) to that one (far from every stroke), "
+                                         "weight exp(-(d / (reach * s))^2 / 2): d the voxel's distance to the "
+                                         "nearest stroke voxel, s the foreground stroke voxels' spread about their "
+                                         "centre (position interpolates between strokes and guesses beyond them); "
+                                         "0: one MLP on every feature everywhere (the paper's); -1: by volume, 1 in "
+                                         "an MPI, 0 in a grid (where a look-alike of the object far from the "
+                                         "strokes takes the label)")
     min_alpha: float = option(1e-3, "voxels more transparent than this are empty: background, not classified")
     max_steps: int = option(400, "classifier: most Adam steps (a 10%% held-out split picks the number)")
     update_steps: int = option(100, "corrections: when the strokes only grew since the last selection, the "
@@ -125,8 +127,8 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        for name in ("fenced", "position_reach", "min_alpha", "update_steps", "connected_alpha", "connected_grow",
-                     "refine_views", "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
+        for name in ("fenced", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
+                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("max_steps", "lr", "refine_iterations"):
@@ -138,6 +140,8 @@ class SelectConfig:
             value = getattr(self, name)
             if not (value == -1 or 0 <= value <= 1):
                 raise ValueError(f"SelectConfig.{name} must be in [0, 1] or -1 (by volume), got {value!r}")
+        if not (self.position_reach == -1 or self.position_reach >= 0):
+            raise ValueError(f"SelectConfig.position_reach must be >= 0 or -1 (by volume), got {self.position_reach!r}")
 
 
 #: Strokes on several views: (the camera they were drawn in, its scribbles) per view.
@@ -300,7 +304,8 @@ class Selector:
         self.features = VoxelFeatures(volume, self.use, mvs, parse_frequencies(self.config.frequencies))
         # the features of the MLP without v_XYZ: the first columns (0: one MLP, position_reach off or nothing else)
         appearance = self.features.dim - self.features.position_dim
-        self.appearance_dim = appearance if self.config.position_reach > 0 and 0 < appearance < self.features.dim else 0
+        self.reach = position_reach(self.config, volume)
+        self.appearance_dim = appearance if self.reach > 0 and 0 < appearance < self.features.dim else 0
         self.photos = list(photos or [])
         self.postprocess_config = postprocess_config or PostprocessConfig()
         self.terms = EnergyTerms(volume, self.postprocess_config, backend=self.config.backend)
@@ -464,7 +469,7 @@ class Selector:
         :func:`spread` of the foreground stroke voxels."""
         d = torch.minimum(self.terms.seed_distance("foreground", lifted.foreground).reshape(-1)[voxels],
                           self.terms.seed_distance("background", lifted.background).reshape(-1)[voxels])
-        scale = (self.config.position_reach * spread(self.volume, lifted.foreground)).clamp_min(1e-6)
+        scale = (self.reach * spread(self.volume, lifted.foreground)).clamp_min(1e-6)
         return torch.exp(-0.5 * (d / scale).square())
 
 
@@ -492,6 +497,20 @@ def background_share(config: SelectConfig, volume: Volume) -> float:
     """The lift's background-ray share for ``volume`` (``config.background_share``, -1: by volume, :data:`SHARE_MPI`
     or :data:`SHARE_GRID`)."""
     return _by_volume(config.background_share, volume, SHARE_MPI, SHARE_GRID)
+
+
+#: the classifier's reach of ``v_XYZ`` when ``position_reach`` is -1: in an MPI the features without position answer
+#: far from the strokes (the fitted presets and real captures, two stroke draws: DTU outline +0.07 on both, its sparse
+#: +0.07 / +0.30, statue sparse −0.43 / +0.19, the rest within ±0.012); in a grid one MLP on every feature (the
+#: exact ``orbit``, whose look-alike sphere in the target's texture the colour alone selects: generated 0.952 → 0.445;
+#: ``benchmarks/RESULTS.md``, ``### the classifier's reach of position``)
+REACH_MPI, REACH_GRID = 1.0, 0.0
+
+
+def position_reach(config: SelectConfig, volume: Volume) -> float:
+    """The classifier's reach of ``v_XYZ`` for ``volume`` (``config.position_reach``, -1: by volume,
+    :data:`REACH_MPI` or :data:`REACH_GRID`)."""
+    return _by_volume(config.position_reach, volume, REACH_MPI, REACH_GRID)
 
 
 def refine_agreement(config: SelectConfig, volume: Volume) -> float:

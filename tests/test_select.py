@@ -209,6 +209,7 @@ def test_kept_features_give_the_same_selection(scene, scribbles, monkeypatch):
     (dict(lr=0.0), "lr must be > 0"),
     (dict(gamma=1.0), "gamma must be in"),
     (dict(refine_agreement=1.5), "refine_agreement must be in"),
+    (dict(position_reach=-0.5), "position_reach must be >= 0 or -1"),
 ])
 def test_select_config_refuses_values_out_of_range(changes, message):
     with pytest.raises(ValueError, match=f"SelectConfig.{message}"):
@@ -251,6 +252,18 @@ def test_position_reach_blends_the_two_classifiers(scene, scribbles):
     assert scale > 1 and torch.allclose(weight, torch.exp(-0.5 * (distance / scale) ** 2))
     order = distance.argsort()
     assert (weight[order].diff() <= 1e-7).all(), "the weight falls with the distance to the strokes"
+
+
+def test_position_reach_by_volume(scene):
+    """-1 (the default): the features without position answer far from the strokes in an MPI, not in a grid."""
+    import importlib
+
+    S = importlib.import_module("nvos.select")
+    grid = make_scene("orbit", "tiny", seed=0).gt_volume
+    assert S.position_reach(SelectConfig(), scene.gt_volume) == S.REACH_MPI > 0
+    assert S.position_reach(SelectConfig(), grid) == S.REACH_GRID == 0
+    assert S.position_reach(SelectConfig(position_reach=2.0), grid) == 2.0
+    assert Selector(grid, SelectConfig(progress=False)).appearance_dim == 0
 
 
 def test_spread_is_the_rms_distance_from_the_centre(scene):
