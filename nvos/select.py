@@ -501,7 +501,7 @@ def background_share(config: SelectConfig, volume: Volume) -> float:
 
 #: the classifier's reach of ``v_XYZ`` when ``position_reach`` is -1: in an MPI the features without position answer
 #: far from the strokes (the fitted presets and real captures, two stroke draws: DTU outline +0.07 on both, its sparse
-#: +0.07 / +0.30, statue sparse −0.43 / +0.19, the rest within ±0.012); in a grid one MLP on every feature (the
+#: +0.07 / +0.30, statue sparse −0.43 / +0.19, the rest −0.015 … +0.006); in a grid one MLP on every feature (the
 #: exact ``orbit``, whose look-alike sphere in the target's texture the colour alone selects: generated 0.952 → 0.445;
 #: ``benchmarks/RESULTS.md``, ``### the classifier's reach of position``)
 REACH_MPI, REACH_GRID = 1.0, 0.0

@@ -231,8 +231,10 @@ def test_fog_between_objects_does_not_carry_the_selection(preset):
     """The exact volume with the faint fog a fit leaves in empty space (α = 0.02 everywhere): one short stroke
     of each kind. Joined through the fog, the classifier's guess spreads to the other objects (measured: test
     IoU 0.31 / 0.38); joined only through voxels of α ≥ 0.1, the stroked object alone (0.91 / 0.93). Measured with the
-    paper's positional encoding and without the depth prior, kept here: the subject is the connectivity (the MPI's
-    6 / 6 gives 0.32 / 0.84 on ``camouflage``; the depth prior alone keeps the guess off the backdrop there: 0.99)."""
+    paper's positional encoding, one MLP on every feature and without the depth prior, kept here: the subject is the
+    connectivity (the MPI's 6 / 6 gives 0.32 / 0.84 on ``camouflage``; the depth prior alone keeps the guess off the
+    backdrop there: 0.99; the colour answering far from the strokes, ``position_reach`` 1, 0.91 through the fog on
+    ``occlusion``)."""
     from nvos.volumes import MPI
 
     scene = make_scene(preset, "tiny")
@@ -241,7 +243,7 @@ def test_fog_between_objects_does_not_carry_the_selection(preset):
                 gt.camera, gt.offset)
     strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference, style="sparse")
     no_prior = PostprocessConfig(depth_prior=0.0)
-    through_fog = test_iou(scene, foggy, strokes, SelectConfig(progress=False, connected_alpha=0.0, frequencies="8,10"),
-                           no_prior)
-    solid = test_iou(scene, foggy, strokes, SelectConfig(progress=False, frequencies="8,10"), no_prior)
+    paper = dict(progress=False, frequencies="8,10", position_reach=0.0)
+    through_fog = test_iou(scene, foggy, strokes, SelectConfig(**paper, connected_alpha=0.0), no_prior)
+    solid = test_iou(scene, foggy, strokes, SelectConfig(**paper), no_prior)
     assert through_fog < 0.5 and solid >= 0.85, (through_fog, solid)
