@@ -416,6 +416,7 @@ class Selector:
 
         info: dict[str, Any] = dict(
             features=list(self.use), config=asdict(config), timings=timings, train=asdict(report),
+            position_reach=self.reach if appearance is not None else 0.0,  # what -1 chose; 0: one MLP
             scribble_voxels={"foreground": len(lifted.foreground), "background": len(lifted.background)},
             scribble_pixels_in_empty_space=lifted.dropped, occupied_voxels=len(occupied),
             strokes=[{"view": s.view, "foreground_pixels": int(s.positive.sum()),

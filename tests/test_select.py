@@ -264,6 +264,9 @@ def test_position_reach_by_volume(scene):
     assert S.position_reach(SelectConfig(), grid) == S.REACH_GRID == 0
     assert S.position_reach(SelectConfig(position_reach=2.0), grid) == 2.0
     assert Selector(grid, SelectConfig(progress=False)).appearance_dim == 0
+    strokes = generate_scribbles(scene.object_mask(scene.reference), seed=0, view=scene.reference)
+    sel = select(scene.gt_volume, strokes, scene.cameras[scene.reference], FAST)
+    assert sel.info["position_reach"] == S.REACH_MPI and sel.info["config"]["position_reach"] == -1
 
 
 def test_spread_is_the_rms_distance_from_the_centre(scene):
