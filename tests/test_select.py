@@ -274,7 +274,6 @@ def test_spread_is_the_rms_distance_from_the_centre(scene):
 
     S = importlib.import_module("nvos.select")
     volume = scene.gt_volume
-    depth, rows, cols = volume.axis_coordinates()
     voxels = torch.tensor([[2, 10, 10], [2, 10, 16]])  # two voxels 6 columns apart: 3 from their centre
     assert float(S.spread(volume, voxels)) == pytest.approx(3.0)
     assert float(S.spread(volume, voxels[:1])) == 0.0
