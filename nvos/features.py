@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from .volumes import Volume
+from .volumes import Volume, voxel_indices
 
 FEATURE_NAMES = ("mvs", "ibr", "xyz")
 
@@ -123,7 +123,4 @@ class VoxelFeatures:
 
     def flat(self, flat_index: torch.Tensor) -> torch.Tensor:
         """Features of voxels at flat indices into the (D, H', W') grid."""
-        _, h, w = self.shape
-        flat_index = flat_index.long()
-        index = torch.stack([flat_index // (h * w), (flat_index // w) % h, flat_index % w], dim=1)
-        return self.at(index)
+        return self.at(voxel_indices(flat_index, self.shape))

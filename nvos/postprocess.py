@@ -62,7 +62,7 @@ import nvos_kernels as nk
 from .config import add_options, from_args, option
 from .selection import Lifted, Selection
 from .timing import synchronize
-from .volumes import Volume
+from .volumes import Volume, flat_indices
 
 #: the paper's energy as changes to :class:`PostprocessConfig`: the pull fades with distance only, λ 4 % of the width
 PAPER_ENERGY = {"contrast_falloff": 0.0, "falloff": 0.04, "depth_prior": 0.0}
@@ -589,12 +589,7 @@ def graph_cut_baseline(volume: Volume, lifted: Lifted, config: PostprocessConfig
                        chunk: int = 1 << 16) -> torch.Tensor:
     """The 3D graph-cut baseline: nearest-scribble ``v_IBR`` distance as the unary."""
     v = ibr_features(volume).reshape(4, -1).T  # (N, 4)
-    _, h, w = volume.shape
-
-    def flat(index):
-        return (index[:, 0] * h + index[:, 1]) * w + index[:, 2]
-
-    fg, bg = v[flat(lifted.foreground)], v[flat(lifted.background)]
+    fg, bg = v[flat_indices(lifted.foreground, volume.shape)], v[flat_indices(lifted.background, volume.shape)]
     # Voxels fixed to background need no unary: measure the feature distances of the others only.
     todo = torch.arange(len(v), device=v.device) if fixed_bg is None else torch.nonzero(~fixed_bg.reshape(-1)).flatten()
     unary_fg = torch.zeros(len(v), device=v.device)

@@ -51,7 +51,7 @@ from .postprocess import EnergyTerms, PostprocessConfig, connected_to_seeds, ref
 from .scribbles import Scribbles
 from .selection import SELECTION_FORMAT, Lifted, Selection
 from .timing import synchronize
-from .volumes import LIFT_RULES, RenderingOperator, Volume
+from .volumes import LIFT_RULES, RenderingOperator, Volume, flat_indices, voxel_indices
 
 __all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selection", "Selector", "Strokes", "lift",
            "lift_views", "select"]
@@ -208,7 +208,6 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
         scribbles.check(camera.size, both=len(strokes) == 1)
     empty_rule = (f"rays with opacity < {min_opacity}" if rule != "first-surface"
                   else f"no voxel along their rays reaches transmittance < {gamma}")
-    _, h, w = volume.shape
     keys: dict[str, list[torch.Tensor]] = {"foreground": [], "background": []}
     drawn, dropped = {"foreground": 0, "background": 0}, {"foreground": 0, "background": 0}
     for camera, scribbles in strokes:
@@ -220,8 +219,7 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
             hit = voxel[:, 0] >= 0
             drawn[kind] += len(v)
             dropped[kind] += int((~hit).sum())
-            d, y, x = voxel[hit].unbind(-1)
-            keys[kind].append((d * h + y) * w + x)
+            keys[kind].append(flat_indices(voxel[hit], volume.shape))
     for kind, name in (("foreground", "pos"), ("background", "neg")):
         if drawn[kind] == 0:
             raise ValueError(f"the {kind} scribbles are empty on every view: draw at least one {kind} ({name}) stroke")
@@ -244,11 +242,8 @@ def lift_views(volume: Volume, strokes: Strokes, gamma: float = 0.01, *, rule: s
                 rays.append(torch.nonzero(weight.reshape(-1) >= background_share).flatten().to(bg_keys.device))
         bg_keys = torch.unique(torch.cat(rays))
         bg_keys = bg_keys[~torch.isin(bg_keys, fg_keys)]
-
-    def voxels(k: torch.Tensor) -> torch.Tensor:
-        return torch.stack([k // (h * w), k // w % h, k % w], 1)
-
-    return Lifted(voxels(fg_keys).to(volume.device), voxels(bg_keys).to(volume.device), dropped)
+    return Lifted(voxel_indices(fg_keys, volume.shape).to(volume.device),
+                  voxel_indices(bg_keys, volume.shape).to(volume.device), dropped)
 
 
 def as_strokes(scribbles: Scribbles | Strokes, camera: Camera | None, volume: Volume) -> list[tuple[Camera, Scribbles]]:

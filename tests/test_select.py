@@ -11,6 +11,7 @@ from nvos.metrics import mask_metrics
 from nvos.scribbles import Scribbles, generate_scribbles
 from nvos.select import LIFT_RULES, SelectConfig, Selection, Selector, lift, select
 from nvos.synthetic import make_scene
+from nvos.volumes import flat_indices
 
 FAST = SelectConfig(backend="torch", progress=False, max_steps=200)
 
@@ -242,10 +243,8 @@ def test_position_reach_blends_the_two_classifiers(scene, scribbles):
     blended = probability(position_reach=1e-9)  # the stroke voxels' own probability stays the joint MLP's
     assert torch.allclose(blended[strokes], joint[strokes], atol=1e-5)
     assert torch.allclose(blended[~strokes], probability(features="ibr")[~strokes], atol=1e-5)
-    d, h, w = volume.shape
-    flat = lambda index: (index[:, 0] * h + index[:, 1]) * w + index[:, 2]  # noqa: E731
-    assert torch.allclose(selector.position_weight(lifted, flat(fg)), torch.ones(len(fg)))
-    weight = selector.position_weight(lifted, torch.arange(d * h * w))
+    assert torch.allclose(selector.position_weight(lifted, flat_indices(fg, volume.shape)), torch.ones(len(fg)))
+    weight = selector.position_weight(lifted, torch.arange(volume.alpha.numel()))
     distance = torch.minimum(selector.terms.seed_distance("foreground", fg),
                              selector.terms.seed_distance("background", lifted.background)).reshape(-1)
     scale = float(S.spread(volume, fg))

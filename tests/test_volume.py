@@ -6,7 +6,7 @@ import torch
 
 from nvos.camera import Camera
 from nvos.synthetic import make_scene
-from nvos.volumes import MPI, disparity_depths
+from nvos.volumes import MPI, disparity_depths, flat_indices, voxel_indices
 
 
 def test_disparity_depths():
@@ -15,6 +15,15 @@ def test_disparity_depths():
     assert np.allclose(np.diff(1 / d), np.diff(1 / d)[0])
     with pytest.raises(ValueError, match="0 < near < far"):
         disparity_depths(3.0, 1.0, 4)
+
+
+def test_flat_and_voxel_indices_are_each_others_inverse_in_row_major_order():
+    shape = (3, 4, 5)
+    voxels = torch.tensor([[0, 0, 0], [0, 0, 4], [0, 1, 0], [2, 3, 4], [1, 2, 3]])
+    flat = flat_indices(voxels, shape)
+    assert flat.tolist() == [0, 4, 5, 59, 20 + 10 + 3]
+    assert torch.equal(voxel_indices(flat, shape), voxels)
+    assert torch.equal(flat_indices(voxel_indices(torch.arange(60), shape), shape), torch.arange(60))
 
 
 def test_convention_mpi_pixels_are_offset_reference_pixels():

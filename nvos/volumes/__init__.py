@@ -9,14 +9,17 @@ from .base import (
                    LIFT_RULES,
                    RenderingOperator,
                    Volume,
+                   flat_indices,
                    load_npz,
                    load_volume,
                    save_npz,
                    volume_from_arrays,
                    volume_kinds,
+                   voxel_indices,
 )
 from .grid import Grid, grid_from_arrays
 from .mpi import MPI, disparity_depths, mpi_from_arrays
 
-__all__ = ["LIFT_RULES", "MPI", "Grid", "RenderingOperator", "Volume", "disparity_depths", "grid_from_arrays",
-           "load_npz", "load_volume", "mpi_from_arrays", "save_npz", "volume_from_arrays", "volume_kinds"]
+__all__ = ["LIFT_RULES", "MPI", "Grid", "RenderingOperator", "Volume", "disparity_depths", "flat_indices",
+           "grid_from_arrays", "load_npz", "load_volume", "mpi_from_arrays", "save_npz", "volume_from_arrays",
+           "volume_kinds", "voxel_indices"]

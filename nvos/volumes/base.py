@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 import zipfile
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -227,6 +227,17 @@ class RenderingOperator:
 
 _KINDS: dict[str, Callable[[dict[str, np.ndarray], str | os.PathLike, str | torch.device], Volume]] = {}
 _FORMATS: dict[str, str] = {}  # a volume file's format tag -> its kind
+
+
+def flat_indices(voxels: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
+    """(N, 3) voxel indices (d, y, x) -> (N,) flat indices into a grid of ``shape`` (D, H', W'), row-major."""
+    _, h, w = shape
+    return (voxels[:, 0] * h + voxels[:, 1]) * w + voxels[:, 2]
+
+
+def voxel_indices(flat: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
+    """(N,) flat indices into a grid of ``shape`` (D, H', W') -> (N, 3) voxel indices (d, y, x)."""
+    return torch.stack(torch.unravel_index(flat.long(), tuple(shape)), dim=1)
 
 
 def combine_basis(image: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:

@@ -43,6 +43,7 @@ from .base import (
     reference_camera,
     register,
     save_npz,
+    voxel_indices,
 )
 
 FORMAT = "nvos-grid"
@@ -197,8 +198,7 @@ class Grid(Volume):
         best = torch.full((len(origins),), -1, dtype=torch.long, device=weight.device)
         best[pixel[top]] = flat[top]
         hit = (march.opacity >= min_opacity) & (best >= 0)
-        h, w = self.shape[1:]
-        voxel = torch.stack([best // (h * w), best // w % h, best % w], dim=1)
+        voxel = voxel_indices(best.clamp_min(0), self.shape)
         voxel[~hit] = -1
         return voxel.view(*camera.size, 3).cpu()
 
