@@ -80,11 +80,16 @@ AUTO = -1.0
 #: runs the default 3000 steps in minutes. Other device types get the CPU's budget.
 AUTO_TIME_LIMIT = {"cpu": 300.0, "cuda": 0.0}
 
+#: ``lr_decay`` at -1, by volume: an MPI's rates stay constant (decayed to 0.1 or 0.3 its fits rendered 0.1-0.5 dB
+#: worse at the CPU's size, ``benchmarks/RESULTS.md``, the planes' own learning rate); a grid's fall to 0.1 (DVGO's)
+LR_DECAY_MPI, LR_DECAY_GRID = 1.0, 0.1
+
 
 @dataclass
 class FitBudget:
     """The settings every fit has, whatever volume it fits (each a CLI option of ``nvos fit``, one flag for every
-    kind): which views are held out, how long the fit may run, where, and how it reports."""
+    kind): which views are held out, how long the fit may run, how its learning rates fall over that time, where,
+    and how it reports."""
 
     holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
                                   "'test' = the scene's test view, 'every8' = every 8th view from the first (the "
@@ -92,6 +97,9 @@ class FitBudget:
     steps: int = option(3000, "most optimisation steps in total (over all levels)")
     time_limit: float = option(AUTO, "stop after this many seconds of optimisation (0: no limit; -1: by device, "
                                      f"{AUTO_TIME_LIMIT['cpu']:.0f} s on the CPU, no limit on CUDA)")
+    lr_decay: float = option(-1.0, "learning rates fall exponentially to this factor over the budget (steps or "
+                                   "seconds, whichever is further along); 1: constant; -1: by volume, "
+                                   f"{LR_DECAY_MPI:g} in an MPI, {LR_DECAY_GRID:g} in a grid")
     eval_every: int = option(100, "steps between held-out PSNR evaluations on the progress bar")
     seed: int = option(0, "seed of the fit's random draws (views, crops, rays, jitter)")
     device: str = option("cpu", "torch device: cpu or cuda")
@@ -103,17 +111,26 @@ class FitBudget:
         if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
             raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
                              f"{self.time_limit}")
+        if not (self.lr_decay == -1 or 0 < self.lr_decay <= 1):
+            raise ValueError(f"lr_decay must be in (0, 1] (or -1: by volume), got {self.lr_decay}")
+
+    def budget_used(self, step: int, seconds: float) -> float:
+        """How far along the budget a fit is after ``step`` steps and ``seconds`` of optimisation: steps or
+        seconds, whichever is further (0 .. 1; the time limit resolved, :func:`resolve_budget`)."""
+        by_steps = step / self.steps if self.steps else 1.0
+        return max(by_steps, seconds / self.time_limit if self.time_limit > 0 else 0.0)
 
 
-#: ``FitConfig.pyramid`` / ``GridFitConfig.pyramid`` at -1, by volume: an MPI fits with 4 coarser copies (the synthetic
+#: ``pyramid`` at -1, by volume: an MPI fits with 4 coarser copies (the synthetic
 #: presets within 0.02 IoU of their exact MPIs, fog 4x less, fern +2.1 dB at 252x189 and +1.5 dB at 1008x756;
 #: ``benchmarks/RESULTS.md``, the fit's multi-resolution parametrisation); a grid none until measured on its captures
 PYRAMID_MPI, PYRAMID_GRID = 4, 0
 
 
-def pyramid_levels(setting: int, by_volume: int) -> int:
-    """The coarser copies a fit uses: ``setting``, or at -1 the volume's own count ``by_volume``."""
-    return by_volume if setting < 0 else setting
+def by_volume(setting: float, volume_default: float) -> float:
+    """A fit setting chosen by volume at -1 (``pyramid``, ``lr_decay``): ``setting``, or at -1 the fitted volume's
+    own ``volume_default``."""
+    return volume_default if setting < 0 else setting
 
 
 @dataclass
@@ -587,6 +604,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         ref_cam, [scene.cameras[i] for i in train], scene.near, scene.far, config.max_margin)
     plane_camera = ref_cam.padded(margin)
     terms = config.basis
+    decay = by_volume(config.lr_decay, LR_DECAY_MPI)
     schedule = _schedule(config)
     levels = [_level(scene, plane_camera, ref, depths, f, terms, device, full_photos=config.c2f == "grid")
               for f, _, _ in schedule]
@@ -605,7 +623,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         alpha = torch.full((config.planes, *hw), 0.05, device=device)
         alpha[-1] = 0.999
         color = torch.full((3, config.planes, *hw), 0.5, device=device)
-    model = _Model(alpha, color, terms, pyramid_levels(config.pyramid, PYRAMID_MPI))
+    model = _Model(alpha, color, terms, int(by_volume(config.pyramid, PYRAMID_MPI)))
     del alpha, color
     synchronize(device)
     timings["sweep"] = time.perf_counter() - t
@@ -625,11 +643,16 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         if terms:
             params.append({"params": [model.coef], "lr": config.lr_basis})
         opt = torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")
+        rates = [group["lr"] for group in opt.param_groups]
         h, w = lv.images.shape[-2:]
         t_level = time.perf_counter()
         for _ in range(n_steps):
             if seconds and time.perf_counter() - t_level >= seconds:
                 break
+            if decay < 1:
+                share = decay ** min(config.budget_used(step, time.perf_counter() - t_opt), 1.0)
+                for group, lr in zip(opt.param_groups, rates, strict=True):
+                    group["lr"] = lr * share
             opt.zero_grad(set_to_none=True)
             alpha, values = model.volumes()
             loss = 0.0

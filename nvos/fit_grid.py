@@ -28,7 +28,7 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    whole grid every step (:func:`total_variation`: Huber on neighbour differences, scaled by the
    grid size so that a weight means the same prior at every resolution; its gradient added
    directly). Adam with a learning rate per
-   parameter, decayed exponentially to ``lr_decay`` × over the budget.
+   parameter, decayed exponentially over the budget to ``lr_decay`` × (a grid's default: 0.1).
 4. **Coarse to fine**: the grid starts ``2^len(upsample_at)`` times coarser and doubles when the
    budget's progress (steps or seconds, whichever is further along) passes each fraction of
    ``upsample_at``; the parameters are up-sampled trilinearly and Adam starts afresh.
@@ -60,12 +60,13 @@ import nvos_kernels as nk
 from .camera import Camera
 from .config import option
 from .fit import (
+    LR_DECAY_GRID,
     PYRAMID_GRID,
     FitBudget,
     FitResult,
     Pyramid,
+    by_volume,
     fit_views,
-    pyramid_levels,
     resampled,
     resolve_budget,
     score_views,
@@ -106,7 +107,6 @@ class GridFitConfig(FitBudget):
     lr_density: float = option(0.1, "Adam learning rate of the raw density")
     lr_color: float = option(0.1, "Adam learning rate of the colour logits")
     lr_background: float = option(0.05, "Adam learning rate of the background colour's logits")
-    lr_decay: float = option(0.1, "learning rates fall exponentially to this factor over the budget")
     tv_density: float = option(1e-5, "weight of the total-variation prior on the raw density (Huber of neighbour "
                                      "differences times the squared grid size: the same prior at every resolution)")
     tv_color: float = option(1e-6, "weight of the total-variation prior on the colour logits (as --tv-density)")
@@ -142,8 +142,6 @@ class GridFitConfig(FitBudget):
         for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 < self.lr_decay <= 1:
-            raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
         if not -1 <= self.pyramid <= 8:
             raise ValueError(f"pyramid must be in [0, 8] (or -1: by volume), got {self.pyramid}")
         if self.activation not in ACTIVATIONS:
@@ -447,12 +445,6 @@ class _Rays:
 # ----------------------------------------------------------------------------- the fit
 
 
-def _progress(step: int, steps: int, seconds: float, limit: float) -> float:
-    """How far along the budget is: steps or seconds, whichever is further (0 .. 1)."""
-    by_steps = step / steps if steps else 1.0
-    return max(by_steps, seconds / limit if limit else 0.0)
-
-
 def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitConfig | None = None) -> FitResult:
     """Fit a dense :class:`Grid` to the scene's photos (module docstring).
 
@@ -487,7 +479,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     depth = -math.log1p(-config.init_opacity) / final
     shift = math.log(math.expm1(depth)) if config.activation == "softplus" else math.log(depth)
     model = _GridModel(shapes[0], lo, hi, unit, shift, config.activation, border_colour(scene.images[train]), device,
-                       config.sh_degree, pyramid_levels(config.pyramid, PYRAMID_GRID))
+                       config.sh_degree, int(by_volume(config.pyramid, PYRAMID_GRID)))
     train_cams = [scene.cameras[i] for i in train]
     model.prune(seen_voxels(train_cams, lo, hi, shapes[0], config.min_views, device), 0.0)
     if not bool(model.keep.any()):
@@ -503,16 +495,17 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     opt = _optimizer(model, config, device)
     t_opt = time.perf_counter()
     n_rays = config.rays()
+    decay = by_volume(config.lr_decay, LR_DECAY_GRID)
     while True:
         spent = time.perf_counter() - t_opt - t_eval
-        progress = _progress(step, config.steps, spent, config.time_limit)
+        progress = config.budget_used(step, spent)
         if progress >= 1:
             break
         while level < len(fractions) and progress >= fractions[level]:
             level = _next_level(model, shapes, level, train_cams, config, device)
             opt = _optimizer(model, config, device)
         for group, lr in zip(opt.param_groups, _rates(config), strict=True):
-            group["lr"] = lr * config.lr_decay ** progress
+            group["lr"] = lr * decay ** progress
         origins, directions, near, target = rays.draw(n_rays, model.step if config.jitter else 0.0)
         rgb, opacity = model.render_rays(origins, directions, near, config.backend)
         loss = F.mse_loss(rgb, target)

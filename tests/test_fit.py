@@ -19,10 +19,12 @@ from nvos import MPI, SelectConfig, generate_scribbles, mask_metrics, select
 from nvos.cli import main
 from nvos.fit import (
     AUTO,
+    LR_DECAY_MPI,
     FitConfig,
     auto_margin,
     auto_time_limit,
     budget_line,
+    by_volume,
     distortion_loss,
     fit,
     fit_mpi,
@@ -202,6 +204,8 @@ def test_a_slower_finest_level_renders_better_and_crisper(small):
         (dict(pyramid=-2), "pyramid must be in"),
         (dict(fine_lr=0), "fine_lr must be in"),
         (dict(fine_lr=1.5), "fine_lr must be in"),
+        (dict(lr_decay=0), "lr_decay must be in"),
+        (dict(lr_decay=1.5), "lr_decay must be in"),
     ],
 )
 def test_bad_inputs_are_clear_errors(tiny, change, message):
@@ -284,6 +288,21 @@ def test_fit_scores_ssim_and_fog_and_runs_every_prior_and_schedule(tiny):
     assert set(result.heldout_ssim) == set(result.heldout_fog) == {name}
     assert 0 <= result.heldout_fog[name] <= 1 and -1 <= result.heldout_ssim[name] <= 1
     assert result.info["steps"] == 4 and np.isfinite(result.heldout_psnr[name])
+
+
+def test_budget_used_is_steps_or_seconds_whichever_is_further():
+    config = FitConfig(steps=100, time_limit=10)
+    assert config.budget_used(50, 2.0) == 0.5 and config.budget_used(10, 8.0) == 0.8
+    assert FitConfig(steps=100, time_limit=0).budget_used(25, 1e6) == 0.25  # no time limit: the steps decide
+
+
+def test_learning_rates_fall_by_lr_decay_over_the_budget(tiny, fitted):
+    # An MPI's rates are constant by default (-1); a decay to almost nothing leaves the fit near its start after
+    # its first steps, so it renders the held-out view far worse than the constant rates' fit (`fitted`).
+    assert by_volume(FitConfig().lr_decay, LR_DECAY_MPI) == 1.0
+    frozen = fit(tiny, None, FitConfig(**{**FAST, "lr_decay": 1e-12}))
+    name = tiny.names[tiny.test]
+    assert frozen.heldout_psnr[name] < fitted.heldout_psnr[name] - 2
 
 
 def test_cli_fit_runs_headless_and_writes_an_mpi(tmp_path, capsys):
