@@ -29,6 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks._common import environment, print_table, stage_seconds, sync, with_parts, write_json  # noqa: E402
 from nvos.camera import by_distance  # noqa: E402
+from nvos.config import add_options  # noqa: E402
 from nvos.corrections import Correction, add_stroke  # noqa: E402
 from nvos.metrics import mask_metrics  # noqa: E402
 from nvos.postprocess import add_energy_options, energy_from_args  # noqa: E402
@@ -58,10 +59,7 @@ def main() -> int:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--backend", default=None, help="kernel backend (default: NVOS_BACKEND, else taichi)")
     parser.add_argument("--corrections", type=int, default=6, help="timed corrections after the fresh selection")
-    parser.add_argument("--refine-views", type=int, default=SelectConfig().refine_views,
-                        help="multi-view refinement views (0: off)")
-    parser.add_argument("--position-reach", type=float, default=SelectConfig().position_reach,
-                        help="the classifier's reach of v_XYZ (0: one MLP on every feature)")
+    add_options(parser, SelectConfig, only=("refine_views", "position_reach"))
     parser.add_argument("--json", default=None, help="write the results here")
     add_energy_options(parser)
     args = parser.parse_args()

@@ -38,6 +38,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks._common import environment, print_table, stage_seconds, sync, with_parts, write_json  # noqa: E402
+from nvos.config import add_options  # noqa: E402
 from nvos.metrics import mask_metrics  # noqa: E402
 from nvos.postprocess import PostprocessConfig, add_energy_options, energy_from_args  # noqa: E402
 from nvos.scribbles import generate_scribbles  # noqa: E402
@@ -83,8 +84,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=5, help="timed updates per path (after one warm-up)")
     parser.add_argument("--max-steps", type=int, default=400, help="classifier step budget")
     parser.add_argument("--fast-precision", default="bfloat16", help="fast path: MLP inference precision")
-    parser.add_argument("--position-reach", type=float, default=SelectConfig().position_reach,
-                        help="the classifier's reach of v_XYZ (0: one MLP on every feature)")
+    add_options(parser, SelectConfig, only=("position_reach",))
     parser.add_argument("--fast-max-steps", type=int, default=150, help="fast path: classifier step budget")
     parser.add_argument("--paper-cut", action="store_true", help="fast path: the paper's down-sampled cut")
     parser.add_argument("--json", default=None, help="write the results here")

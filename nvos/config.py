@@ -15,13 +15,17 @@ def option(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse
     return field(default=default, metadata={"help": help})
 
 
-def add_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (), prefix: str = "") -> None:
-    """Add one ``--flag`` per field of dataclass ``cls`` (booleans get ``--x/--no-x``); ``prefix`` (e.g.
-    ``"energy_"``) goes before each field's name, in the flag and in its attribute, for a dataclass whose
-    field names others use too."""
+def add_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (), prefix: str = "",
+                only: tuple[str, ...] = ()) -> None:
+    """Add one ``--flag`` per field of dataclass ``cls`` (booleans get ``--x/--no-x``), less ``skip`` (or only
+    the fields ``only`` names); ``prefix`` (e.g. ``"energy_"``) goes before each field's name, in the flag and in
+    its attribute, for a dataclass whose field names others use too."""
     hints = typing.get_type_hints(cls)
+    unknown = set(only) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field {', '.join(sorted(unknown))}")
     for f in dataclasses.fields(cls):
-        if f.name in skip:
+        if f.name in skip or (only and f.name not in only):
             continue
         dest = prefix + f.name
         flag = "--" + dest.replace("_", "-")
