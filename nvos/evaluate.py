@@ -64,7 +64,7 @@ _NOT_IN_KEY = ("progress", "eval_every")
 #: Fit settings added after the key's format, left out of the key at these values (the fit they had before
 #: they existed), so fits cached before then are still found.
 _KEY_ONLY_UNLESS = {"distortion": 0.0, "sample_color": 0.0, "c2f": "image", "sh_degree": 0.0, "pyramid": 0.0,
-                    "fine_lr": 1.0, "lr_decay": -1.0}
+                    "fine_lr": 1.0, "lr_decay": 1.0}
 #: Fit settings that act only through another one, left out of the key while that one is 0 (off)
 _KEY_ONLY_WITH = {"fine_lr": "pyramid"}
 
@@ -114,6 +114,8 @@ def fit_settings(fit_config) -> dict[str, Any]:
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v
 
     settings = asdict(fit_config)
+    if "lr_decay" in settings:  # -1 chooses by volume: the key holds the factor itself
+        settings["lr_decay"] = fit_config.learning_rate_decay()
     return {k: norm(v) for k, v in settings.items()
             if k not in _NOT_IN_KEY and not (k in _KEY_ONLY_UNLESS and norm(v) == _KEY_ONLY_UNLESS[k])
             and not (k in _KEY_ONLY_WITH and settings.get(_KEY_ONLY_WITH[k]) == 0)}

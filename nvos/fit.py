@@ -53,7 +53,7 @@ import math
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -113,6 +113,13 @@ class FitBudget:
                              f"{self.time_limit}")
         if not (self.lr_decay == -1 or 0 < self.lr_decay <= 1):
             raise ValueError(f"lr_decay must be in (0, 1] (or -1: by volume), got {self.lr_decay}")
+
+    #: ``lr_decay`` at -1: the fitted volume's own (:data:`LR_DECAY_MPI`, :data:`LR_DECAY_GRID`)
+    VOLUME_LR_DECAY: ClassVar[float] = LR_DECAY_MPI
+
+    def learning_rate_decay(self) -> float:
+        """The factor the learning rates fall to over the budget: ``lr_decay``, or at -1 the volume's own."""
+        return by_volume(self.lr_decay, self.VOLUME_LR_DECAY)
 
     def budget_used(self, step: int, seconds: float) -> float:
         """How far along the budget a fit is after ``step`` steps and ``seconds`` of optimisation: steps or
@@ -604,7 +611,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         ref_cam, [scene.cameras[i] for i in train], scene.near, scene.far, config.max_margin)
     plane_camera = ref_cam.padded(margin)
     terms = config.basis
-    decay = by_volume(config.lr_decay, LR_DECAY_MPI)
+    decay = config.learning_rate_decay()
     schedule = _schedule(config)
     levels = [_level(scene, plane_camera, ref, depths, f, terms, device, full_photos=config.c2f == "grid")
               for f, _, _ in schedule]

@@ -91,9 +91,11 @@ class GridFitConfig(FitBudget):
     """Settings of one grid fit (each field is also a CLI option of ``nvos fit --volume grid``).
 
     The settings every fit has (:class:`nvos.fit.FitBudget`: ``holdout``, ``steps``, ``time_limit``, ``eval_every``,
-    ``seed``, ``device``, ``backend``, ``progress``) and ``lr_color`` mean what :class:`nvos.fit.FitConfig`'s do, with
-    the same defaults: ``nvos fit`` gives both kinds one flag for each.
+    ``seed``, ``device``, ``backend``, ``progress``, ``lr_decay``) and ``lr_color`` mean what
+    :class:`nvos.fit.FitConfig`'s do, with the same defaults: ``nvos fit`` gives both kinds one flag for each.
     """
+
+    VOLUME_LR_DECAY = LR_DECAY_GRID
 
     preset: str = option("default", "sizes: 'default' (160 voxels along the box's longest edge, 4096 rays a step: "
                                     "a CPU fit in minutes) or 'paper' (512 voxels, 8192 rays: a GPU)")
@@ -495,7 +497,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     opt = _optimizer(model, config, device)
     t_opt = time.perf_counter()
     n_rays = config.rays()
-    decay = by_volume(config.lr_decay, LR_DECAY_GRID)
+    decay = config.learning_rate_decay()
     while True:
         spent = time.perf_counter() - t_opt - t_eval
         progress = config.budget_used(step, spent)

@@ -143,6 +143,12 @@ def test_cache_keys_of_explicit_budgets_are_unchanged():
     assert cache_path(spec, 1.0, ref, auto_cuda, "c").name == "mpi-synthetic_easy_tiny-80fabdfd03fc.npz"
     # Today's defaults are another fit: another key.
     assert cache_path(spec, 1.0, ref, FitConfig(time_limit=240), "c").name != "mpi-synthetic_easy_tiny-19217ec163d6.npz"
+    # lr_decay at -1 is the volume's own factor (an MPI's 1, a grid's 0.1, which grid keys held before -1 existed)
+    assert cache_path(spec, 1.0, ref, FitConfig(time_limit=240, **earlier, lr_decay=1.0), "c").name == \
+        "mpi-synthetic_easy_tiny-19217ec163d6.npz"
+    from nvos.fit_grid import GridFitConfig
+    grid = [cache_path(spec, 1.0, ref, GridFitConfig(lr_decay=d), "c", kind="grid").name for d in (-1, 0.1, 0.5)]
+    assert grid[0] == grid[1] != grid[2]
 
 
 def test_eval_clear_errors(tmp_path, synth, capsys):

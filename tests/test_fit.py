@@ -24,7 +24,6 @@ from nvos.fit import (
     auto_margin,
     auto_time_limit,
     budget_line,
-    by_volume,
     distortion_loss,
     fit,
     fit_mpi,
@@ -299,7 +298,10 @@ def test_budget_used_is_steps_or_seconds_whichever_is_further():
 def test_learning_rates_fall_by_lr_decay_over_the_budget(tiny, fitted):
     # An MPI's rates are constant by default (-1); a decay to almost nothing leaves the fit near its start after
     # its first steps, so it renders the held-out view far worse than the constant rates' fit (`fitted`).
-    assert by_volume(FitConfig().lr_decay, LR_DECAY_MPI) == 1.0
+    from nvos.fit_grid import GridFitConfig
+
+    assert FitConfig().learning_rate_decay() == LR_DECAY_MPI == 1.0
+    assert GridFitConfig().learning_rate_decay() == 0.1 and FitConfig(lr_decay=0.5).learning_rate_decay() == 0.5
     frozen = fit(tiny, None, FitConfig(**{**FAST, "lr_decay": 1e-12}))
     name = tiny.names[tiny.test]
     assert frozen.heldout_psnr[name] < fitted.heldout_psnr[name] - 2
