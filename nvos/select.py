@@ -15,7 +15,7 @@
    guesses beyond them (a short stroke on a large object splits space around it), where the
    voxel's look still carries the strokes' evidence.
 5. Post-processing: the exact graph cut, then only the parts 6-connected to the foreground strokes'
-   voxels — through voxels of α ≥ ``connected_alpha``, so the faint fog a fit leaves between
+   voxels — through voxels of α ≥ ``connected_alpha`` (0.3 in an MPI), so the faint fog a fit leaves between
    objects joins nothing (fog within ``connected_grow`` steps of a kept part stays with it).
 6. With the capture's photos: multi-view refinement (:mod:`nvos.multiview`): the selection
    rendered into every stroked capture view and the views nearest them, refined against each
@@ -98,10 +98,10 @@ class SelectConfig:
     cuda_graph: bool = option(True, "classifier training on a GPU: replay each step as one captured CUDA graph")
     postprocess: bool = option(True, "clean the labels with the exact 3D graph cut")
     connected: bool = option(True, "keep only the parts of the selection 6-connected to a foreground stroke's voxels")
-    connected_alpha: float = option(0.1, "connectivity after the first cut joins parts only through voxels of at "
-                                         "least this alpha (a fit's faint fog between objects does not; after the "
-                                         "multi-view refinement, through every selected voxel); 0: always through "
-                                         "every selected voxel")
+    connected_alpha: float = option(-1.0, "connectivity after the first cut joins parts only through voxels of at "
+                                          "least this alpha (a fit's faint fog between objects does not; after the "
+                                          "multi-view refinement, through every selected voxel); 0: always through "
+                                          "every selected voxel; -1: by volume, 0.3 in an MPI, 0.1 in a grid")
     connected_grow: int = option(2, "connectivity: selected voxels below connected_alpha stay within this many "
                                     "6-steps of a kept part")
     refine_views: int = option(8, "multi-view refinement: capture views (the stroked ones and the nearest others; "
@@ -127,7 +127,7 @@ class SelectConfig:
     progress: bool = option(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        for name in ("fenced", "min_alpha", "update_steps", "connected_alpha", "connected_grow", "refine_views",
+        for name in ("fenced", "min_alpha", "update_steps", "connected_grow", "refine_views",
                      "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -136,7 +136,7 @@ class SelectConfig:
                 raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"SelectConfig.gamma must be in (0, 1), got {self.gamma!r}")
-        for name in ("background_share", "refine_agreement"):  # settings chosen by volume (_by_volume) at -1
+        for name in ("background_share", "refine_agreement", "connected_alpha"):  # chosen by volume at -1
             value = getattr(self, name)
             if not (value == -1 or 0 <= value <= 1):
                 raise ValueError(f"SelectConfig.{name} must be in [0, 1] or -1 (by volume), got {value!r}")
@@ -306,7 +306,8 @@ class Selector:
         self.terms = EnergyTerms(volume, self.postprocess_config, backend=self.config.backend)
         self.empty = volume.alpha < self.config.min_alpha  # empty voxels stay background: nothing there renders
         self.occupied = torch.nonzero(~self.empty.reshape(-1)).flatten()
-        self.solid = volume.alpha >= self.config.connected_alpha if self.config.connected_alpha > 0 else None
+        solid = connected_alpha(self.config, volume)
+        self.solid = volume.alpha >= solid if solid > 0 else None
         self._surfaces: list[tuple[Camera, torch.Tensor]] = []
         self._operators: list[tuple[Camera, RenderingOperator]] = []
         # the last strokes and MLPs (every feature; without v_XYZ or None)
@@ -507,6 +508,19 @@ def position_reach(config: SelectConfig, volume: Volume) -> float:
     """The classifier's reach of ``v_XYZ`` for ``volume`` (``config.position_reach``, -1: by volume,
     :data:`REACH_MPI` or :data:`REACH_GRID`)."""
     return _by_volume(config.position_reach, volume, REACH_MPI, REACH_GRID)
+
+
+#: the connectivity's solid voxels when ``connected_alpha`` is -1: in an MPI α ≥ 0.3 (fitted with the coarse copies, its
+#: objects are solid well above that, and a capture's denser fog — the statue's lawn — joins the object at 0.1:
+#: statue sparse 0.169 -> 0.692, the other 26 cells of three stroke draws −0.054 … +0.012); in a grid 0.1 (its fits
+#: carry more fog inside the object; not measured at 0.3 since; ``benchmarks/RESULTS.md``, connectivity)
+SOLID_MPI, SOLID_GRID = 0.3, 0.1
+
+
+def connected_alpha(config: SelectConfig, volume: Volume) -> float:
+    """The connectivity's solid-voxel alpha for ``volume`` (``config.connected_alpha``, -1: by volume,
+    :data:`SOLID_MPI` or :data:`SOLID_GRID`)."""
+    return _by_volume(config.connected_alpha, volume, SOLID_MPI, SOLID_GRID)
 
 
 def refine_agreement(config: SelectConfig, volume: Volume) -> float:

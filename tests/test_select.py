@@ -203,7 +203,8 @@ def test_kept_features_give_the_same_selection(scene, scribbles, monkeypatch):
 @pytest.mark.parametrize("changes, message", [
     (dict(refine_prior=-1.0), "refine_prior must be >= 0"),
     (dict(refine_views=-2), "refine_views must be >= 0"),
-    (dict(connected_alpha=float("nan")), "connected_alpha must be >= 0"),
+    (dict(connected_alpha=float("nan")), "connected_alpha must be in"),
+    (dict(connected_alpha=-0.5), "connected_alpha must be in"),
     (dict(background_share=-0.5), "background_share must be in"),
     (dict(background_share=1.5), "background_share must be in"),
     (dict(max_steps=0), "max_steps must be > 0"),
@@ -253,8 +254,9 @@ def test_position_reach_blends_the_two_classifiers(scene, scribbles):
     assert (weight[order].diff() <= 1e-7).all(), "the weight falls with the distance to the strokes"
 
 
-def test_position_reach_by_volume(scene):
-    """-1 (the default): the features without position answer far from the strokes in an MPI, not in a grid."""
+def test_position_reach_and_solid_connectivity_by_volume(scene):
+    """-1 (the default): the features without position answer far from the strokes in an MPI, not in a grid; the
+    connectivity joins through α ≥ 0.3 in an MPI, 0.1 in a grid."""
     import importlib
 
     S = importlib.import_module("nvos.select")
@@ -262,6 +264,11 @@ def test_position_reach_by_volume(scene):
     assert S.position_reach(SelectConfig(), scene.gt_volume) == S.REACH_MPI > 0
     assert S.position_reach(SelectConfig(), grid) == S.REACH_GRID == 0
     assert S.position_reach(SelectConfig(position_reach=2.0), grid) == 2.0
+    # the connectivity's solid voxels: an MPI's fit is solid well above its fog, a grid's less so
+    assert S.connected_alpha(SelectConfig(), scene.gt_volume) == S.SOLID_MPI == 0.3
+    assert S.connected_alpha(SelectConfig(), grid) == S.SOLID_GRID == 0.1
+    assert S.connected_alpha(SelectConfig(connected_alpha=0), grid) == 0
+    assert torch.equal(Selector(scene.gt_volume, SelectConfig(progress=False)).solid, scene.gt_volume.alpha >= 0.3)
     assert Selector(grid, SelectConfig(progress=False)).appearance_dim == 0
     strokes = generate_scribbles(scene.object_mask(scene.reference), seed=0, view=scene.reference)
     sel = select(scene.gt_volume, strokes, scene.cameras[scene.reference], FAST)
