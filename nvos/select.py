@@ -513,7 +513,8 @@ def position_reach(config: SelectConfig, volume: Volume) -> float:
 #: the connectivity's solid voxels when ``connected_alpha`` is -1: in an MPI α ≥ 0.3 (fitted with the coarse copies, its
 #: objects are solid well above that, and a capture's denser fog — the statue's lawn — joins the object at 0.1:
 #: statue sparse 0.169 -> 0.692, the other 26 cells of three stroke draws −0.054 … +0.012); in a grid 0.1 (its fits
-#: carry more fog inside the object; not measured at 0.3 since; ``benchmarks/RESULTS.md``, connectivity)
+#: carry more fog inside the object: DTU's fitted grid at 0.3 loses 0.03 / 0.04 / 0.14; ``benchmarks/RESULTS.md``,
+#: connectivity)
 SOLID_MPI, SOLID_GRID = 0.3, 0.1
 
 
