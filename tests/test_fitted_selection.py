@@ -230,7 +230,8 @@ def test_a_grid_refines_with_views_spread_around_the_object():
 def test_fog_between_objects_does_not_carry_the_selection(preset):
     """The exact volume with the faint fog a fit leaves in empty space (α = 0.02 everywhere): one short stroke
     of each kind. Joined through the fog, the classifier's guess spreads to the other objects (measured: test
-    IoU 0.31 / 0.38); joined only through voxels of α ≥ 0.1, the stroked object alone (0.91 / 0.93). Measured with the
+    IoU 0.31 / 0.40); joined only through voxels of α ≥ 0.1 or 0.3 (the default in an MPI), the stroked object alone
+    (0.91 / 0.93 with either). Measured with the
     paper's positional encoding, one MLP on every feature and without the depth prior, kept here: the subject is the
     connectivity (the MPI's 6 / 6 gives 0.32 / 0.84 on ``camouflage``; the depth prior alone keeps the guess off the
     backdrop there: 0.99; the colour answering far from the strokes, ``position_reach`` 1, 0.91 through the fog on
