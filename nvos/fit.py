@@ -83,13 +83,17 @@ AUTO_TIME_LIMIT = {"cpu": 300.0, "cuda": 0.0}
 #: ``lr_decay`` at -1, by volume: an MPI's rates stay constant (decayed to 0.1 or 0.3 its fits rendered 0.1-0.5 dB
 #: worse at the CPU's size, ``benchmarks/RESULTS.md``, the planes' own learning rate); a grid's fall to 0.1 (DVGO's)
 LR_DECAY_MPI, LR_DECAY_GRID = 1.0, 0.1
+#: ``pyramid`` at -1, by volume: an MPI fits with 4 coarser copies (the synthetic
+#: presets within 0.02 IoU of their exact MPIs, fog 4x less, fern +2.1 dB at 252x189 and +1.5 dB at 1008x756;
+#: ``benchmarks/RESULTS.md``, the fit's multi-resolution parametrisation); a grid none until measured on its captures
+PYRAMID_MPI, PYRAMID_GRID = 4, 0
 
 
 @dataclass
 class FitBudget:
     """The settings every fit has, whatever volume it fits (each a CLI option of ``nvos fit``, one flag for every
-    kind): which views are held out, how long the fit may run, how its learning rates fall over that time, where,
-    and how it reports."""
+    kind): which views are held out, how long the fit may run, how its learning rates fall over that time, how many
+    coarser copies its parameters have, where, and how it reports."""
 
     holdout: str = option("test", "views left out of the fit and scored: comma-separated indices or names; "
                                   "'test' = the scene's test view, 'every8' = every 8th view from the first (the "
@@ -100,6 +104,10 @@ class FitBudget:
     lr_decay: float = option(-1.0, "learning rates fall exponentially to this factor over the budget (steps or "
                                    "seconds, whichever is further along); 1: constant; -1: by volume, "
                                    f"{LR_DECAY_MPI:g} in an MPI, {LR_DECAY_GRID:g} in a grid")
+    pyramid: int = option(-1, "alpha and colour logits (a grid's raw density and colour logits) as the planes (the "
+                              "grid) plus this many coarser copies, each half the size of the last, up-sampled and "
+                              "added, each its own Adam parameter: a coarse copy moves a whole region per step; 0: "
+                              f"off; -1: by volume, {PYRAMID_MPI} in an MPI, {PYRAMID_GRID} in a grid")
     eval_every: int = option(100, "steps between held-out PSNR evaluations on the progress bar")
     seed: int = option(0, "seed of the fit's random draws (views, crops, rays, jitter)")
     device: str = option("cpu", "torch device: cpu or cuda")
@@ -113,25 +121,27 @@ class FitBudget:
                              f"{self.time_limit}")
         if not (self.lr_decay == -1 or 0 < self.lr_decay <= 1):
             raise ValueError(f"lr_decay must be in (0, 1] (or -1: by volume), got {self.lr_decay}")
+        if not -1 <= self.pyramid <= 8:
+            raise ValueError(f"pyramid must be in [0, 8] (or -1: by volume), got {self.pyramid}")
 
-    #: ``lr_decay`` at -1: the fitted volume's own (:data:`LR_DECAY_MPI`, :data:`LR_DECAY_GRID`)
+    #: ``lr_decay`` and ``pyramid`` at -1: the fitted volume's own (:data:`LR_DECAY_MPI`, :data:`LR_DECAY_GRID`,
+    #: :data:`PYRAMID_MPI`, :data:`PYRAMID_GRID`)
     VOLUME_LR_DECAY: ClassVar[float] = LR_DECAY_MPI
+    VOLUME_PYRAMID: ClassVar[int] = PYRAMID_MPI
 
     def learning_rate_decay(self) -> float:
         """The factor the learning rates fall to over the budget: ``lr_decay``, or at -1 the volume's own."""
         return by_volume(self.lr_decay, self.VOLUME_LR_DECAY)
+
+    def pyramid_levels(self) -> int:
+        """How many coarser copies the fit adds to its parameters: ``pyramid``, or at -1 the volume's own."""
+        return int(by_volume(self.pyramid, self.VOLUME_PYRAMID))
 
     def budget_used(self, step: int, seconds: float) -> float:
         """How far along the budget a fit is after ``step`` steps and ``seconds`` of optimisation: steps or
         seconds, whichever is further (0 .. 1; the time limit resolved, :func:`resolve_budget`)."""
         by_steps = step / self.steps if self.steps else 1.0
         return max(by_steps, seconds / self.time_limit if self.time_limit > 0 else 0.0)
-
-
-#: ``pyramid`` at -1, by volume: an MPI fits with 4 coarser copies (the synthetic
-#: presets within 0.02 IoU of their exact MPIs, fog 4x less, fern +2.1 dB at 252x189 and +1.5 dB at 1008x756;
-#: ``benchmarks/RESULTS.md``, the fit's multi-resolution parametrisation); a grid none until measured on its captures
-PYRAMID_MPI, PYRAMID_GRID = 4, 0
 
 
 def by_volume(setting: float, volume_default: float) -> float:
@@ -172,10 +182,6 @@ class FitConfig(FitBudget):
     cost_window: int = option(5, "plane sweep: box filter size (pixels) of the matching cost")
     init_max_alpha: float = option(0.9, "plane sweep: largest starting alpha (0.999, the earlier default, starts "
                                         "crisper and renders 5-6 dB worse on the synthetic presets)")
-    pyramid: int = option(-1, "alpha and colour logits (a grid's raw density and colour logits) as the planes (the "
-                              "grid) plus this many coarser copies, each half the size of the last, up-sampled and "
-                              "added, each its own Adam parameter: a coarse copy moves a whole region per step; 0: "
-                              f"off; -1: by volume, {PYRAMID_MPI} in an MPI, {PYRAMID_GRID} in a grid")
     fine_lr: float = option(0.3, "with coarser copies (pyramid): the planes' own learning rate as a share of "
                                  "lr_alpha / lr_color: the full-resolution detail moves more slowly than the "
                                  "copies' regions, so what one view alone asks for is fitted last (synthetic "
@@ -211,8 +217,6 @@ class FitConfig(FitBudget):
                              f"{self.cost_window}")
         if not 0 <= self.prune < 1:
             raise ValueError(f"prune must be in [0, 1), got {self.prune}")
-        if not -1 <= self.pyramid <= 8:
-            raise ValueError(f"pyramid must be in [0, 8] (or -1: by volume), got {self.pyramid}")
         if not 0 < self.fine_lr <= 1:
             raise ValueError(f"fine_lr must be in (0, 1], got {self.fine_lr}")
         for name in ("lr_alpha", "lr_color", "lr_basis", "tv", "sparsity", "distortion", "sample_color"):
@@ -630,7 +634,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
         alpha = torch.full((config.planes, *hw), 0.05, device=device)
         alpha[-1] = 0.999
         color = torch.full((3, config.planes, *hw), 0.5, device=device)
-    model = _Model(alpha, color, terms, int(by_volume(config.pyramid, PYRAMID_MPI)))
+    model = _Model(alpha, color, terms, config.pyramid_levels())
     del alpha, color
     synchronize(device)
     timings["sweep"] = time.perf_counter() - t

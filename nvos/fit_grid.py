@@ -65,7 +65,6 @@ from .fit import (
     FitBudget,
     FitResult,
     Pyramid,
-    by_volume,
     fit_views,
     resampled,
     resolve_budget,
@@ -91,11 +90,11 @@ class GridFitConfig(FitBudget):
     """Settings of one grid fit (each field is also a CLI option of ``nvos fit --volume grid``).
 
     The settings every fit has (:class:`nvos.fit.FitBudget`: ``holdout``, ``steps``, ``time_limit``, ``eval_every``,
-    ``seed``, ``device``, ``backend``, ``progress``, ``lr_decay``) and ``lr_color`` mean what
+    ``seed``, ``device``, ``backend``, ``progress``, ``lr_decay``, ``pyramid``) and ``lr_color`` mean what
     :class:`nvos.fit.FitConfig`'s do, with the same defaults: ``nvos fit`` gives both kinds one flag for each.
     """
 
-    VOLUME_LR_DECAY = LR_DECAY_GRID
+    VOLUME_LR_DECAY, VOLUME_PYRAMID = LR_DECAY_GRID, PYRAMID_GRID
 
     preset: str = option("default", "sizes: 'default' (160 voxels along the box's longest edge, 4096 rays a step: "
                                     "a CPU fit in minutes) or 'paper' (512 voxels, 8192 rays: a GPU)")
@@ -122,9 +121,6 @@ class GridFitConfig(FitBudget):
     jitter: bool = option(True, "jitter each training ray's sample offsets (stratified sampling)")
     sh_degree: int = option(0, "view-dependent colour: spherical harmonics of this degree (0: RGB only; 1 or 2: "
                                "Plenoxels' colour, 4 or 9 coefficients per channel, started view-independent)")
-    pyramid: int = option(-1, "raw density and colour logits as the grid plus this many coarser copies (each half "
-                              "the size of the last, up-sampled trilinearly), each its own Adam parameter: a coarse "
-                              f"copy moves a whole region per step; 0: off; -1: {PYRAMID_GRID} in a grid")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first bad setting."""
@@ -144,8 +140,6 @@ class GridFitConfig(FitBudget):
         for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not -1 <= self.pyramid <= 8:
-            raise ValueError(f"pyramid must be in [0, 8] (or -1: by volume), got {self.pyramid}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if not 0 < self.init_opacity < 1:
@@ -481,7 +475,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     depth = -math.log1p(-config.init_opacity) / final
     shift = math.log(math.expm1(depth)) if config.activation == "softplus" else math.log(depth)
     model = _GridModel(shapes[0], lo, hi, unit, shift, config.activation, border_colour(scene.images[train]), device,
-                       config.sh_degree, int(by_volume(config.pyramid, PYRAMID_GRID)))
+                       config.sh_degree, config.pyramid_levels())
     train_cams = [scene.cameras[i] for i in train]
     model.prune(seen_voxels(train_cams, lo, hi, shapes[0], config.min_views, device), 0.0)
     if not bool(model.keep.any()):
