@@ -79,6 +79,8 @@ def runs(args) -> list[tuple[str, str, float, FitConfig | GridFitConfig | None, 
     k = args.upscale
     if not k > 0:
         raise SystemExit(f"--upscale must be > 0, got {k}")
+    if not 0 < args.stored_scale <= 1:
+        raise SystemExit(f"--stored-scale must be in (0, 1], got {args.stored_scale}")
     mpi_fit = (FitConfig(planes=64, steps=3000, time_limit=args.paper_time_limit) if args.paper
                else FitConfig(planes=32, steps=round(300 * k), time_limit=args.time_limit * k))
     grid_fit = (GridFitConfig(preset="paper", time_limit=args.paper_time_limit) if args.paper
@@ -93,7 +95,8 @@ def runs(args) -> list[tuple[str, str, float, FitConfig | GridFitConfig | None, 
             print(f"skipped {name}: {folder} is absent")
             continue
         fit = replace(grid_fit if kind == "grid" else mpi_fit, **extra)
-        out.append((name, str(folder), paper_scale if args.paper else cpu_scale * k, fit, True, kind))
+        scale = (paper_scale if args.paper else cpu_scale * k) / args.stored_scale
+        out.append((name, str(folder), scale, fit, True, kind))
     if args.synthetic:
         named = [n for n in args.scenes.split(",") if n.split("_")[0] in SYNTHETIC]  # e.g. easy_fitted: only those
         for preset in SYNTHETIC:
@@ -113,6 +116,9 @@ def scene_options(p: argparse.ArgumentParser, out: str) -> None:
     p.add_argument("--synthetic", action="store_true", help="also the synthetic presets, exact and fitted")
     p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True, help="the real captures")
     p.add_argument("--data", default=str(Path(ROOT).parent / "shared" / "data"), help="folder of the real captures")
+    p.add_argument("--stored-scale", type=float, default=1.0,
+                   help="the captures under --data were stored resized by this factor (benchmarks/resized_capture.py: "
+                        "a copy a device run can carry); each scale is divided by it")
     p.add_argument("--device", default="cpu")
     p.add_argument("--paper", action="store_true", help="the paper's size (64 planes, 3000 steps; DTU 800x600, "
                                                         "statue 504x378: its masks' size; GPU)")
