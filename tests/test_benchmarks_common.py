@@ -76,6 +76,41 @@ def test_real_eval_runs_dtu_in_an_mpi_and_in_a_grid(tmp_path):
     assert twice["statue"][1].steps == 600 and twice["statue"][1].time_limit == 300
     with pytest.raises(SystemExit, match="--upscale must be > 0"):
         runs("--upscale", "0")
+    half = runs("--paper", "--stored-scale", "0.5")  # a copy stored at half size: read at scale 1 for the paper's 0.5
+    assert half["dtu_scan24"][0] == 1.0 and half["statue"][0] == 2.0
+    with pytest.raises(SystemExit, match=r"--stored-scale must be in \(0, 1\]"):
+        runs("--stored-scale", "2")
+
+
+def test_resized_capture_reads_back_as_the_capture_read_at_that_scale(tmp_path):
+    """``resized_capture.py``: the copy, read at scale 1, has the cameras, masks, views and bounds of the capture read
+    at the copy's scale; its images differ by the JPEG's rounding only; it never overwrites a folder."""
+    import sys
+
+    import numpy as np
+
+    from nvos.io import open_scene
+
+    resized = _load("resized_capture")
+    resized.write_idr(open_scene("synthetic:easy:tiny"), tmp_path / "capture")  # a capture on disk, 64x48
+    source = open_scene(tmp_path / "capture", 0.5)
+    resized.write_idr(source, tmp_path / "copy")
+    copy = open_scene(tmp_path / "copy")
+    assert copy.names == source.names and (copy.reference, copy.test) == (source.reference, source.test)
+    assert copy.images.shape == source.images.shape and np.abs(copy.images - source.images).mean() < 0.02
+    assert np.array_equal(copy.masks, source.masks)
+    assert copy.near == pytest.approx(source.near) and copy.far == pytest.approx(source.far)
+    for a, b in zip(source.cameras, copy.cameras, strict=True):
+        np.testing.assert_allclose(b.K, a.K, atol=1e-9)
+        np.testing.assert_allclose(b.R, a.R, atol=1e-9)
+        np.testing.assert_allclose(b.t, a.t, atol=1e-9)
+    argv = sys.argv
+    try:
+        sys.argv = ["resized_capture.py", str(tmp_path / "capture"), "--scale", "0.5", "--out", str(tmp_path / "copy")]
+        with pytest.raises(SystemExit, match="exists"):
+            resized.main()
+    finally:
+        sys.argv = argv
 
 
 def test_stage_seconds_puts_each_stages_parts_beside_it():
