@@ -7,6 +7,7 @@ import torch
 from nvos.camera import Camera
 from nvos.synthetic import make_scene
 from nvos.volumes import MPI, disparity_depths, flat_indices, voxel_indices
+from nvos.volumes.base import OPERATOR_MIN_WEIGHT
 
 
 def test_disparity_depths():
@@ -88,7 +89,8 @@ def test_rendering_operator_is_render_and_its_transpose(view):
     assert torch.allclose(op.render(values), want, atol=1e-5)
     pixels = torch.rand((2, *camera.size), generator=g)
     assert torch.allclose(op.splat(pixels), s.gt_volume.splat(camera, pixels, backend="torch"), atol=1e-5)
-    # Dropping plane samples of weight <= 1e-5 changes a rendered value by at most that per sample.
+    # Dropping plane samples of weight <= OPERATOR_MIN_WEIGHT (the default) changes a rendered value by at most that
+    # per sample and tap.
     sparse = s.gt_volume.operator(camera, backend="torch")
-    assert len(sparse.weight) <= len(op.weight)
-    assert torch.allclose(sparse.render(values), want, atol=1e-5 * s.gt_volume.shape[0] * 4)
+    assert len(sparse.weight) <= len(op.weight) and float(sparse.weight.min()) > OPERATOR_MIN_WEIGHT
+    assert torch.allclose(sparse.render(values), want, atol=OPERATOR_MIN_WEIGHT * s.gt_volume.shape[0] * 4)

@@ -31,6 +31,13 @@ from ..io_utils import atomic_write
 #: How a pixel finds its voxel (:meth:`Volume.surface_voxels`).
 LIFT_RULES = ("median", "weight", "first-surface")
 
+#: the rendering operators' smallest entry (:meth:`Volume.operator`, the multi-view refinement's renders and splats):
+#: a fitted grid's fog spreads each pixel's weight over ~1,000 trilinear taps above 1e-5, 600 above 1e-4, and
+#: building 8 views' operators took most of a CPU selection (DTU's grid: the refinement 34.9 → 19.8 s, the
+#: selection 64 → 45 s); at 1e-4 every selection measured stays within 0.002 IoU (``benchmarks/RESULTS.md``,
+#: the multi-view refinement's operators)
+OPERATOR_MIN_WEIGHT = 1e-4
+
 
 class Volume(ABC):
     """A scene volume on a regular voxel grid (module docstring).
@@ -79,10 +86,10 @@ class Volume(ABC):
         ``alpha`` (default: the volume's): image (C, H, W) and opacity (H, W). Differentiable in both."""
 
     @abstractmethod
-    def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
+    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None
                  ) -> RenderingOperator:
         """:meth:`render` of values with the volume's own alpha into ``camera`` as one sparse linear map
-        (entries of weight ``≤ min_weight`` left out), built once and reused."""
+        (entries of weight ``≤ min_weight`` left out, :data:`OPERATOR_MIN_WEIGHT`), built once and reused."""
 
     @abstractmethod
     def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,

@@ -36,6 +36,7 @@ import nvos_kernels as nk
 from ..camera import Camera, look_at
 from .base import (
     LIFT_RULES,
+    OPERATOR_MIN_WEIGHT,
     RenderingOperator,
     Volume,
     combine_basis,
@@ -160,7 +161,7 @@ class Grid(Volume):
         return nk.grid_samples(self.density, self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
                                min_weight=min_weight, backend=backend)
 
-    def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
+    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None
                  ) -> RenderingOperator:
         pixel, voxel, weight, _ = self.samples(camera, min_weight, backend=backend)
         return RenderingOperator(camera, self.shape, pixel, voxel, weight)

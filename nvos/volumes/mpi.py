@@ -23,7 +23,16 @@ import torch
 import nvos_kernels as nk
 
 from ..camera import Camera, look_at, plane_homography
-from .base import LIFT_RULES, RenderingOperator, Volume, load_npz, reference_camera, register, save_npz
+from .base import (
+    LIFT_RULES,
+    OPERATOR_MIN_WEIGHT,
+    RenderingOperator,
+    Volume,
+    load_npz,
+    reference_camera,
+    register,
+    save_npz,
+)
 
 FORMAT = "nvos-mpi"
 FORMAT_VERSION = 1
@@ -155,7 +164,8 @@ class MPI(Volume):
         out[:, :, o : o + h, o : o + w] = weights.unsqueeze(0) * pixels.unsqueeze(1)
         return out
 
-    def operator(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None) -> RenderingOperator:
+    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None
+                 ) -> RenderingOperator:
         """:meth:`render` and :meth:`splat` into ``camera`` as one sparse linear map, built once and reused
         (a view's rendering weights do not depend on what is rendered): see :class:`RenderingOperator`.
         Plane samples of rendering weight ``≤ min_weight`` are left out."""
