@@ -34,8 +34,8 @@ LIFT_RULES = ("median", "weight", "first-surface")
 #: the rendering operators' smallest entry (:meth:`Volume.operator`, the multi-view refinement's renders and splats):
 #: a fitted grid's fog spreads each pixel's weight over ~1,000 trilinear taps above 1e-5, 600 above 1e-4, and
 #: building 8 views' operators took most of a CPU selection (DTU's grid: the refinement 34.9 → 19.8 s, the
-#: selection 64 → 45 s); at 1e-4 every selection measured stays within 0.002 IoU (``benchmarks/RESULTS.md``,
-#: the multi-view refinement's operators)
+#: selection 64 → 45 s); at 1e-4 every selection measured beside one at 1e-5 stays within 0.002 IoU
+#: (``benchmarks/RESULTS.md``, the multi-view refinement's operators)
 OPERATOR_MIN_WEIGHT = 1e-4
 
 
