@@ -14,7 +14,9 @@ part of a cascade (the refinement starts from the connected selection).
 With ``--views``, also one row per view the multi-view refinement uses (default settings, views
 with a ground-truth mask): the connected selection's mask rendered there and its GrabCut refinement
 (before the agreement guard), each scored against that view's ground truth; the refined mask's IoU
-with the rendered one (what the agreement guard tests); and the overlap of the photo's colour
+with the rendered one (what the agreement guard tests); what GrabCut added to the rendered mask and what it
+took away, each as a share of the rendered mask's pixels and with the share of them it got right (added
+pixels in the ground truth, removed ones outside it); and the overlap of the photo's colour
 histograms (8 bins a channel) inside the rendered mask and in the band around it (Bhattacharyya
 coefficient: 1 when colour cannot tell them apart). Scenes, sizes and fits are
 ``real_eval.py``'s (same options, same cache). Variants change settings of the selection
@@ -85,6 +87,12 @@ def colour_overlap(image: np.ndarray, mask: np.ndarray, band: float) -> float:
     return float(np.sqrt(inside / max(inside.sum(), 1) * around / max(around.sum(), 1)).sum())
 
 
+def _share(part: np.ndarray, whole: np.ndarray) -> float:
+    """``part``'s pixels as a share of ``whole``'s (NaN when ``whole`` is empty)."""
+    n = int(whole.sum())
+    return float(part.sum()) / n if n else float("nan")
+
+
 def refinement_views(scene, volume, photos, scribbles, select_config: SelectConfig) -> list[dict]:
     """One row per view the multi-view refinement uses that has a ground-truth mask (module docstring)."""
     ref = scene.reference
@@ -106,8 +114,11 @@ def refinement_views(scene, volume, photos, scribbles, select_config: SelectConf
         rendered = selector.operator(camera).render(labels.float().unsqueeze(0))[0].cpu().numpy() >= 0.5
         gt = scene.masks[index].astype(bool)
         overlap = colour_overlap(image, rendered, select_config.refine_band)
+        added, removed, area = mask & ~rendered, rendered & ~mask, max(int(rendered.sum()), 1)
         rows.append(dict(view=scene.names[index], rendered=mask_metrics(rendered, gt)["iou"],
                          refined=mask_metrics(mask, gt)["iou"], agreement=mask_metrics(mask, rendered)["iou"],
+                         added=float(added.sum()) / area, added_right=_share(added & gt, added),
+                         removed=float(removed.sum()) / area, removed_right=_share(removed & ~gt, removed),
                          colour_overlap=overlap))
     return rows
 
@@ -190,7 +201,9 @@ def columns(stages: tuple[str, ...]) -> list[tuple[str, str]]:
 
 
 VIEW_COLUMNS = [("scene", "scene"), ("style", "style"), ("view", "view"), ("rendered", "rendered IoU"),
-                ("refined", "refined IoU"), ("agreement", "refined vs rendered"), ("colour_overlap", "colour overlap")]
+                ("refined", "refined IoU"), ("agreement", "refined vs rendered"), ("added", "added"),
+                ("added_right", "of it right"), ("removed", "removed"), ("removed_right", "of it right"),
+                ("colour_overlap", "colour overlap")]
 
 if __name__ == "__main__":
     sys.exit(main())
