@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from nvos.io import open_scene  # noqa: E402
-from nvos.io_utils import atomic_write  # noqa: E402
+from nvos.io_utils import atomic_write, to_uint8, write_png  # noqa: E402
 
 
 def write_idr(scene, out: Path) -> None:
@@ -35,15 +35,14 @@ def write_idr(scene, out: Path) -> None:
         world = np.eye(4)
         world[:3] = camera.K @ np.hstack([camera.R, camera.t[:, None]])
         cameras[f"world_mat_{i}"], cameras[f"scale_mat_{i}"] = world, np.eye(4)
-        bgr = cv2.cvtColor((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        bgr = cv2.cvtColor(to_uint8(image), cv2.COLOR_RGB2BGR)
         ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
         if not ok:
             raise RuntimeError(f"could not encode view {name}")
         atomic_write(out / "images" / f"{name}.jpg", lambda tmp, data=data: tmp.write_bytes(data.tobytes()))
         if scene.masks is not None:
-            png = cv2.imencode(".png", scene.masks[i].astype(np.uint8) * 255)[1]
-            atomic_write(out / "mask" / f"{name}.png", lambda tmp, png=png: tmp.write_bytes(png.tobytes()))
+            write_png(out / "mask" / f"{name}.png", scene.masks[i])  # bool: 0 / 255
     atomic_write(out / "cameras_sphere.npz", lambda tmp: np.savez(tmp, **cameras))
 
 
