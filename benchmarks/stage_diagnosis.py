@@ -55,7 +55,7 @@ from nvos.io_utils import to_uint8, write_png
 from nvos.metrics import mask_metrics
 from nvos.multiview import grown, multiview_votes, refinement_photos
 from nvos.postprocess import PostprocessConfig
-from nvos.select import SelectConfig, Selector
+from nvos.select import SelectConfig, Selector, refine_removal
 
 #: stage -> the settings that stop ours after it
 STAGES = {
@@ -105,9 +105,11 @@ def refinement_views(scene, volume, photos, scribbles, select_config: SelectConf
                                     core=select_config.refine_core, iterations=select_config.refine_iterations,
                                     size=select_config.refine_size, seed=select_config.seed,
                                     prior=select_config.refine_prior,
+                                    removal=refine_removal(select_config, volume),
                                     operators=[selector.operator(c) for c, _ in views])
     masked, rows = set(scene_masks(scene)), []
-    for (camera, image), mask in zip(views, refined, strict=True):
+    for (camera, image), vote in zip(views, refined, strict=True):
+        mask = vote >= 0.5
         index = next(i for i, c in enumerate(scene.cameras) if c.same_as(camera))
         if index not in masked:
             continue

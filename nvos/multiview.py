@@ -11,8 +11,11 @@ spread all around it: :func:`refinement_photos`; never a view held out for scori
 2. refine it against that view's photo with GrabCut initialised by the rendered mask: probable
    foreground where the mask is ≥ 0.5, probable background elsewhere, definite background
    beyond a band around the mask (``band`` × the image's short side); on the scribbled view the
-   strokes are definite;
-3. splat the refined mask back onto the voxels with the rendering weights (:meth:`Volume.splat`).
+   strokes are definite. Where GrabCut takes pixels away from the rendered mask (not under a
+   background stroke), the view's vote keeps them at ``1 − removal``: at ``removal`` 0 the
+   refinement only adds to the selection, which in an MPI is where it is right (it removes the
+   parts of an object that share the backdrop's colours far more often than fog);
+3. splat the view's vote back onto the voxels with the rendering weights (:meth:`Volume.splat`).
 
 Steps 1 and 3 go through each view's :class:`~nvos.volumes.RenderingOperator` (the view's rendering as a
 sparse matrix and its transpose), which a :class:`~nvos.select.Selector` keeps between corrections.
@@ -190,8 +193,8 @@ def refinement_photos(views: list[tuple[Camera, np.ndarray]], cameras: Camera | 
 
 def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Camera, np.ndarray]],
                     scribbled: list[tuple[Camera, Scribbles]] | None, *, band: float = 0.15, core: float = 0.03,
-                    iterations: int = 5, agreement: float = 0.0, size: int = 0, seed: int = 0, prior: float = 0.0,
-                    backend: str | None = None, operators: list[RenderingOperator] | None = None,
+                    iterations: int = 5, agreement: float = 0.0, removal: float = 1.0, size: int = 0, seed: int = 0,
+                    prior: float = 0.0, backend: str | None = None, operators: list[RenderingOperator] | None = None,
                     seconds: dict[str, float] | None = None,
                     ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Steps 1–3 of the module docstring over ``views`` (camera, (H, W, 3) photo in [0, 1]).
@@ -200,8 +203,11 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
         labels: (D, H', W') bool selection to refine.
         scribbled: the stroked views' cameras and strokes (definite labels where such a view is refined).
         band, core, iterations: :func:`refine_mask`'s settings.
-        agreement: a view whose refined mask overlaps its rendered one by less than this IoU votes
+        agreement: a view whose vote (≥ 0.5) overlaps its rendered mask by less than this IoU votes
             with the rendered mask (refinement adjusts edges; a view it overturns is not trusted).
+        removal: the vote where a view's refinement removes pixels of its rendered mask that no
+            background stroke covers is ``1 − removal`` (1: background, as GrabCut says; 0: foreground,
+            the refinement only adds).
         size: refine views larger than this (longer side, pixels) at this size, the refined mask
             resized back (GrabCut costs ~2.5 s for a 1008×756 view on one CPU core, ~0.06 s at 160×120);
             0: at full size.
@@ -214,8 +220,8 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
             ``splat`` (the refined masks voted back into the volume).
 
     Returns:
-        vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and the
-        refined 2D masks in the order of ``views``.
+        vote (D, H', W') in [0, 1], rendering weight (D, H', W') summed over the views, and each
+        view's vote ((H, W) float32 in [0, 1]: its refined mask, removals weighted) in the order of ``views``.
     """
     t = time.perf_counter()
     seconds = {} if seconds is None else seconds
@@ -229,12 +235,15 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
     def refine(i: int) -> np.ndarray:
         camera, image = views[i]
         strokes = next((s for c, s in scribbled or [] if camera.same_as(c)), None)
-        mask = refine_mask(image, rendered[i], strokes, band, core, iterations, seed, size=size, prior=prior,
-                           cut=cut)
+        refined = refine_mask(image, rendered[i], strokes, band, core, iterations, seed, size=size, prior=prior,
+                              cut=cut)
         kept = rendered[i] >= 0.5
+        removed = kept & ~refined & ~(strokes.negative if strokes is not None else False)
+        vote = (refined + (1.0 - removal) * removed).astype(np.float32)
+        mask = vote >= 0.5
         if agreement > 0 and (mask & kept).sum() < agreement * max((mask | kept).sum(), 1):
-            return kept
-        return mask
+            return kept.astype(np.float32)
+        return vote
 
     cut = plane_cut(volume.device, backend)
     # GrabCut runs on the CPU and releases the GIL: the views are refined in parallel (one at a time with the
@@ -243,8 +252,8 @@ def multiview_votes(volume: Volume, labels: torch.Tensor, views: list[tuple[Came
     with ThreadPoolExecutor(max_workers=workers) as pool:
         refined = list(pool.map(refine, range(len(views))))
     seconds["grabcut"], t = time.perf_counter() - t, time.perf_counter()
-    for op, mask in zip(operators, refined, strict=True):
-        votes += op.splat(torch.from_numpy(mask)[None].to(volume.device))[0]
+    for op, view_vote in zip(operators, refined, strict=True):
+        votes += op.splat(torch.from_numpy(view_vote)[None].to(volume.device))[0]
         weight += op.coverage()
     vote = torch.where(weight > 0, votes / weight.clamp_min(1e-12), 0)
     synchronize(volume.device)

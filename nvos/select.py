@@ -121,6 +121,10 @@ class SelectConfig:
                                            "one by less than this IoU keeps the rendered mask; 0: every view votes; "
                                            "-1: by volume, 0.7 in an MPI (views near the stroked one), 0.5 in a grid "
                                            "(views all around, which see what no stroke reached)")
+    refine_removal: float = option(-1.0, "multi-view refinement: the weight of a view's refinement where it takes "
+                                         "pixels away from the rendered mask (no background stroke there): 1 as "
+                                         "where it adds, 0: the refinement only adds; -1: by volume, 0 in an MPI, "
+                                         "1 in a grid")
     refine_min_weight: float = option(0.05, "multi-view refinement: voxels with less rendering weight, summed over "
                                             "the views, keep the classifier's probability")
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
@@ -136,7 +140,7 @@ class SelectConfig:
                 raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"SelectConfig.gamma must be in (0, 1), got {self.gamma!r}")
-        for name in ("background_share", "refine_agreement", "connected_alpha"):  # chosen by volume at -1
+        for name in ("background_share", "refine_agreement", "refine_removal", "connected_alpha"):  # by volume at -1
             value = getattr(self, name)
             if not (value == -1 or 0 <= value <= 1):
                 raise ValueError(f"SelectConfig.{name} must be in [0, 1] or -1 (by volume), got {value!r}")
@@ -441,7 +445,8 @@ class Selector:
         if photos:
             vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
-                                              agreement=refine_agreement(config, volume), size=config.refine_size,
+                                              agreement=refine_agreement(config, volume),
+                                              removal=refine_removal(config, volume), size=config.refine_size,
                                               seed=config.seed, prior=config.refine_prior, backend=config.backend,
                                               operators=[self.operator(c) for c, _ in photos],
                                               seconds=info.setdefault("stage_parts", {}).setdefault("multiview", {}))
@@ -449,7 +454,8 @@ class Selector:
             selection.probability = torch.where(seen & ~self.empty, vote.float(), probability)
             selection.labels = (selection.probability > 0.5) & ~self.empty
             info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()),
-                                 "agreement": refine_agreement(config, volume)}
+                                 "agreement": refine_agreement(config, volume),
+                                 "removal": refine_removal(config, volume)}
             t = stage("multiview", t)
             if cleans:
                 clean(None, "postprocess_multiview")  # the votes put the label where the photos show it
@@ -528,6 +534,20 @@ def refine_agreement(config: SelectConfig, volume: Volume) -> float:
     """The agreement guard of the multi-view refinement for ``volume`` (``config.refine_agreement``, -1: by
     volume, :data:`AGREEMENT_NEARBY` or :data:`AGREEMENT_AROUND`)."""
     return _by_volume(config.refine_agreement, volume, AGREEMENT_NEARBY, AGREEMENT_AROUND)
+
+
+#: the weight of the multi-view refinement's removals when ``refine_removal`` is -1: in an MPI, refined in the views
+#: nearest the stroked one, what GrabCut takes away from the rendered mask is mostly object (the statue: 12–31 % of
+#: the removed pixels outside the object) and what it adds mostly right (DTU: 76–100 %); in a grid, refined from
+#: views all around, its removals take the fit's fog off the backdrop (``benchmarks/RESULTS.md``, the multi-view
+#: refinement's removals)
+REMOVAL_MPI, REMOVAL_GRID = 0.0, 1.0
+
+
+def refine_removal(config: SelectConfig, volume: Volume) -> float:
+    """The weight of the multi-view refinement's removals for ``volume`` (``config.refine_removal``, -1: by volume,
+    :data:`REMOVAL_MPI` or :data:`REMOVAL_GRID`)."""
+    return _by_volume(config.refine_removal, volume, REMOVAL_MPI, REMOVAL_GRID)
 
 
 def _by_volume(setting: float, volume: Volume, mpi: float, grid: float) -> float:

@@ -20,7 +20,7 @@ from nvos.fit import FitConfig, fit
 from nvos.multiview import multiview_votes, plane_cut, refine_mask, refinement_photos
 from nvos.postprocess import PostprocessConfig
 from nvos.scribbles import Scribbles
-from nvos.select import refine_agreement
+from nvos.select import refine_agreement, refine_removal
 from nvos.synthetic import make_scene
 
 FAST = dict(planes=24, steps=60, views_per_step=2, lr_alpha=0.3, lr_color=0.15, levels=1, progress=False,
@@ -172,6 +172,31 @@ def test_a_view_whose_refinement_overturns_the_selection_keeps_its_rendered_mask
     assert float(guarded[seen].mean()) > 0.8
 
 
+def test_a_refinement_that_only_adds_keeps_what_it_removes_unless_a_background_stroke_covers_it(scene, monkeypatch):
+    """``removal`` weighs the pixels a view's refinement takes away from its rendered mask: at 1 they vote
+    background, at 0 foreground (the refinement only adds), at 0.5 half; under a background stroke they vote
+    background at any weight. What the refinement adds votes foreground at every weight."""
+    import nvos.multiview as mv
+
+    mpi = scene.gt_volume
+    labels = torch.from_numpy(scene.gt_voxel_ids == scene.target)
+    views = refinement_photos(photos(scene), scene.cameras[scene.reference], 1)
+    camera = views[0][0]
+    rendered = mpi.operator(camera).render(labels.float()[None])[0].numpy() >= 0.5
+    half = np.zeros_like(rendered)
+    half[:, : rendered.shape[1] // 2] = True
+    added = ~rendered & ~half  # the refined mask: the right half of the view, the rendered mask's left part removed
+    monkeypatch.setattr(mv, "refine_mask", lambda image, mask, *a, **k: ~half)
+    votes = {r: multiview_votes(mpi, labels, views, None, removal=r)[2][0] for r in (0.0, 0.5, 1.0)}
+    for r, vote in votes.items():
+        assert np.all(vote[rendered & half] == 1 - r) and np.all(vote[~half] == 1) and np.all(vote[added] == 1)
+    negative = rendered & half & (np.arange(rendered.shape[0])[:, None] % 2 == 0)
+    stroked = multiview_votes(mpi, labels, views, [(camera, Scribbles(np.zeros_like(negative), negative))],
+                              removal=0.0)[2][0]
+    assert (rendered & half).any() and negative.any()
+    assert np.all(stroked[negative] == 0) and np.all(stroked[rendered & half & ~negative] == 1)
+
+
 def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
     from nvos.postprocess import PostprocessConfig, refine
     from nvos.selection import Selection
@@ -224,6 +249,9 @@ def test_a_grid_refines_with_views_spread_around_the_object():
     # the agreement guard by volume: freer with views all around (a grid) than with the nearest (an MPI)
     assert (refine_agreement(SelectConfig(), orbit.gt_volume), refine_agreement(SelectConfig(), easy)) == (0.5, 0.7)
     assert refine_agreement(SelectConfig(refine_agreement=0.3), orbit.gt_volume) == 0.3
+    # the refinement's removals by volume: kept in an MPI (refined in views near the stroked one), voted in a grid
+    assert (refine_removal(SelectConfig(), orbit.gt_volume), refine_removal(SelectConfig(), easy)) == (1.0, 0.0)
+    assert refine_removal(SelectConfig(refine_removal=0.5), easy) == 0.5
 
 
 @pytest.mark.parametrize("preset", ["occlusion", "camouflage"])

@@ -211,6 +211,7 @@ def test_kept_features_give_the_same_selection(scene, scribbles, monkeypatch):
     (dict(lr=0.0), "lr must be > 0"),
     (dict(gamma=1.0), "gamma must be in"),
     (dict(refine_agreement=1.5), "refine_agreement must be in"),
+    (dict(refine_removal=2.0), "refine_removal must be in"),
     (dict(position_reach=-0.5), "position_reach must be >= 0 or -1"),
 ])
 def test_select_config_refuses_values_out_of_range(changes, message):
