@@ -24,7 +24,9 @@ Several views may carry strokes: each is refined with its own strokes definite.
 A voxel's vote is ``Σ_views splat(refined) / Σ_views splat(1)``: the share of its rendering
 weight, over the views, that falls on refined-foreground pixels. Voxels with enough rendering
 weight (``min_weight``, summed over the views) take their vote as foreground probability, the
-others keep the classifier's; the graph cut then runs again on that probability. The views
+others the classifier's probability where it agrees with the views where they look, else the label the
+graph cut and the connectivity gave them (:func:`nvos.select.unseen_probability`); the graph cut then runs
+again on that probability. The views
 disagree where one of them refined wrongly, and the vote settles it by weight: no single view's
 2D mistake becomes the selection.
 """

@@ -126,7 +126,8 @@ class SelectConfig:
                                          "where it adds, 0: the refinement only adds; -1: by volume, 0 in an MPI, "
                                          "1 in a grid")
     refine_min_weight: float = option(0.05, "multi-view refinement: voxels with less rendering weight, summed over "
-                                            "the views, keep the classifier's probability")
+                                            "the views, keep the classifier's probability or the graph cut's label "
+                                            "(unseen_probability)")
     backend: str | None = option(None, "kernel backend: taichi, warp or torch (default: $NVOS_BACKEND, else taichi)")
     progress: bool = option(True, "show progress bars")
 
@@ -450,12 +451,13 @@ class Selector:
                                               seed=config.seed, prior=config.refine_prior, backend=config.backend,
                                               operators=[self.operator(c) for c, _ in photos],
                                               seconds=info.setdefault("stage_parts", {}).setdefault("multiview", {}))
-            seen = weight >= config.refine_min_weight
-            selection.probability = torch.where(seen & ~self.empty, vote.float(), probability)
+            seen = (weight >= config.refine_min_weight) & ~self.empty
+            unseen, trust = unseen_probability(probability, selection.labels, vote, seen)
+            selection.probability = torch.where(seen, vote.float(), unseen)
             selection.labels = (selection.probability > 0.5) & ~self.empty
             info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()),
                                  "agreement": refine_agreement(config, volume),
-                                 "removal": refine_removal(config, volume)}
+                                 "removal": refine_removal(config, volume), "classifier_trust": trust}
             t = stage("multiview", t)
             if cleans:
                 clean(None, "postprocess_multiview")  # the votes put the label where the photos show it
@@ -480,6 +482,27 @@ def spread(volume: Volume, voxels: torch.Tensor) -> torch.Tensor:
     """Root-mean-square metric distance (:meth:`Volume.axis_coordinates`' units) of (N, 3) voxels from their mean."""
     points = torch.stack([axis[voxels[:, i].to(axis.device)] for i, axis in enumerate(volume.axis_coordinates())], 1)
     return (points - points.mean(0)).square().sum(1).mean().sqrt()
+
+
+#: the classifier's agreement with the refinement's views (IoU of their foregrounds over the voxels the views see)
+#: from which the voxels no view sees keep its probability (:func:`unseen_probability`); measured on the fitted
+#: captures (``benchmarks/RESULTS.md``, "What no view sees"): statue sparse 0.06 / 0.19, `camouflage` 0.24–0.38, DTU's
+#: grid 0.46–0.49, DTU's MPI 0.54–0.85
+CLASSIFIER_TRUST = 0.5
+
+
+def unseen_probability(probability: torch.Tensor, labels: torch.Tensor, vote: torch.Tensor, seen: torch.Tensor
+                       ) -> tuple[torch.Tensor, float]:
+    """The foreground probability of the voxels the multi-view refinement does not see (``~seen``), and the
+    classifier's trust: the IoU of its foreground (``probability`` > ½) with the views' (``vote`` ≥ ½) over the
+    ``seen`` voxels. A classifier that agrees with the photos where they look (trust ≥ :data:`CLASSIFIER_TRUST`)
+    keeps its probability where they do not, and the second graph cut decides there again; one that does not —
+    a short stroke's classifier that calls most of the scene foreground — is replaced by the ``labels`` the
+    graph cut and the connectivity made of it, which it would otherwise bring back wherever no view looks
+    (through the fog the second connectivity follows)."""
+    said, shown = probability[seen] > 0.5, vote[seen] >= 0.5
+    trust = float((said & shown).sum()) / max(float((said | shown).sum()), 1.0)
+    return (probability if trust >= CLASSIFIER_TRUST else labels.to(probability.dtype)), trust
 
 
 #: the multi-view refinement's agreement guard when ``refine_agreement`` is -1: with the views nearest the stroked

@@ -10,6 +10,8 @@ paper's rule lands within 2 planes for 79 % of the stroke pixels (0 % here) and 
 """
 
 import functools
+import importlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ from nvos.fit import FitConfig, fit
 from nvos.multiview import multiview_votes, plane_cut, refine_mask, refinement_photos
 from nvos.postprocess import PostprocessConfig
 from nvos.scribbles import Scribbles
-from nvos.select import refine_agreement, refine_removal
+from nvos.select import refine_agreement, refine_removal, unseen_probability
 from nvos.synthetic import make_scene
 
 FAST = dict(planes=24, steps=60, views_per_step=2, lr_alpha=0.3, lr_color=0.15, levels=1, progress=False,
@@ -195,6 +197,44 @@ def test_a_refinement_that_only_adds_keeps_what_it_removes_unless_a_background_s
                               removal=0.0)[2][0]
     assert (rendered & half).any() and negative.any()
     assert np.all(stroked[negative] == 0) and np.all(stroked[rendered & half & ~negative] == 1)
+
+
+def test_voxels_no_refinement_view_sees_keep_what_the_cut_and_the_connectivity_decided(scene, fitted, monkeypatch):
+    """A classifier that calls every voxel foreground, then views that see nothing (no evidence that it can be
+    trusted): the selection stays the one the graph cut and the connectivity through solid voxels left. Before, the
+    voxels no view saw went back to the classifier's probability and came back through the fog (a strip of the
+    backdrop at a held-out view's edge)."""
+    sel = importlib.import_module("nvos.select")  # the module, which ``nvos.select`` the function shadows
+    monkeypatch.setattr(sel, "predict", lambda net, features, rows, **k: torch.full((len(rows),), 0.9))
+
+    def unseen(volume, labels, views, *args, **kwargs):  # no view sees any voxel
+        nothing = torch.zeros(volume.shape)
+        return nothing, nothing, [np.zeros((c.height, c.width), np.float32) for c, _ in views]
+
+    monkeypatch.setattr(sel, "multiview_votes", unseen)
+    strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference)
+    camera = scene.cameras[scene.reference]
+    config = SelectConfig(position_reach=0, progress=False)
+    cut = select(fitted, strokes, camera, replace(config, refine_views=0), photos=photos(scene)).labels
+    refined = select(fitted, strokes, camera, config, photos=photos(scene)).labels
+    assert 0 < int(cut.sum()) < 0.5 * int((fitted.alpha >= 1e-3).sum())  # the cut and connectivity removed the rest
+    # the second cut, its unary the first's labels, moves a few boundary voxels (55 of 945 here; 13,838 before)
+    assert int((refined & ~cut).sum()) <= 0.1 * int(cut.sum()), (int(cut.sum()), int((refined & ~cut).sum()))
+
+
+def test_what_no_view_sees_keeps_the_classifier_only_where_it_agrees_with_the_views():
+    probability = torch.tensor([0.9, 0.8, 0.2, 0.1, 0.9, 0.3])
+    labels = torch.tensor([True, False, False, False, False, True])  # what the cut and the connectivity kept
+    seen = torch.tensor([True, True, True, True, False, False])
+    agreeing = torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # the views' foreground is the classifier's
+    unseen, trust = unseen_probability(probability, labels, agreeing, seen)
+    assert trust == 1.0 and torch.equal(unseen, probability)
+    disagreeing = torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # the views keep one of its two (IoU ½)
+    assert unseen_probability(probability, labels, disagreeing, seen)[1] == 0.5  # trusted at ½
+    contradicting = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+    unseen, trust = unseen_probability(probability, labels, contradicting, seen)
+    assert trust == 0.0 and torch.equal(unseen, labels.float())
+    assert unseen_probability(probability, labels, agreeing, torch.zeros(6, dtype=torch.bool))[1] == 0.0  # no views
 
 
 def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
