@@ -78,8 +78,6 @@ def main() -> int:
                                                                    "take strokes on several views)")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/corrections.json)")
     args = p.parse_args()
-    if not args.real:
-        args.scenes = "-"
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     rows = []
     for name, spec, scale, fit, fitted, kind in runs(args):

@@ -86,7 +86,7 @@ def runs(args) -> list[tuple[str, str, float, FitConfig | GridFitConfig | None, 
     grid_fit = (GridFitConfig(preset="paper", time_limit=args.paper_time_limit) if args.paper
                 else GridFitConfig(time_limit=args.grid_time_limit))
     for name, (folder, cpu_scale, paper_scale, extra, kind) in REAL_SCENES.items():
-        if args.scenes and name not in args.scenes.split(","):
+        if not args.real or args.scenes and name not in args.scenes.split(","):
             continue
         if args.volume and kind != args.volume:
             continue
@@ -138,16 +138,25 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     scene_options(p, "bench-real")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/real_eval.json)")
+    p.add_argument("--methods", default="", help="comma-separated rows to run (default: all): "
+                                                 f"{', '.join([*OURS_VARIANTS, *BASELINES])}")
     args = p.parse_args()
-    if not args.real:
-        args.scenes = "-"
+    wanted = [m.strip() for m in args.methods.split(",") if m.strip()] or [*OURS_VARIANTS, *BASELINES]
+    if set(wanted) - {*OURS_VARIANTS, *BASELINES}:
+        p.error(f"--methods {args.methods!r}: unknown {sorted(set(wanted) - {*OURS_VARIANTS, *BASELINES})}; "
+                f"choose from {', '.join([*OURS_VARIANTS, *BASELINES])}")
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "real_eval.json")
     rows = []
     for name, spec, scale, fit, fitted, kind in runs(args):
         for style in args.styles.split(","):
             for variant, changes in OURS_VARIANTS.items():
-                methods = ",".join(["ours", *BASELINES]) if variant == "ours" else "ours"
+                # the baselines run beside ours' default row, on the same volume and strokes
+                candidates = ("ours", *BASELINES) if variant == "ours" else ("ours",)
+                chosen = [m for m in candidates if (variant if m == "ours" else m) in wanted]
+                if not chosen:
+                    continue
+                methods = ",".join(chosen)
                 out = Path(args.out) / name / style / variant
                 config = EvalConfig(out=str(out), scale=scale, device=args.device, fit=fitted, volume=kind,
                                     scribble_style=style, scribble_seed=args.seed, methods=methods, cache_dir=cache)

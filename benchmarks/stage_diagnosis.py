@@ -171,8 +171,6 @@ def main() -> int:
     p.add_argument("--views", action="store_true", help="also the multi-view refinement's views, one row each")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/stage_diagnosis.json)")
     args = p.parse_args()
-    if not args.real:
-        args.scenes = "-"
     variants = [("default", {"": {}, "pp": {}})] + [
         parse_variant(v, {}, SETTINGS, "a selection setting (SelectConfig field, or pp.<PostprocessConfig field>)")
         for v in args.variant]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -71,6 +72,10 @@ def test_real_eval_runs_dtu_in_an_mpi_and_in_a_grid(tmp_path):
     mpis = runs("--volume", "mpi", "--synthetic")
     assert "dtu_scan24_grid" not in mpis and set(mpis) >= {"statue", "dtu_scan24", "easy_exact", "easy_fitted"}
     assert {kind for _, _, kind in mpis.values()} == {"mpi"}
+    assert set(runs("--synthetic", "--no-real")) == {f"{s}_{k}" for s in ("easy", "occlusion", "camouflage")
+                                                     for k in ("exact", "fitted")}
+    assert set(runs("--synthetic", "--no-real", "--scenes", "easy_fitted,camouflage_exact")) == {
+        "easy_fitted", "camouflage_exact"}  # named presets only, with or without the real captures
     twice = runs("--upscale", "2", "--volume", "mpi")
     assert twice["statue"][0] == 0.5 and twice["dtu_scan24"][0] == 0.25
     assert twice["statue"][1].steps == 600 and twice["statue"][1].time_limit == 300
@@ -164,3 +169,19 @@ def test_stage_diagnosis_ends_at_the_evaluations_selection(tmp_path):
     scene = open_scene("synthetic:easy:tiny")
     assert len(views) == SelectConfig().refine_views and views[0]["view"] == scene.names[scene.reference]
     assert all(0 <= v[k] <= 1 for v in views for k in ("rendered", "refined", "agreement", "colour_overlap"))
+
+
+def test_real_eval_runs_only_the_methods_named(tmp_path, monkeypatch, capsys):
+    """``--methods``: the rows named, ours' ablations and the baselines alike; an unknown one is a clear error."""
+    real_eval = _load("real_eval")
+    argv = ["real_eval.py", "--synthetic", "--no-real", "--scenes", "easy_exact", "--styles", "generated",
+            "--out", str(tmp_path)]
+    monkeypatch.setattr("sys.argv", [*argv, "--methods", "grabcut,nope"])
+    with pytest.raises(SystemExit):
+        real_eval.main()
+    assert "--methods 'grabcut,nope': unknown ['nope']" in capsys.readouterr().err
+    monkeypatch.setattr("sys.argv", [*argv, "--methods", "grabcut,graph_cut_2d"])
+    assert real_eval.main() == 0
+    rows = json.loads((tmp_path / "real_eval.json").read_text())["rows"]
+    assert sorted(r["method"] for r in rows) == ["grabcut", "graph_cut_2d"]
+    assert all(r["iou"] > 0.5 for r in rows)  # the exact preset, the generator's strokes
