@@ -138,13 +138,12 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     scene_options(p, "bench-real")
     p.add_argument("--json", default=None, help="where to write the rows (default: <out>/real_eval.json)")
-    p.add_argument("--methods", default="", help="comma-separated rows to run (default: all): "
-                                                 f"{', '.join([*OURS_VARIANTS, *BASELINES])}")
+    every = [*OURS_VARIANTS, *BASELINES]
+    p.add_argument("--methods", default="", help=f"comma-separated rows to run (default: all): {', '.join(every)}")
     args = p.parse_args()
-    wanted = [m.strip() for m in args.methods.split(",") if m.strip()] or [*OURS_VARIANTS, *BASELINES]
-    if set(wanted) - {*OURS_VARIANTS, *BASELINES}:
-        p.error(f"--methods {args.methods!r}: unknown {sorted(set(wanted) - {*OURS_VARIANTS, *BASELINES})}; "
-                f"choose from {', '.join([*OURS_VARIANTS, *BASELINES])}")
+    wanted = [m.strip() for m in args.methods.split(",") if m.strip()] or every
+    if unknown := sorted(set(wanted) - set(every)):
+        p.error(f"--methods {args.methods!r}: unknown {unknown}; choose from {', '.join(every)}")
     cache = os.environ.get("NVOS_CACHE_DIR") or str(Path(args.out) / "cache")
     path = args.json or str(Path(args.out) / "real_eval.json")
     rows = []

@@ -444,10 +444,10 @@ class Selector:
         if config.postprocess:
             info["postprocess"] = asdict(self.postprocess_config)
         if photos:
+            agreement, removal = refine_agreement(config, volume), refine_removal(config, volume)
             vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
-                                              agreement=refine_agreement(config, volume),
-                                              removal=refine_removal(config, volume), size=config.refine_size,
+                                              agreement=agreement, removal=removal, size=config.refine_size,
                                               seed=config.seed, prior=config.refine_prior, backend=config.backend,
                                               operators=[self.operator(c) for c, _ in photos],
                                               seconds=info.setdefault("stage_parts", {}).setdefault("multiview", {}))
@@ -455,9 +455,8 @@ class Selector:
             unseen, trust = unseen_probability(probability, selection.labels, vote, seen)
             selection.probability = torch.where(seen, vote.float(), unseen)
             selection.labels = (selection.probability > 0.5) & ~self.empty
-            info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()),
-                                 "agreement": refine_agreement(config, volume),
-                                 "removal": refine_removal(config, volume), "classifier_trust": trust}
+            info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()), "agreement": agreement,
+                                 "removal": removal, "classifier_trust": trust}
             t = stage("multiview", t)
             if cleans:
                 clean(None, "postprocess_multiview")  # the votes put the label where the photos show it
