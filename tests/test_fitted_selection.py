@@ -230,7 +230,8 @@ def test_what_no_view_sees_keeps_the_classifier_only_where_it_agrees_with_the_vi
     unseen, trust = unseen_probability(probability, labels, agreeing, seen)
     assert trust == 1.0 and torch.equal(unseen, probability)
     disagreeing = torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # the views keep one of its two (IoU ½)
-    assert unseen_probability(probability, labels, disagreeing, seen)[1] == 0.5  # trusted at ½
+    unseen, trust = unseen_probability(probability, labels, disagreeing, seen)
+    assert trust == 0.5 and torch.equal(unseen, probability)  # trusted at ½
     contradicting = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
     unseen, trust = unseen_probability(probability, labels, contradicting, seen)
     assert trust == 0.0 and torch.equal(unseen, labels.float())
