@@ -154,6 +154,8 @@ def diagnose(spec: str, scale: float, fit, fitted: bool, kind: str, styles: list
                 selection = selector.select([(scene.cameras[ref], scribbles)])
                 metrics, mask, _ = evaluate_view(selection, scene.images[test], gt, scene.cameras[test])
                 row[stage] = metrics["iou"]
+                if "multiview" in selection.info:
+                    row["trust"] = selection.info["multiview"]["classifier_trust"]
                 strip.append(errors_picture(scene.images[test], mask, gt))
             rows.append(row)
             if pictures is not None:
@@ -197,7 +199,9 @@ def main() -> int:
 
 
 def columns(stages: tuple[str, ...]) -> list[tuple[str, str]]:
-    return [("scene", "scene"), ("style", "style"), ("variant", "variant"), *((stage, stage) for stage in stages)]
+    trust = [("trust", "classifier trust")] if "refined" in stages else []
+    return [("scene", "scene"), ("style", "style"), ("variant", "variant"), *((stage, stage) for stage in stages),
+            *trust]
 
 
 VIEW_COLUMNS = [("scene", "scene"), ("style", "style"), ("view", "view"), ("rendered", "rendered IoU"),

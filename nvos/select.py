@@ -57,6 +57,13 @@ __all__ = ["LIFT_RULES", "SELECTION_FORMAT", "Lifted", "SelectConfig", "Selectio
            "lift_views", "select"]
 
 
+#: the classifier's agreement with the refinement's views (IoU of their foregrounds over the voxels the views see)
+#: from which the voxels no view sees keep its probability (:func:`unseen_probability`); measured on the fitted
+#: captures (``benchmarks/RESULTS.md``, "What no view sees"): statue sparse 0.06 / 0.19, `camouflage` 0.24–0.38, DTU's
+#: grid 0.46–0.49, DTU's MPI 0.54–0.85
+CLASSIFIER_TRUST = 0.5
+
+
 @dataclass
 class SelectConfig:
     """Settings of one selection (each field is also a CLI option)."""
@@ -125,6 +132,10 @@ class SelectConfig:
                                          "pixels away from the rendered mask (no background stroke there): 1 as "
                                          "where it adds, 0: the refinement only adds; -1: by volume, 0 in an MPI, "
                                          "1 in a grid")
+    classifier_trust: float = option(CLASSIFIER_TRUST, "multi-view refinement: the classifier's agreement with "
+                                     "the views (IoU over the voxels they see) from which the voxels no view sees keep "
+                                     "its probability rather than the graph cut's labels (unseen_probability); 0: "
+                                     "always its probability, above 1: always the labels")
     refine_min_weight: float = option(0.05, "multi-view refinement: voxels with less rendering weight, summed over "
                                             "the views, keep the classifier's probability or the graph cut's label "
                                             "(unseen_probability)")
@@ -133,7 +144,8 @@ class SelectConfig:
 
     def __post_init__(self) -> None:
         for name in ("fenced", "min_alpha", "update_steps", "connected_grow", "refine_views",
-                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight"):
+                     "refine_band", "refine_core", "refine_prior", "refine_size", "refine_min_weight",
+                     "classifier_trust"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("max_steps", "lr", "refine_iterations"):
@@ -452,7 +464,7 @@ class Selector:
                                               operators=[self.operator(c) for c, _ in photos],
                                               seconds=info.setdefault("stage_parts", {}).setdefault("multiview", {}))
             seen = (weight >= config.refine_min_weight) & ~self.empty
-            unseen, trust = unseen_probability(probability, selection.labels, vote, seen)
+            unseen, trust = unseen_probability(probability, selection.labels, vote, seen, config.classifier_trust)
             selection.probability = torch.where(seen, vote.float(), unseen)
             selection.labels = (selection.probability > 0.5) & ~self.empty
             info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()), "agreement": agreement,
@@ -483,25 +495,18 @@ def spread(volume: Volume, voxels: torch.Tensor) -> torch.Tensor:
     return (points - points.mean(0)).square().sum(1).mean().sqrt()
 
 
-#: the classifier's agreement with the refinement's views (IoU of their foregrounds over the voxels the views see)
-#: from which the voxels no view sees keep its probability (:func:`unseen_probability`); measured on the fitted
-#: captures (``benchmarks/RESULTS.md``, "What no view sees"): statue sparse 0.06 / 0.19, `camouflage` 0.24–0.38, DTU's
-#: grid 0.46–0.49, DTU's MPI 0.54–0.85
-CLASSIFIER_TRUST = 0.5
-
-
-def unseen_probability(probability: torch.Tensor, labels: torch.Tensor, vote: torch.Tensor, seen: torch.Tensor
-                       ) -> tuple[torch.Tensor, float]:
+def unseen_probability(probability: torch.Tensor, labels: torch.Tensor, vote: torch.Tensor, seen: torch.Tensor,
+                       threshold: float = CLASSIFIER_TRUST) -> tuple[torch.Tensor, float]:
     """The foreground probability of the voxels the multi-view refinement does not see (``~seen``), and the
     classifier's trust: the IoU of its foreground (``probability`` > ½) with the views' (``vote`` ≥ ½) over the
-    ``seen`` voxels. A classifier that agrees with the photos where they look (trust ≥ :data:`CLASSIFIER_TRUST`)
+    ``seen`` voxels. A classifier that agrees with the photos where they look (trust ≥ ``threshold``)
     keeps its probability where they do not, and the second graph cut decides there again; one that does not —
     a short stroke's classifier that calls most of the scene foreground — is replaced by the ``labels`` the
     graph cut and the connectivity made of it, which it would otherwise bring back wherever no view looks
     (through the fog the second connectivity follows)."""
     said, shown = probability[seen] > 0.5, vote[seen] >= 0.5
     trust = float((said & shown).sum()) / max(float((said | shown).sum()), 1.0)
-    return (probability if trust >= CLASSIFIER_TRUST else labels.to(probability.dtype)), trust
+    return (probability if trust >= threshold else labels.to(probability.dtype)), trust
 
 
 #: the multi-view refinement's agreement guard when ``refine_agreement`` is -1: with the views nearest the stroked

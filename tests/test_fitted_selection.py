@@ -236,6 +236,11 @@ def test_what_no_view_sees_keeps_the_classifier_only_where_it_agrees_with_the_vi
     unseen, trust = unseen_probability(probability, labels, contradicting, seen)
     assert trust == 0.0 and torch.equal(unseen, labels.float())
     assert unseen_probability(probability, labels, agreeing, torch.zeros(6, dtype=torch.bool))[1] == 0.0  # no views
+    # SelectConfig.classifier_trust moves the threshold: 0 keeps the classifier always, above 1 never
+    assert torch.equal(unseen_probability(probability, labels, contradicting, seen, 0.0)[0], probability)
+    assert torch.equal(unseen_probability(probability, labels, agreeing, seen, 1.01)[0], labels.float())
+    with pytest.raises(ValueError, match="classifier_trust"):
+        SelectConfig(classifier_trust=-0.1)
 
 
 def test_far_field_prior_drops_voxels_far_from_the_foreground_strokes(scene):
