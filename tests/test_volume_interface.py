@@ -12,7 +12,8 @@ import torch
 
 from nvos.camera import Camera, look_at
 from nvos.synthetic import make_scene
-from nvos.volumes import LIFT_RULES, MPI, Grid, Volume, load_npz, volume_from_arrays
+from nvos.volumes import LIFT_RULES, MPI, Grid, MarchingOperator, SparseOperator, Volume, load_npz, volume_from_arrays
+from nvos.volumes.base import ENTRY_BYTES
 
 
 def _mpi() -> tuple[Volume, Camera]:
@@ -85,6 +86,26 @@ def test_splat_is_the_adjoint_of_render(volume_and_camera):
         ones = volume.splat(camera, torch.ones(1, *camera.size), backend="torch")[0]
         assert torch.allclose(op.coverage(), ones, atol=1e-4) and op.coverage() is op.coverage()  # kept
         assert 0.0 <= volume.fog_share(camera, backend="torch") <= 1.0
+
+
+def test_an_operator_past_its_memory_budget_marches_instead(volume_and_camera):
+    """A view whose entries would not fit (``max_bytes``) gets the volume's own render and splat: the same map."""
+    volume, other = volume_and_camera
+    g = torch.Generator().manual_seed(3)
+    for camera in _cameras(volume, other):
+        sparse = volume.operator(camera, min_weight=0.0, backend="torch")
+        marching = volume.operator(camera, min_weight=0.0, backend="torch", max_bytes=0)
+        assert isinstance(sparse, SparseOperator) and isinstance(marching, MarchingOperator)
+        assert sparse.pixel.dtype == sparse.voxel.dtype == torch.int32  # 12 bytes an entry
+        room = 2 * ENTRY_BYTES * len(sparse.weight)  # twice its entries: a grid estimates them from a few rays
+        assert isinstance(volume.operator(camera, min_weight=0.0, backend="torch", max_bytes=room), SparseOperator)
+        assert marching.shape == sparse.shape == volume.shape and marching.camera is camera
+        values = torch.rand(2, *volume.shape, generator=g)
+        pixels = torch.rand(2, *camera.size, generator=g)
+        assert torch.allclose(marching.render(values), sparse.render(values), atol=1e-4)
+        assert torch.allclose(marching.splat(pixels), sparse.splat(pixels), atol=1e-4)
+        assert torch.allclose(marching.coverage(), sparse.coverage(), atol=1e-4)
+        assert marching.coverage() is marching.coverage()
 
 
 def test_surface_voxels_land_where_the_rendering_weight_is(volume_and_camera):

@@ -7,7 +7,9 @@
 
 from .base import (
                    LIFT_RULES,
+                   MarchingOperator,
                    RenderingOperator,
+                   SparseOperator,
                    Volume,
                    flat_indices,
                    load_npz,
@@ -20,6 +22,6 @@ from .base import (
 from .grid import Grid, grid_from_arrays
 from .mpi import MPI, disparity_depths, mpi_from_arrays
 
-__all__ = ["LIFT_RULES", "MPI", "Grid", "RenderingOperator", "Volume", "disparity_depths", "flat_indices",
-           "grid_from_arrays", "load_npz", "load_volume", "mpi_from_arrays", "save_npz", "volume_from_arrays",
-           "volume_kinds", "voxel_indices"]
+__all__ = ["LIFT_RULES", "MPI", "Grid", "MarchingOperator", "RenderingOperator", "SparseOperator", "Volume",
+           "disparity_depths", "flat_indices", "grid_from_arrays", "load_npz", "load_volume", "mpi_from_arrays",
+           "save_npz", "volume_from_arrays", "volume_kinds", "voxel_indices"]

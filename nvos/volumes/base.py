@@ -7,7 +7,7 @@ pipeline does goes through :class:`Volume`: the lift (where each pixel of a came
 classifier's features (voxel values, normalised positions), the graph cut's grid (edge lengths,
 axis coordinates), rendering per-voxel values into any camera and its adjoint, world positions for
 exports, novel views for paths, and files. :class:`RenderingOperator` is one camera's rendering as
-a sparse map, for any volume.
+a linear map, for any volume: its entries, or the volume's own march where they would not fit.
 
 A second representation implements :class:`Volume` and registers its arrays' kind with
 :func:`register`, so files of either load through :func:`volume_from_arrays`.
@@ -19,7 +19,7 @@ import os
 import zipfile
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -86,10 +86,12 @@ class Volume(ABC):
         ``alpha`` (default: the volume's): image (C, H, W) and opacity (H, W). Differentiable in both."""
 
     @abstractmethod
-    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None
-                 ) -> RenderingOperator:
-        """:meth:`render` of values with the volume's own alpha into ``camera`` as one sparse linear map
-        (entries of weight ``≤ min_weight`` left out, :data:`OPERATOR_MIN_WEIGHT`), built once and reused."""
+    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None,
+                 max_bytes: int | None = None) -> RenderingOperator:
+        """:meth:`render` of values with the volume's own alpha into ``camera`` as one linear map, built once
+        and reused: a :class:`SparseOperator` (entries of weight ``≤ min_weight`` left out,
+        :data:`OPERATOR_MIN_WEIGHT`) where its entries fit ``max_bytes`` (:func:`operator_fits`), else a
+        :class:`MarchingOperator`."""
 
     @abstractmethod
     def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
@@ -180,22 +182,56 @@ class Volume(ABC):
         """Write the volume as an ``.npz`` (no pickle), atomically."""
 
 
-@dataclass
-class RenderingOperator:
-    """Rendering into one camera as a sparse linear map of the per-voxel values.
+class RenderingOperator(ABC):
+    """Rendering per-voxel values into one camera with the volume's own alpha, as a linear map, and its
+    adjoint: what the multi-view refinement renders masks and votes back through, built once per camera
+    and reused (:meth:`Volume.operator`). Two implementations: :class:`SparseOperator` (the map's
+    entries, two ``index_add_`` a use) and :class:`MarchingOperator` (the volume's own composite and its
+    adjoint, each use a march; for views whose entries would not fit the memory, :data:`OPERATOR_MEMORY_SHARE`).
+
+    Attributes:
+        camera: the camera it renders into.
+        shape: the volume's grid shape.
+    """
+
+    camera: Camera
+    shape: tuple[int, int, int]
+
+    @abstractmethod
+    def render(self, values: torch.Tensor) -> torch.Tensor:
+        """(C, H, W) image of per-voxel ``values`` (C, *shape)."""
+
+    @abstractmethod
+    def splat(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(C, *shape): per-pixel values ``pixels`` (C, H, W) spread onto the voxels (the adjoint)."""
+
+    @abstractmethod
+    def _ones(self) -> torch.Tensor:
+        """(1, H, W) ones on the operator's device and dtype."""
+
+    def coverage(self) -> torch.Tensor:
+        """``shape``: the splat of an all-ones image, each voxel's rendering weight summed over the camera's
+        pixels (what a vote of the view is normalised by); computed once."""
+        if getattr(self, "_coverage", None) is None:
+            self._coverage = self.splat(self._ones())[0]
+        return self._coverage
+
+
+@dataclass(eq=False)
+class SparseOperator(RenderingOperator):
+    """:class:`RenderingOperator` as its entries.
 
     ``render(m)[p] = Σ_k weight_k · m[voxel_k]`` over the entries ``k`` of pixel ``p``, each entry a
     ray sample's rendering weight ``T α`` times its interpolation coefficient on one voxel around the
     sample: :meth:`Volume.render` of values with the volume's own alpha, as a matrix. :meth:`splat` is
     its transpose (:meth:`Volume.splat`). Entries below ``min_weight`` (of :meth:`Volume.operator`) are
-    dropped, so both agree with the composite to that tolerance per sample. Built once per camera, the
-    pair costs two ``index_add_`` over the entries, where the composite's forward and backward each
-    march every sample of every pixel.
+    dropped, so both agree with the composite to that tolerance per sample. The pair costs two
+    ``index_add_`` over the entries, where the composite's forward and backward each march every sample
+    of every pixel.
 
     Attributes:
-        camera: the camera it renders into.
-        shape: the volume's grid shape.
-        pixel, voxel: (N,) int64 flat pixel index into the (H, W) image, flat voxel index into the grid.
+        pixel, voxel: (N,) flat pixel index into the (H, W) image, flat voxel index into the grid (kept as
+            int32, :data:`ENTRY_BYTES` an entry with a float32 weight).
         weight: (N,) float rendering weight × interpolation coefficient.
     """
 
@@ -204,10 +240,13 @@ class RenderingOperator:
     pixel: torch.Tensor
     voxel: torch.Tensor
     weight: torch.Tensor
-    _coverage: torch.Tensor | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if int(np.prod(self.shape)) >= 2**31 or self.camera.height * self.camera.width >= 2**31:
+            raise ValueError(f"a grid of {self.shape} or a view of {self.camera.size} is past int32 indices")
+        self.pixel, self.voxel = self.pixel.to(torch.int32), self.voxel.to(torch.int32)
 
     def render(self, values: torch.Tensor) -> torch.Tensor:
-        """(C, H, W) image of per-voxel ``values`` (C, *shape)."""
         c = values.shape[0]
         flat = values.reshape(c, -1).to(self.weight)
         out = self.weight.new_zeros((c, self.camera.height * self.camera.width))
@@ -215,19 +254,64 @@ class RenderingOperator:
         return out.view(c, *self.camera.size)
 
     def splat(self, pixels: torch.Tensor) -> torch.Tensor:
-        """(C, *shape): per-pixel values ``pixels`` (C, H, W) spread onto the voxels (the transpose)."""
         c = pixels.shape[0]
         flat = pixels.reshape(c, -1).to(self.weight)
         out = self.weight.new_zeros((c, int(np.prod(self.shape))))
         out.index_add_(1, self.voxel, flat[:, self.pixel] * self.weight)
         return out.view(c, *self.shape)
 
-    def coverage(self) -> torch.Tensor:
-        """``shape``: the splat of an all-ones image, each voxel's rendering weight summed over the camera's
-        pixels (what a vote of the view is normalised by); computed once."""
-        if self._coverage is None:
-            self._coverage = self.splat(self.weight.new_ones((1, *self.camera.size)))[0]
-        return self._coverage
+    def _ones(self) -> torch.Tensor:
+        return self.weight.new_ones((1, *self.camera.size))
+
+
+@dataclass(eq=False)
+class MarchingOperator(RenderingOperator):
+    """:class:`RenderingOperator` as the volume's own :meth:`Volume.render` and :meth:`Volume.splat`:
+    nothing kept but the camera, every entry of the composite (none left out), each use a march."""
+
+    volume: Volume
+    camera: Camera
+    backend: str | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int]:  # type: ignore[override]
+        return self.volume.shape
+
+    def render(self, values: torch.Tensor) -> torch.Tensor:
+        return self.volume.render(self.camera, values.to(self.volume.alpha), backend=self.backend)[0]
+
+    def splat(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.volume.splat(self.camera, pixels, backend=self.backend)
+
+    def _ones(self) -> torch.Tensor:
+        return self.volume.alpha.new_ones((1, *self.camera.size))
+
+
+#: bytes a :class:`SparseOperator` keeps per entry: int32 pixel and voxel, float32 weight
+ENTRY_BYTES = 12
+#: the share of the device's memory one view's :class:`SparseOperator` may take; a view whose entries would take more
+#: gets a :class:`MarchingOperator`. A fitted grid's fog leaves ~750 entries a pixel above 1e-4 (DTU scan 24 at
+#: 400×300: 90M entries a view) and ~920 at 800×600 (440M: 8 refinement views' operators, 8.8 GB each in int64,
+#: ran an 80-GB GPU out of memory); at 1/16 of the device the refinement's 8 views keep at most half of it
+OPERATOR_MEMORY_SHARE = 1 / 16
+
+
+def device_memory(device: str | torch.device) -> int:
+    """Bytes of memory on ``device``: a GPU's own, else the host's physical memory."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return int(torch.cuda.get_device_properties(device).total_memory)
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # no sysconf: assume 16 GiB
+        return 16 << 30
+
+
+def operator_fits(entries: float, device: str | torch.device, max_bytes: int | None) -> bool:
+    """Whether a :class:`SparseOperator` of ``entries`` fits ``max_bytes`` (default: :data:`OPERATOR_MEMORY_SHARE`
+    of ``device``'s memory)."""
+    budget = OPERATOR_MEMORY_SHARE * device_memory(device) if max_bytes is None else max_bytes
+    return entries * ENTRY_BYTES <= budget
 
 
 # ---------------------------------------------------------------- kinds and files

@@ -37,10 +37,13 @@ from ..camera import Camera, look_at
 from .base import (
     LIFT_RULES,
     OPERATOR_MIN_WEIGHT,
+    MarchingOperator,
     RenderingOperator,
+    SparseOperator,
     Volume,
     combine_basis,
     load_npz,
+    operator_fits,
     reference_camera,
     register,
     save_npz,
@@ -54,6 +57,8 @@ GRID_ARRAYS = ["density", "color", "lo", "hi", "step", "background", "K", "R", "
 #: colour channels of spherical harmonics of degree 0, 1, 2 (RGB each): 3·(L+1)²
 SH_CHANNELS = {3: 0, 12: 1, 27: 2}
 # real spherical harmonics' normalisations (svox2's eval_sh_bases)
+#: :meth:`Grid.operator` estimates a view's entries from every this-many-th pixel (a prime: no stripes of the image)
+ESTIMATE_EVERY = 61
 _SH_C1 = 0.4886025119029199
 _SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
 #: the most opacity a voxel's alpha is converted back from (:meth:`Grid.with_alpha`): σ stays finite
@@ -152,19 +157,24 @@ class Grid(Volume):
             image = image + torch.from_numpy(self.background).to(image).view(3, 1) * (1 - opacity)
         return image.view(-1, h, w), opacity.view(h, w)
 
-    def samples(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None
+    def samples(self, camera: Camera, min_weight: float = 1e-5, *, backend: str | None = None, every: int = 1
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """``camera``'s ray samples as sparse entries (:func:`nvos_kernels.grid_samples`): flat pixel, flat voxel,
         rendering weight × trilinear coefficient (entries above ``min_weight``), and each entry's depth along its
-        ray; pixel-major, each pixel's front to back."""
+        ray; pixel-major, each pixel's front to back. With ``every`` > 1, only every ``every``-th pixel's (flat
+        order; the pixel indices are then into that subset)."""
         origins, directions = self.rays(camera)
-        return nk.grid_samples(self.density, self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
-                               min_weight=min_weight, backend=backend)
+        return nk.grid_samples(self.density, self.lo, self.hi, origins[::every], directions[::every], 0.0, math.inf,
+                               self.step, min_weight=min_weight, backend=backend)
 
-    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None
-                 ) -> RenderingOperator:
+    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None,
+                 max_bytes: int | None = None) -> RenderingOperator:
+        """:meth:`Volume.operator`; its entries estimated first from every :data:`ESTIMATE_EVERY`-th pixel."""
+        estimate = len(self.samples(camera, min_weight, backend=backend, every=ESTIMATE_EVERY)[0]) * ESTIMATE_EVERY
+        if not operator_fits(estimate, self.device, max_bytes):
+            return MarchingOperator(self, camera, backend)
         pixel, voxel, weight, _ = self.samples(camera, min_weight, backend=backend)
-        return RenderingOperator(camera, self.shape, pixel, voxel, weight)
+        return SparseOperator(camera, self.shape, pixel, voxel, weight)
 
     def surface_voxels(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
                        *, backend: str | None = None) -> torch.Tensor:

@@ -26,9 +26,12 @@ from ..camera import Camera, look_at, plane_homography
 from .base import (
     LIFT_RULES,
     OPERATOR_MIN_WEIGHT,
+    MarchingOperator,
     RenderingOperator,
+    SparseOperator,
     Volume,
     load_npz,
+    operator_fits,
     reference_camera,
     register,
     save_npz,
@@ -164,19 +167,22 @@ class MPI(Volume):
         out[:, :, o : o + h, o : o + w] = weights.unsqueeze(0) * pixels.unsqueeze(1)
         return out
 
-    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None
-                 ) -> RenderingOperator:
-        """:meth:`render` and :meth:`splat` into ``camera`` as one sparse linear map, built once and reused
-        (a view's rendering weights do not depend on what is rendered): see :class:`RenderingOperator`.
-        Plane samples of rendering weight ``≤ min_weight`` are left out."""
+    def operator(self, camera: Camera, min_weight: float = OPERATOR_MIN_WEIGHT, *, backend: str | None = None,
+                 max_bytes: int | None = None) -> RenderingOperator:
+        """:meth:`Volume.operator` (a view's rendering weights do not depend on what is rendered): plane samples
+        of rendering weight ``≤ min_weight`` are left out; in the reference view one entry each, elsewhere
+        at most four (bilinear taps), which is what :func:`operator_fits` is asked of."""
         weights = self.rendering_weights(camera, backend=backend)  # (D, H, W)
         _, h, w = weights.shape
         _, hp, wp = self.shape
-        plane, v, u = torch.nonzero(weights > min_weight, as_tuple=True)
+        kept = weights > min_weight
+        if not operator_fits(float(kept.sum()) * (1 if self.is_reference(camera) else 4), self.device, max_bytes):
+            return MarchingOperator(self, camera, backend)
+        plane, v, u = torch.nonzero(kept, as_tuple=True)
         weight, pixel = weights[plane, v, u], v * w + u
         if self.is_reference(camera):  # the reference rays run along the plane axis: one voxel per sample
             voxel = (plane * hp + v + self.offset) * wp + u + self.offset
-            return RenderingOperator(camera, self.shape, pixel, voxel, weight)
+            return SparseOperator(camera, self.shape, pixel, voxel, weight)
         H = self.H_mpi_from_cam(camera).double()  # (D, 3, 3)
         ud, vd = u.double(), v.double()
         x, y, z = (H[:, r, 0][plane] * ud + H[:, r, 1][plane] * vd + H[:, r, 2][plane] for r in range(3))
@@ -191,7 +197,7 @@ class MPI(Volume):
         tap = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx]) * weight
         keep = (y0 + dy < hp) & (x0 + dx < wp) & (tap > min_weight)  # neighbours outside: zero
         voxel = (plane * hp + y0 + dy) * wp + x0 + dx
-        return RenderingOperator(camera, self.shape, pixel.expand(4, -1)[keep], voxel[keep], tap[keep])
+        return SparseOperator(camera, self.shape, pixel.expand(4, -1)[keep], voxel[keep], tap[keep])
 
     def surface_planes(self, camera: Camera, rule: str = "weight", gamma: float = 0.01, min_opacity: float = 0.5,
                        *, backend: str | None = None) -> torch.Tensor:
