@@ -114,6 +114,10 @@ class SelectConfig:
     refine_views: int = option(8, "multi-view refinement: capture views (the stroked ones and the nearest others; "
                                   "in a grid, others spread around the object) whose photos refine the selection "
                                   "when photos are given; 0: off")
+    refine_rounds: int = option(-1, "multi-view refinement: rounds of it, each from the last round's selection (its "
+                                    "views' masks rendered again, refined, voted, cut); -1: by volume, 1 in an "
+                                    "MPI, 3 in a grid (views all around, each round reaching more of what the "
+                                    "strokes' view does not show)")
     refine_band: float = option(0.15, "multi-view refinement: beyond this share of the image's short side around "
                                       "the rendered mask, pixels are definite background")
     refine_core: float = option(0.03, "multi-view refinement: the rendered mask eroded by this share of the "
@@ -148,6 +152,8 @@ class SelectConfig:
                      "classifier_trust"):
             if not getattr(self, name) >= 0:  # also NaN
                 raise ValueError(f"SelectConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (self.refine_rounds == -1 or self.refine_rounds >= 1):
+            raise ValueError(f"SelectConfig.refine_rounds must be -1 (by volume) or >= 1, got {self.refine_rounds!r}")
         for name in ("max_steps", "lr", "refine_iterations"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -366,16 +372,19 @@ class Selector:
                                    spread=volume.any_viewpoint) if self.photos and config.refine_views > 0 else []
         timings: dict[str, float] = {}
         cleans = config.postprocess or config.connected
-        total = 4 + int(cleans) + (1 + int(cleans)) * bool(photos)
+        rounds = refine_rounds(config, volume) if photos else 0
+        total = 4 + int(cleans) + (1 + int(cleans)) * rounds
         stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
+        done = [0]
 
         def stage(name: str, t0: float) -> float:
             synchronize(volume.device)
-            timings[name] = time.perf_counter() - t0
+            timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0  # a stage run again adds up
             stages.set_postfix_str(name)
             stages.update(1)
+            done[0] += 1
             if on_stage:
-                on_stage(name, len(timings), total)
+                on_stage(name, done[0], total)
             return time.perf_counter()
 
         t = time.perf_counter()
@@ -455,7 +464,7 @@ class Selector:
             t = stage("postprocess", t)
         if config.postprocess:
             info["postprocess"] = asdict(self.postprocess_config)
-        if photos:
+        for round_ in range(rounds):
             agreement, removal = refine_agreement(config, volume), refine_removal(config, volume)
             vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
@@ -464,11 +473,15 @@ class Selector:
                                               operators=[self.operator(c) for c, _ in photos],
                                               seconds=info.setdefault("stage_parts", {}).setdefault("multiview", {}))
             seen = (weight >= config.refine_min_weight) & ~self.empty
-            unseen, trust = unseen_probability(probability, selection.labels, vote, seen, config.classifier_trust)
+            if round_ == 0:
+                unseen, trust = unseen_probability(probability, selection.labels, vote, seen,
+                                                   config.classifier_trust)
+            else:  # what no view sees keeps the label the first round gave it
+                unseen = selection.labels.to(probability.dtype)
             selection.probability = torch.where(seen, vote.float(), unseen)
             selection.labels = (selection.probability > 0.5) & ~self.empty
             info["multiview"] = {"views": len(photos), "voted_voxels": int(seen.sum()), "agreement": agreement,
-                                 "removal": removal, "classifier_trust": trust}
+                                 "removal": removal, "classifier_trust": trust, "rounds": round_ + 1}
             t = stage("multiview", t)
             if cleans:
                 clean(None, "postprocess_multiview")  # the votes put the label where the photos show it
@@ -569,6 +582,20 @@ def refine_agreement(config: SelectConfig, volume: Volume) -> float:
 #: views all around, its removals take the fit's fog off the backdrop (``benchmarks/RESULTS.md``, the multi-view
 #: refinement's removals)
 REMOVAL_MPI, REMOVAL_GRID = 0.0, 1.0
+
+
+#: the multi-view refinement's rounds when ``refine_rounds`` is -1: in an MPI one (its views near the stroked one
+#: see what it saw: a second round moved 18 fitted cells by −0.003 … +0.003); in a grid three (views all around:
+#: each round's votes render the next round's masks more of the object; DTU's fitted grid, two stroke draws, 5 of
+#: 6 cells +0.03 … +0.15, sparse seed 0 −0.135; the exact ``orbit`` outline +0.05 / +0.13; ``benchmarks/RESULTS.md``,
+#: grid volumes)
+ROUNDS_MPI, ROUNDS_GRID = 1, 3
+
+
+def refine_rounds(config: SelectConfig, volume: Volume) -> int:
+    """The multi-view refinement's rounds for ``volume`` (``config.refine_rounds``, -1: by volume, :data:`ROUNDS_MPI`
+    or :data:`ROUNDS_GRID`)."""
+    return int(_by_volume(config.refine_rounds, volume, ROUNDS_MPI, ROUNDS_GRID))
 
 
 def refine_removal(config: SelectConfig, volume: Volume) -> float:

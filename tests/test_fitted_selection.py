@@ -22,7 +22,7 @@ from nvos.fit import FitConfig, fit
 from nvos.multiview import multiview_votes, plane_cut, refine_mask, refinement_photos
 from nvos.postprocess import PostprocessConfig
 from nvos.scribbles import Scribbles
-from nvos.select import refine_agreement, refine_removal, unseen_probability
+from nvos.select import refine_agreement, refine_removal, refine_rounds, unseen_probability
 from nvos.synthetic import make_scene
 
 FAST = dict(planes=24, steps=60, views_per_step=2, lr_alpha=0.3, lr_color=0.15, levels=1, progress=False,
@@ -298,6 +298,9 @@ def test_a_grid_refines_with_views_spread_around_the_object():
     # the refinement's removals by volume: kept in an MPI (refined in views near the stroked one), voted in a grid
     assert (refine_removal(SelectConfig(), orbit.gt_volume), refine_removal(SelectConfig(), easy)) == (1.0, 0.0)
     assert refine_removal(SelectConfig(refine_removal=0.5), easy) == 0.5
+    # the refinement's rounds by volume: one in an MPI, three in a grid (whose far views each round reaches further)
+    assert (refine_rounds(SelectConfig(), orbit.gt_volume), refine_rounds(SelectConfig(), easy)) == (3, 1)
+    assert refine_rounds(SelectConfig(refine_rounds=2), easy) == 2
 
 
 @pytest.mark.parametrize("preset", ["occlusion", "camouflage"])
@@ -322,3 +325,29 @@ def test_fog_between_objects_does_not_carry_the_selection(preset):
     through_fog = test_iou(scene, foggy, strokes, SelectConfig(**paper, connected_alpha=0.0), no_prior)
     solid = test_iou(scene, foggy, strokes, SelectConfig(**paper), no_prior)
     assert through_fog < 0.5 and solid >= 0.85, (through_fog, solid)
+
+
+def test_each_refinement_round_starts_from_the_last_rounds_selection(scene, fitted, monkeypatch):
+    """``refine_rounds`` 2: the second round renders the selection the first round (votes, second cut) left, and what
+    no view sees keeps the first round's label; progress counts every stage of every round."""
+    sel = importlib.import_module("nvos.select")
+    real, given = sel.multiview_votes, []
+
+    def recording(volume, labels, *args, **kwargs):
+        given.append(labels.clone())
+        return real(volume, labels, *args, **kwargs)
+
+    monkeypatch.setattr(sel, "multiview_votes", recording)
+    strokes = generate_scribbles(scene.object_mask(scene.reference), 0, view=scene.reference)
+    camera, config = scene.cameras[scene.reference], SelectConfig(position_reach=0, progress=False)
+    once = select(fitted, strokes, camera, config, photos=photos(scene))
+    calls = []
+    twice = select(fitted, strokes, camera, replace(config, refine_rounds=2), photos=photos(scene),
+                   on_stage=lambda name, done, total: calls.append((name, done, total)))
+    assert len(given) == 3 and torch.equal(given[1], given[0])  # the same first round
+    assert torch.equal(given[2], once.labels)  # the second round refines what the first gave
+    assert twice.info["multiview"]["rounds"] == 2
+    assert [n for n, _, _ in calls].count("multiview") == 2 and calls[-1][1] == calls[-1][2] == len(calls)
+    for wrong in (0, -2):
+        with pytest.raises(ValueError, match="refine_rounds"):
+            SelectConfig(refine_rounds=wrong)
