@@ -375,16 +375,17 @@ class Selector:
         rounds = refine_rounds(config, volume) if photos else 0
         total = 4 + int(cleans) + (1 + int(cleans)) * rounds
         stages = tqdm(total=total, desc="select", disable=not config.progress, leave=False)
-        done = [0]
+        done = 0
 
         def stage(name: str, t0: float) -> float:
+            nonlocal done
             synchronize(volume.device)
             timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0  # a stage run again adds up
             stages.set_postfix_str(name)
             stages.update(1)
-            done[0] += 1
+            done += 1
             if on_stage:
-                on_stage(name, done[0], total)
+                on_stage(name, done, total)
             return time.perf_counter()
 
         t = time.perf_counter()
@@ -464,8 +465,8 @@ class Selector:
             t = stage("postprocess", t)
         if config.postprocess:
             info["postprocess"] = asdict(self.postprocess_config)
+        agreement, removal = refine_agreement(config, volume), refine_removal(config, volume)
         for round_ in range(rounds):
-            agreement, removal = refine_agreement(config, volume), refine_removal(config, volume)
             vote, weight, _ = multiview_votes(volume, selection.labels, photos, definite, band=config.refine_band,
                                               core=config.refine_core, iterations=config.refine_iterations,
                                               agreement=agreement, removal=removal, size=config.refine_size,

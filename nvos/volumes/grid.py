@@ -56,9 +56,9 @@ FORMAT_VERSION = 1
 GRID_ARRAYS = ["density", "color", "lo", "hi", "step", "background", "K", "R", "t", "image_size"]
 #: colour channels of spherical harmonics of degree 0, 1, 2 (RGB each): 3·(L+1)²
 SH_CHANNELS = {3: 0, 12: 1, 27: 2}
-# real spherical harmonics' normalisations (svox2's eval_sh_bases)
 #: :meth:`Grid.operator` estimates a view's entries from every this-many-th pixel (a prime: no stripes of the image)
 ESTIMATE_EVERY = 61
+# real spherical harmonics' normalisations (svox2's eval_sh_bases)
 _SH_C1 = 0.4886025119029199
 _SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
 #: the most opacity a voxel's alpha is converted back from (:meth:`Grid.with_alpha`): σ stays finite
