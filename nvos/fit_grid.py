@@ -24,7 +24,9 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    no host round trip a step), composited with jittered sample offsets, over the background;
    loss = mean squared error + ``opacity_entropy ·`` the rays' opacity entropy
    (:func:`binary_entropy`, DVGO's ``weight_entropy_last``: a ray ends in the box or shows the
-   background, not a fog blended with it) + ``tv_density · TV(d) + tv_color · TV(k)`` on the
+   background, not a fog blended with it) + ``sample_color ·`` the rays' per-sample colour loss
+   (:func:`composited_sample_color`, DVGO's ``weight_rgbper``: each sample's colour against the pixel's, by weight)
+   + ``tv_density · TV(d) + tv_color · TV(k)`` on the
    whole grid every step (:func:`total_variation`: Huber on neighbour differences, scaled by the
    grid size so that a weight means the same prior at every resolution; its gradient added
    directly). Adam with a learning rate per
@@ -113,6 +115,9 @@ class GridFitConfig(FitBudget):
     tv_color: float = option(1e-6, "weight of the total-variation prior on the colour logits (as --tv-density)")
     opacity_entropy: float = option(0.01, "weight of the binary entropy of each ray's opacity (DVGO's "
                                           "weight_entropy_last): rays either end in the box or show the background")
+    sample_color: float = option(0.0, "weight of the per-sample colour loss (DVGO's weight_rgbper) on every "
+                                      "training ray: each sample's colour against the pixel's, by its rendering "
+                                      "weight, so that a ray's colour comes from one surface, not a blend along it")
     activation: str = option("softplus", "density activation of the raw density: 'softplus' (shifted, DVGO) or 'exp'")
     init_opacity: float = option(0.1, "opacity of a ray across the whole box at the start (DVGO's alpha_init)")
     prune_below: float = option(0.001, "voxels whose opacity over one voxel is below this are emptied for good at "
@@ -137,7 +142,8 @@ class GridFitConfig(FitBudget):
             raise ValueError(f"resolution {self.final_resolution()} cannot be halved {len(fractions)} times "
                              f"(upsample_at {self.upsample_at!r}) and keep 2 voxels")
         self.check_budget()
-        for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy"):
+        for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy",
+                     "sample_color"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.activation not in ACTIVATIONS:
@@ -282,6 +288,20 @@ def binary_entropy(opacity: torch.Tensor) -> torch.Tensor:
     return -(o * torch.log(o) + (1 - o) * torch.log1p(-o)).mean()
 
 
+def composited_sample_color(rgb: torch.Tensor, square: torch.Tensor, opacity: torch.Tensor, target: torch.Tensor
+                      ) -> torch.Tensor:
+    """``Σ_k w_k mean_rgb (c_k − t)²`` per ray (DVGO's per-sample colour loss, as :func:`nvos.fit.sample_color_loss`
+    in an MPI), from three composites along it: the base colour ``Σ w_k c_k`` (3, N), the squared norm ``Σ w_k q_k``
+    (N,) of a channel ``q = |c|²`` per voxel, and the opacity ``Σ w_k`` (N,), against the target colours ``t``
+    (N, 3): ``(Σ w q − 2 t · Σ w c + |t|² Σ w) / 3``.
+
+    ``q`` is interpolated between voxels like every channel, so ``q_k ≥ |c_k|²`` (Jensen): the loss is that of the
+    samples' colours plus the spread of the colours each sample's eight voxels hold. It is 0 where every sample a
+    ray weighs is its pixel's colour, and grows with a blend of colours along the ray (a fog in front of a surface).
+    """
+    return (square - 2 * (rgb.T * target).sum(1) + target.square().sum(1) * opacity).clamp(min=0) / 3
+
+
 def seen_voxels(cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int],
                 min_views: int = 1, device: str | torch.device = "cpu") -> torch.Tensor:
     """(X, Y, Z) bool: voxels whose centre at least ``min_views`` cameras see (in front of the camera, inside its
@@ -396,11 +416,20 @@ class _GridModel:
         self.raw_pyramid = Pyramid(self.raw, self.levels, 3)
         self.color_pyramid = Pyramid(self.color_logit, self.levels, 3)
 
-    def render_rays(self, origins, directions, near, backend) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, 3) RGB of the rays over the background and (N,) their opacity, differentiable in every parameter."""
-        image, opacity = nk.grid_composite(self.density(), self.color(), self.lo, self.hi, origins, directions, near,
+    def render_rays(self, origins, directions, near, backend, target: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(N, 3) RGB of the rays over the background, (N,) their opacity and, given the rays' ``target`` colours
+        (N, 3), (N,) their per-sample colour loss (:func:`composited_sample_color`); differentiable in every
+        parameter."""
+        color = self.color()
+        if target is not None:  # one more channel: the squared norm of each voxel's base colour
+            color = torch.cat([color, color[:3].square().sum(0, keepdim=True)])
+        image, opacity = nk.grid_composite(self.density(), color, self.lo, self.hi, origins, directions, near,
                                            math.inf, self.step, occupancy=self.occupancy, backend=backend)
-        return view_colour(image, directions).T + (1 - opacity)[:, None] * self.background(), opacity
+        spread = None if target is None else composited_sample_color(image[:3], image[-1], opacity, target)
+        if target is not None:
+            image = image[:-1]
+        return view_colour(image, directions).T + (1 - opacity)[:, None] * self.background(), opacity, spread
 
     @torch.no_grad()
     def grid(self, camera: Camera, prune: float = 0.0) -> Grid:
@@ -503,8 +532,11 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
         for group, lr in zip(opt.param_groups, _rates(config), strict=True):
             group["lr"] = lr * decay ** progress
         origins, directions, near, target = rays.draw(n_rays, model.step if config.jitter else 0.0)
-        rgb, opacity = model.render_rays(origins, directions, near, config.backend)
+        rgb, opacity, spread = model.render_rays(origins, directions, near, config.backend,
+                                                 target if config.sample_color else None)
         loss = F.mse_loss(rgb, target)
+        if spread is not None:
+            loss = loss + config.sample_color * spread.mean()
         if config.opacity_entropy:
             loss = loss + config.opacity_entropy * binary_entropy(opacity)
         opt.zero_grad(set_to_none=True)
@@ -584,6 +616,6 @@ def grid_options() -> list[str]:
     return [f.name for f in fields(GridFitConfig) if f.name not in shared]
 
 
-__all__ = ["GridFitConfig", "add_total_variation_grad", "binary_entropy", "border_colour", "camera_box", "empty_below",
-           "fit_box", "fit_grid", "grid_options", "grid_shape", "parse_box", "seen_voxels", "total_variation",
-           "upsample_fractions"]
+__all__ = ["GridFitConfig", "add_total_variation_grad", "binary_entropy", "border_colour", "camera_box",
+           "composited_sample_color", "empty_below", "fit_box", "fit_grid", "grid_options", "grid_shape", "parse_box",
+           "seen_voxels", "total_variation", "upsample_fractions"]

@@ -8,12 +8,14 @@ background colour started at the photos' border colour), 19.7 dB for the trainin
 slack.
 """
 
+import math
 from dataclasses import fields
 
 import numpy as np
 import pytest
 import torch
 
+import nvos_kernels as nk
 from nvos.camera import Camera, look_at
 from nvos.cli import main
 from nvos.fit import FitConfig, budget_line, resolve_budget
@@ -23,6 +25,7 @@ from nvos.fit_grid import (
     binary_entropy,
     border_colour,
     camera_box,
+    composited_sample_color,
     empty_below,
     fit_box,
     fit_grid,
@@ -236,6 +239,31 @@ def test_pyramid_renders_better_and_puts_the_opacity_on_the_ball(ball, fitted):
     assert float(grid.alpha[truth].mean()) > 50 * float(grid.alpha[~truth].mean())
 
 
+def test_composited_sample_color_is_the_weighted_spread_of_the_samples_colours():
+    """``Σ_k w_k |c_k − t|²`` from the three composites, exactly where a ray's colour is the same in every voxel."""
+    density = torch.rand(4, 4, 4) * 3
+    colour = torch.tensor([0.2, 0.5, 0.7]).view(3, 1, 1, 1).expand(3, 4, 4, 4)
+    values = torch.cat([colour, colour.square().sum(0, keepdim=True)])
+    origins = torch.tensor([[-1.0, 0.4, 0.6], [-1.0, 0.3, 0.2]])
+    directions = torch.tensor([[1.0, 0.1, 0.0], [1.0, 0.0, 0.2]])
+    image, opacity = nk.grid_composite(density, values, (0, 0, 0), (1, 1, 1), origins, directions, 0.0, math.inf, 0.05,
+                                       backend="torch")
+    target = torch.tensor([[0.1, 0.5, 0.9], [0.3, 0.3, 0.3]])
+    want = opacity * (colour[:, 0, 0, 0] - target).square().mean(1)
+    assert torch.allclose(composited_sample_color(image[:3], image[3], opacity, target), want, atol=1e-6)
+    assert float(composited_sample_color(image[:3], image[3], opacity, colour[:, 0, 0, 0].expand(2, 3)).max()) < 1e-6
+
+
+def test_composited_sample_color_renders_better_with_less_fog(ball, fitted):
+    """The per-sample colour loss (DVGO's weight_rgbper) at 0.3: measured 24.2 -> 25.2 dB held out, fog share 0.75
+    -> 0.48 (0.1: 24.8 dB, 0.70; 1: 23.2 dB, 0.48, the loss outweighing the photos: train 25.3 -> 21.2 dB)."""
+    scene, _ = ball
+    name = scene.names[scene.test]
+    spread = fit_grid(scene, None, GridFitConfig(**FAST, sample_color=0.3))
+    assert spread.heldout_psnr[name] > fitted.heldout_psnr[name] + 0.5, (fitted.heldout_psnr, spread.heldout_psnr)
+    assert spread.heldout_fog[name] < fitted.heldout_fog[name] - 0.15, (fitted.heldout_fog, spread.heldout_fog)
+
+
 @pytest.mark.parametrize("change, message", [
     (dict(pyramid=9), "pyramid must be in"),
     (dict(box="1,0,0,0,1,1"), "box needs x0 < x1"),
@@ -248,6 +276,7 @@ def test_pyramid_renders_better_and_puts_the_opacity_on_the_ball(ball, fitted):
     (dict(init_opacity=1.0), "init_opacity must be in"),
     (dict(prune_below=1.0), "prune_below must be in"),
     (dict(sh_degree=3), "sh_degree must be 0, 1 or 2"),
+    (dict(sample_color=-1.0), "sample_color must be >= 0"),
     (dict(lr_decay=0.0), "lr_decay must be in"),
     (dict(holdout="every1"), "everyN"),
     (dict(box="0,20,0,1,21,1"), "no voxel of the box"),
