@@ -114,7 +114,9 @@ def fit_settings(fit_config) -> dict[str, Any]:
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v
 
     settings = asdict(fit_config)
-    settings["lr_decay"] = fit_config.learning_rate_decay()  # -1 chooses by volume: the key holds the factor itself
+    # -1 chooses by volume: the key holds what it chose, so a new default is a new fit
+    settings["lr_decay"] = fit_config.learning_rate_decay()
+    settings["pyramid"] = fit_config.pyramid_levels()
     return {k: norm(v) for k, v in settings.items()
             if k not in _NOT_IN_KEY and not (k in _KEY_ONLY_UNLESS and norm(v) == _KEY_ONLY_UNLESS[k])
             and not (k in _KEY_ONLY_WITH and settings.get(_KEY_ONLY_WITH[k]) == 0)}

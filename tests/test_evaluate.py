@@ -149,6 +149,12 @@ def test_cache_keys_of_explicit_budgets_are_unchanged():
     from nvos.fit_grid import GridFitConfig
     grid = [cache_path(spec, 1.0, ref, GridFitConfig(lr_decay=d), "c", kind="grid").name for d in (-1, 0.1, 0.5)]
     assert grid[0] == grid[1] != grid[2]
+    # so is pyramid at -1: a volume's default copies are the fit's key, and a new default a new key
+    from nvos.fit import PYRAMID_GRID, PYRAMID_MPI
+    for config, levels in ((FitConfig, PYRAMID_MPI), (GridFitConfig, PYRAMID_GRID)):
+        kind = "grid" if config is GridFitConfig else "mpi"
+        keys = {p: cache_path(spec, 1.0, ref, config(pyramid=p), "c", kind=kind).name for p in (-1, levels, 2)}
+        assert keys[-1] == keys[levels] != keys[2], keys
 
 
 def test_eval_clear_errors(tmp_path, synth, capsys):
