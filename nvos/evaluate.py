@@ -231,7 +231,7 @@ def run_eval(spec: str, config: EvalConfig, select_config: SelectConfig | None =
     methods = parse_methods(config.methods)
     out = Path(config.out)
     t0 = time.perf_counter()
-    scene = open_scene(spec, config.scale)
+    scene = open_scene(spec, config.scale, device=config.device)
     ref = scene.reference if config.ref is None else scene.view(config.ref)
     test = scene.test if config.test is None else scene.view(config.test)
     if test == ref:

@@ -760,9 +760,9 @@ def _evaluate(model: _Model, lv: _Level, views: list[int], backend) -> float:
 # ----------------------------------------------------------------------------- CLI
 
 
-def load_fit_scene(spec: str, scale: float = 1.0) -> Scene:
-    """The scene ``nvos fit`` was pointed at: a capture folder or ``synthetic:PRESET[:SIZE[:SEED]]``
-    (``nvos.io.open_scene``, imported only here)."""
+def load_fit_scene(spec: str, scale: float = 1.0, device: str = "cpu") -> Scene:
+    """The scene ``nvos fit`` was pointed at: a capture folder or ``synthetic:PRESET[:SIZE[:SEED]]`` (generated on
+    ``device``; ``nvos.io.open_scene``, imported only here)."""
     if scale <= 0:
         raise ValueError(f"scale must be > 0, got {scale}")
     if not str(spec).startswith("synthetic:") and not Path(spec).exists():
@@ -771,7 +771,7 @@ def load_fit_scene(spec: str, scale: float = 1.0) -> Scene:
         from .io import open_scene
     except ImportError as e:
         raise ValueError(f"reading scenes needs nvos.io.open_scene, which is not available ({e})") from None
-    return open_scene(spec, scale)
+    return open_scene(spec, scale, device=device)
 
 
 def add_fit_flags(parser, skip: tuple[str, ...] = ()) -> None:
@@ -835,7 +835,7 @@ def register(subparsers) -> None:
         config = fit_config_from_flags(args, args.volume)
         fit_fn = fit_grid if args.volume == "grid" else fit
         config.check()
-        scene = load_fit_scene(args.scene, args.scale)
+        scene = load_fit_scene(args.scene, args.scale, config.device)
         print(budget_line(config), flush=True)
         result = fit_fn(scene, args.ref, config)
         result.volume.save(out)

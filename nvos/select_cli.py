@@ -109,7 +109,7 @@ def run_select(spec: str, positive: list[str] | None = None, negative: list[str]
     """
     select_config = select_config or SelectConfig()
     t0 = time.perf_counter()
-    scene = open_scene(spec, scale)
+    scene = open_scene(spec, scale, device=device)
     reference = scene.reference if ref is None else scene.view(ref)
     # Read the scribbles before any fitting, so a bad file fails at once.
     views = [parse_view_strokes(s) for s in strokes or []]

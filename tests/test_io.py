@@ -308,3 +308,17 @@ def test_real_dtu_idr_masks_and_reprojection():
         inside.append(z > 0 and m[round(v), round(u)])
     assert all(inside)
     check_mask_centroid_reprojects(scene, (scene.reference, scene.test))
+
+
+def test_synthetic_scenes_are_generated_on_the_commands_device(monkeypatch):
+    """``nvos eval / select / fit synthetic:orbit --device cuda`` rendered the orbit photos with Taichi on the CPU
+    first, and Taichi (one device a process) then refused the CUDA selection: the scene is now generated on the
+    command's device."""
+    import nvos.synthetic
+
+    asked = []
+    monkeypatch.setattr(nvos.synthetic, "make_scene", lambda *a, **k: asked.append((a, k)) or "scene")
+    assert open_scene("synthetic:orbit:tiny:3", device="cuda") == "scene"
+    assert asked == [(("orbit", "tiny", 3), {"device": "cuda"})]
+    open_scene("synthetic:easy")
+    assert asked[-1] == (("easy", "default", 0), {"device": "cpu"})

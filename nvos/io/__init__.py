@@ -91,8 +91,10 @@ def load_scene(path: str | os.PathLike, scale: float = 1.0, *, factor: int | Non
     return scene
 
 
-def open_scene(spec: str | os.PathLike, scale: float = 1.0, **kwargs) -> Scene:
-    """A capture folder (:func:`load_scene`) or ``synthetic:PRESET[:SIZE[:SEED]]``."""
+def open_scene(spec: str | os.PathLike, scale: float = 1.0, *, device: str = "cpu", **kwargs) -> Scene:
+    """A capture folder (:func:`load_scene`) or ``synthetic:PRESET[:SIZE[:SEED]]``, the latter generated on
+    ``device`` (its ground-truth volume computed and its photos rendered there: the device the command then
+    selects or fits on, since Taichi runs on one device per process)."""
     text = str(spec)
     if text.startswith(SYNTHETIC_PREFIX):
         from ..synthetic import make_scene
@@ -105,7 +107,7 @@ def open_scene(spec: str | os.PathLike, scale: float = 1.0, **kwargs) -> Scene:
                              "(synthetic:PRESET:tiny|small|default)")
         size = parts[1] if len(parts) > 1 else "default"
         seed = int(parts[2]) if len(parts) > 2 else 0
-        return make_scene(parts[0], size, seed)
+        return make_scene(parts[0], size, seed, device=device)
     return load_scene(text, scale, **kwargs)
 
 
