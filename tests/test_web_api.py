@@ -300,6 +300,28 @@ def test_serve_cli_loads_a_grid_file(tmp_path):
         srv.server_close()
 
 
+def test_synthetic_scenes_are_made_on_the_served_device(tmp_path, monkeypatch):
+    """A synthetic scene, and the warm-up's tiny one, are generated on the served device: an orbit's photos are
+    rendered with the kernels, and a CPU rendering first would leave Taichi unable to serve on CUDA."""
+    import nvos.synthetic
+    from nvos.web.server import ServeConfig
+
+    orbit = make_scene("orbit", "tiny")
+    orbit.gt_volume.save(tmp_path / "grid.npz")
+    app = App(load_served_scene(str(tmp_path / "grid.npz")), FAST)
+    asked = []
+
+    def recording(*args, **kwargs):
+        asked.append(kwargs.get("device"))
+        raise RuntimeError("recorded")  # the warm-up reports it and goes on; the scene load stops here
+
+    monkeypatch.setattr(nvos.synthetic, "make_scene", recording)
+    app.warm_up().join()
+    with pytest.raises(RuntimeError, match="recorded"):
+        load_served_scene("synthetic:orbit", ServeConfig(size="tiny", device="cuda"))
+    assert asked == [app.scene.volume.device, "cuda"]
+
+
 def test_serve_help_runs():
     import subprocess
     import sys

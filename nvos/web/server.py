@@ -146,7 +146,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
     name = spec[len("synthetic:"):] if spec.startswith("synthetic:") else spec
     path = Path(spec)
     if spec.startswith("synthetic:") or (name in PRESETS and not path.exists()):
-        scene = make_scene(name, config.size)
+        scene = make_scene(name, config.size, device=config.device)  # generated where it is served (Taichi: one device)
         ref = scene.reference
         order = ex.order_cameras(scene.cameras, scene.cameras[ref])
         return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_volume.to(config.device), scene.images[ref],
@@ -316,8 +316,11 @@ class App:
 
             with self._compute:
                 try:
-                    tiny = make_scene("orbit" if self.scene.volume.kind == "grid" else "easy", "tiny")
-                    volume = tiny.gt_volume.to(self.scene.volume.device)
+                    # generated on the served volume's device: an orbit's photos are rendered with the kernels,
+                    # and Taichi runs on one device a process
+                    tiny = make_scene("orbit" if self.scene.volume.kind == "grid" else "easy", "tiny",
+                                      device=self.scene.volume.device)
+                    volume = tiny.gt_volume
                     scribbles = generate_scribbles(tiny.object_mask(tiny.reference), view=tiny.reference)
                     selection = select(volume, scribbles, volume.camera, replace(self.select_config, max_steps=5),
                                        postprocess_config=self.postprocess_config)
