@@ -85,7 +85,7 @@ def main() -> int:
     runs, table = [], []
     t_start = time.perf_counter()
     for preset in args.presets.split(","):
-        scene = make_scene(preset, size, args.scene_seed)
+        scene = make_scene(preset, size, args.scene_seed, device=args.device)
         ref, test = scene.reference, scene.test
         mpi = scene.gt_volume.to(args.device)
         volumes = {}

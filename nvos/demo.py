@@ -66,12 +66,12 @@ def run_demo(config: DemoConfig, select_config: SelectConfig | None = None,
     select_config = select_config or SelectConfig()
     out = Path(config.out)
     t0 = time.perf_counter()
-    scene = make_scene(config.preset, config.size, config.scene_seed)
+    scene = make_scene(config.preset, config.size, config.scene_seed, device=config.device)  # Taichi: one device
     t_scene = time.perf_counter() - t0
     ref, test = scene.reference, scene.test
     scribbles = generate_scribbles(scene.object_mask(ref), config.scribble_seed, view=ref,
                                    style=config.scribble_style)
-    volume = scene.gt_volume.to(config.device)  # the exact volume: an MPI, or orbit's grid
+    volume = scene.gt_volume  # the exact volume: an MPI, or orbit's grid
     features, mvs, mvs_info = features_with_mvs(select_config.features, mvs_config or MVSConfig(), volume,
                                                 scene.images, scene.cameras, ref, backend=select_config.backend)
     select_config = replace(select_config, features=features)
