@@ -288,8 +288,8 @@ def binary_entropy(opacity: torch.Tensor) -> torch.Tensor:
     return -(o * torch.log(o) + (1 - o) * torch.log1p(-o)).mean()
 
 
-def composited_sample_color(rgb: torch.Tensor, square: torch.Tensor, opacity: torch.Tensor, target: torch.Tensor
-                      ) -> torch.Tensor:
+def composited_sample_color(rgb: torch.Tensor, square: torch.Tensor, opacity: torch.Tensor,
+                            target: torch.Tensor) -> torch.Tensor:
     """``Σ_k w_k mean_rgb (c_k − t)²`` per ray (DVGO's per-sample colour loss, as :func:`nvos.fit.sample_color_loss`
     in an MPI), from three composites along it: the base colour ``Σ w_k c_k`` (3, N), the squared norm ``Σ w_k q_k``
     (N,) of a channel ``q = |c|²`` per voxel, and the opacity ``Σ w_k`` (N,), against the target colours ``t``
@@ -426,9 +426,9 @@ class _GridModel:
             color = torch.cat([color, color[:3].square().sum(0, keepdim=True)])
         image, opacity = nk.grid_composite(self.density(), color, self.lo, self.hi, origins, directions, near,
                                            math.inf, self.step, occupancy=self.occupancy, backend=backend)
-        spread = None if target is None else composited_sample_color(image[:3], image[-1], opacity, target)
-        if target is not None:
-            image = image[:-1]
+        spread = None
+        if target is not None:  # the extra channel makes the loss and leaves the colour
+            spread, image = composited_sample_color(image[:3], image[-1], opacity, target), image[:-1]
         return view_colour(image, directions).T + (1 - opacity)[:, None] * self.background(), opacity, spread
 
     @torch.no_grad()

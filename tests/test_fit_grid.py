@@ -240,7 +240,8 @@ def test_pyramid_renders_better_and_puts_the_opacity_on_the_ball(ball, fitted):
 
 
 def test_composited_sample_color_is_the_weighted_spread_of_the_samples_colours():
-    """``Σ_k w_k |c_k − t|²`` from the three composites, exactly where a ray's colour is the same in every voxel."""
+    """``Σ_k w_k mean_rgb (c_k − t)²`` from the three composites, exactly where a ray's colour is the same in every
+    voxel."""
     density = torch.rand(4, 4, 4) * 3
     colour = torch.tensor([0.2, 0.5, 0.7]).view(3, 1, 1, 1).expand(3, 4, 4, 4)
     values = torch.cat([colour, colour.square().sum(0, keepdim=True)])
