@@ -87,7 +87,7 @@ def main() -> int:
     for preset in args.presets.split(","):
         scene = make_scene(preset, size, args.scene_seed, device=args.device)
         ref, test = scene.reference, scene.test
-        mpi = scene.gt_volume.to(args.device)
+        mpi = scene.gt_volume
         volumes = {}
         for planes in sorted({r[3] for r in rows}, key=lambda x: x or 0):
             t0 = time.perf_counter()

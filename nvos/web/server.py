@@ -149,7 +149,7 @@ def load_served_scene(spec: str, config: ServeConfig | None = None) -> ServedSce
         scene = make_scene(name, config.size, device=config.device)  # generated where it is served (Taichi: one device)
         ref = scene.reference
         order = ex.order_cameras(scene.cameras, scene.cameras[ref])
-        return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_volume.to(config.device), scene.images[ref],
+        return ServedScene(f"synthetic:{name} ({config.size})", scene.gt_volume, scene.images[ref],
                            [scene.cameras[i] for i in order], list(scene.cameras), list(scene.names),
                            scene.photos())
     if path.is_file():
