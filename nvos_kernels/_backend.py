@@ -85,6 +85,21 @@ def dispatch(family: str, op: str, backend: str | None, *, empty: bool = False) 
     return dispatch(family, op, "torch") if empty and name != "torch" else fn
 
 
+def in_channel_groups(fn: Callable[..., tuple[torch.Tensor, torch.Tensor]], first: torch.Tensor,
+                      values: torch.Tensor, *rest: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """``fn(first, values, *rest)`` → ``(image (C, ...), opacity)`` of a compositing kernel, called on groups of
+    ``values``' channels small enough for the kernels' int32 indices (``_validate.channel_groups``; one call when
+    they fit), the images concatenated: a channel's composite does not depend on the others, so the result and
+    its gradients are those of one call."""
+    from ._validate import channel_groups
+
+    groups = channel_groups("values", values)
+    if len(groups) == 1:
+        return fn(first, values, *rest)
+    parts = [fn(first, values[group], *rest) for group in groups]
+    return torch.cat([image for image, _ in parts]), parts[0][1]
+
+
 #: dispatch's answers, by (family, op, backend, explicit).
 _resolved: dict[tuple[str, str, str, bool], Callable[..., Any]] = {}
 

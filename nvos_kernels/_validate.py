@@ -11,6 +11,10 @@ from collections.abc import Sequence
 import torch
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
+#: The most elements one array of a kernel backend's call may hold: Taichi's and Warp's kernels index arrays by
+#: int32, so an element past it is read out of bounds (on CUDA an illegal memory access; a grid fit with
+#: spherical harmonics of degree 2 at 406×512×434 voxels holds 27 channels, 2.4G elements, and crashed so).
+MAX_KERNEL_ELEMENTS = 2**31 - 1
 
 
 def tensor(
@@ -33,6 +37,17 @@ def tensor(
         names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
         raise ValueError(f"{name} must have dtype in ({names}), got {str(x.dtype).replace('torch.', '')}")
     return x.contiguous()
+
+
+def channel_groups(name: str, values: torch.Tensor) -> list[slice]:
+    """Slices of the first (channel) axis of ``values``, each of at most :data:`MAX_KERNEL_ELEMENTS` elements, that
+    together cover it (one slice when the whole fits); a clear error when one channel alone does not fit."""
+    per_channel = values[0].numel() if values.shape[0] else 0
+    if per_channel > MAX_KERNEL_ELEMENTS:
+        raise ValueError(f"{name} {tuple(values.shape)}: one channel holds {per_channel:,} elements, more than the "
+                         f"kernels' int32 indices reach ({MAX_KERNEL_ELEMENTS:,}); use a smaller volume")
+    step = max(1, MAX_KERNEL_ELEMENTS // max(per_channel, 1))
+    return [slice(start, start + step) for start in range(0, max(values.shape[0], 1), step)]
 
 
 def same_device(**tensors: torch.Tensor) -> torch.device:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as check
-from ._backend import dispatch
+from ._backend import dispatch, in_channel_groups
 from .march import _no_rays, _rays
 
 
@@ -52,4 +52,5 @@ def composite(
         raise ValueError(f"values must be (C, {want}) to match alpha, got {tuple(values.shape)}")
     check.same_device(alpha=alpha, values=values)
     check.same_dtype(alpha=alpha, values=values)
-    return dispatch("composite", "composite", backend, empty=_no_rays(alpha, out_hw))(alpha, values, H, out_hw)
+    fn = dispatch("composite", "composite", backend, empty=_no_rays(alpha, out_hw))
+    return in_channel_groups(fn, alpha, values, H, out_hw)

@@ -43,7 +43,7 @@ from typing import NamedTuple
 import torch
 
 from . import _validate as check
-from ._backend import dispatch
+from ._backend import dispatch, in_channel_groups
 
 
 class GridMarch(NamedTuple):
@@ -304,7 +304,7 @@ def grid_composite(
     check.same_device(density=density, values=values)
     check.same_dtype(density=density, values=values)
     fn = dispatch("grid", "grid_composite", backend, empty=_no_samples(density, origins))
-    return fn(density, values, lo, hi, origins, directions, near, far, step, occupancy)
+    return in_channel_groups(fn, density, values, lo, hi, origins, directions, near, far, step, occupancy)
 
 
 def grid_samples(

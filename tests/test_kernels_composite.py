@@ -129,6 +129,27 @@ def test_composite_matches_twin(backend, case, dtype):
         assert torch.equal(got[0], values[:, 0]) and (got[1] == 1).all()
 
 
+def test_values_beyond_the_kernels_int32_reach_composite_in_channel_groups(backend, monkeypatch):
+    """As the grid's: values of more elements than the kernels' int32 indices reach are composited a group of
+    channels at a time, with the one call's image, opacity and gradients (the limit lowered to two channels)."""
+    import nvos_kernels._validate as check
+
+    alpha, values, H, out_hw = make_case("features-camera", torch.float64)
+    values = values[:5]
+
+    def run():
+        a, v = alpha.clone().requires_grad_(), values.clone().requires_grad_()
+        image, opacity = composite(a, v, H, out_hw, backend=backend)
+        (image.sin().sum() + opacity.square().sum()).backward()
+        return image.detach(), opacity.detach(), a.grad, v.grad
+
+    want = run()
+    monkeypatch.setattr(check, "MAX_KERNEL_ELEMENTS", 2 * alpha.numel())
+    assert len(check.channel_groups("values", values)) == 3
+    for a, b in zip(run(), want, strict=True):
+        assert_close(a, b)
+
+
 # ----------------------------------------------------------------------------------------
 # (c) gradients
 

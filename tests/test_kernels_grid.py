@@ -388,6 +388,31 @@ def test_gradcheck(backend, occupied):
     assert torch.autograd.gradcheck(f, (density.requires_grad_(), values.requires_grad_()), eps=1e-6, atol=1e-8)
 
 
+def test_values_beyond_the_kernels_int32_reach_composite_in_channel_groups(backend, monkeypatch):
+    """Kernels index arrays by int32: values of more elements are composited a group of channels at a time, with
+    the one call's image, opacity and gradients (the limit lowered to two channels' worth)."""
+    import nvos_kernels._validate as check
+
+    density, values, origins, directions, near, far, occupancy = make_case("random", torch.float64)
+    values = torch.cat([values] * 3)[:5]  # 5 channels: groups of 2, 2 and 1
+    g_image = torch.randn((5, origins.shape[0]), generator=seeded(7), dtype=torch.float64)
+    g_opacity = torch.randn(origins.shape[0], generator=seeded(8), dtype=torch.float64)
+    want = grid_composite(density, values, LO, HI, origins, directions, near, far, STEP, occupancy=occupancy,
+                          backend=backend)
+    want_grads = grads(backend, density, values, origins, directions, near, far, occupancy, g_image, g_opacity)
+    monkeypatch.setattr(check, "MAX_KERNEL_ELEMENTS", 2 * density.numel() + 1)
+    assert check.channel_groups("values", values) == [slice(0, 2), slice(2, 4), slice(4, 6)]
+    got = grid_composite(density, values, LO, HI, origins, directions, near, far, STEP, occupancy=occupancy,
+                         backend=backend)
+    got_grads = grads(backend, density, values, origins, directions, near, far, occupancy, g_image, g_opacity)
+    for a, b in zip((*got, *got_grads), (*want, *want_grads), strict=True):
+        assert a.shape == b.shape
+        assert_close(a, b)
+    monkeypatch.setattr(check, "MAX_KERNEL_ELEMENTS", density.numel() - 1)  # not even one channel fits
+    with pytest.raises(ValueError, match="one channel holds .* int32"):
+        grid_composite(density, values, LO, HI, origins, directions, near, far, STEP, backend=backend)
+
+
 def test_no_grad_path_returns_plain_tensors(backend):
     density, values, origins, directions, near, far, _ = make_case("random", torch.float32)
     image, opacity = grid_composite(density, values, LO, HI, origins, directions, near, far, STEP, backend=backend)
