@@ -26,6 +26,8 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    (:func:`binary_entropy`, DVGO's ``weight_entropy_last``: a ray ends in the box or shows the
    background, not a fog blended with it) + ``sample_color ·`` the rays' per-sample colour loss
    (:func:`composited_sample_color`, DVGO's ``weight_rgbper``: each sample's colour against the pixel's, by weight)
+   + ``depth_spread ·`` the spread of the rays' weight along them (:func:`composited_depth_spread`: the
+   weighted variance of the samples' depths, a squared form of mip-NeRF 360's distortion prior)
    + ``tv_density · TV(d) + tv_color · TV(k)`` on the
    whole grid every step (:func:`total_variation`: Huber on neighbour differences, scaled by the
    grid size so that a weight means the same prior at every resolution; its gradient added
@@ -33,7 +35,13 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    parameter, decayed exponentially over the budget to ``lr_decay`` × (a grid's default: 0.1).
 4. **Coarse to fine**: the grid starts ``2^len(upsample_at)`` times coarser and doubles when the
    budget's progress (steps or seconds, whichever is further along) passes each fraction of
-   ``upsample_at``; the parameters are up-sampled trilinearly and Adam starts afresh.
+   ``upsample_at``; the parameters are up-sampled trilinearly and Adam starts afresh. At the first
+   up-sampling the box shrinks to the surfaces the coarsest level renders (``tighten_box``: the box of the
+   points of largest rendering weight along the training rays that end in it, padded by a coarse voxel;
+   DVGO's coarse geometry search, by rendering weight rather than by a threshold on density, which the
+   short coarse level leaves above any threshold in empty space), and the finer levels take ``resolution``
+   voxels along *that* box's longest edge: an object in a wide box of frusta gets the voxels the box spent
+   on empty space.
 5. **Pruning** (at the start and at every up-sampling): voxels no ``min_views`` training
    cameras see (their centres project outside those images; dilated by one voxel) and voxels
    whose one-voxel opacity ``1 − exp(−σ u)`` is below ``prune_below`` are set empty for good
@@ -50,7 +58,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -83,6 +91,10 @@ PRESETS = {"default": dict(resolution=160, rays_per_step=4096), "paper": dict(re
 ACTIVATIONS = ("softplus", "exp")
 #: Voxels per block edge of the occupancy grid that skips empty space in the march.
 OCCUPANCY_BLOCK = 8
+#: Training rays (evenly spread over every photo's pixels) whose surfaces bound the box of ``tighten_box``.
+SURFACE_BOX_RAYS = 1 << 16
+#: A ray ends on a surface where one sample (half a voxel) weighs at least this.
+SURFACE_WEIGHT = 0.05
 #: At most this many training views (evenly spread) are rendered for ``FitResult.train_psnr``.
 TRAIN_SCORE_VIEWS = 8
 
@@ -118,6 +130,13 @@ class GridFitConfig(FitBudget):
     sample_color: float = option(0.0, "weight of the per-sample colour loss (DVGO's weight_rgbper) on every "
                                       "training ray: each sample's colour against the pixel's, by its rendering "
                                       "weight, so that a ray's colour comes from one surface, not a blend along it")
+    tighten_box: bool = option(False, "at the first up-sampling shrink the box to the surfaces the coarsest level "
+                                      "renders (the points of largest weight along the training rays that end in "
+                                      "it, padded by a coarse voxel), the finer levels spending their voxels there")
+    depth_spread: float = option(0.0, "weight of the spread of each training ray's rendering weight along it (the "
+                                      "weighted variance of its samples' depths, in units of the box's longest "
+                                      "edge): one surface a ray, not floaters in front of it (mip-NeRF 360's "
+                                      "distortion prior in its squared form)")
     activation: str = option("softplus", "density activation of the raw density: 'softplus' (shifted, DVGO) or 'exp'")
     init_opacity: float = option(0.1, "opacity of a ray across the whole box at the start (DVGO's alpha_init)")
     prune_below: float = option(0.001, "voxels whose opacity over one voxel is below this are emptied for good at "
@@ -143,7 +162,7 @@ class GridFitConfig(FitBudget):
                              f"(upsample_at {self.upsample_at!r}) and keep 2 voxels")
         self.check_budget()
         for name in ("lr_density", "lr_color", "lr_background", "tv_density", "tv_color", "opacity_entropy",
-                     "sample_color"):
+                     "sample_color", "depth_spread"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.activation not in ACTIVATIONS:
@@ -302,6 +321,25 @@ def composited_sample_color(rgb: torch.Tensor, square: torch.Tensor, opacity: to
     return (square - 2 * (rgb.T * target).sum(1) + target.square().sum(1) * opacity).clamp(min=0) / 3
 
 
+def composited_depth_spread(position: torch.Tensor, square: torch.Tensor, opacity: torch.Tensor,
+                            origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """``Σ_k w_k (t_k − t̄)²`` per ray, ``t̄ = Σ w t / Σ w``: the spread of its rendering weight along it, from
+    composites of the voxels' positions ``p`` (3, N) and squared norms ``|p|²`` (N,) (any frame and unit: the
+    depths come out in that unit), the opacity ``Σ w_k`` (N,), and the rays in that frame, ``origins`` (N, 3) and
+    unit ``directions`` (N, 3).
+
+    A sample at depth ``t`` of a ray sits at ``p = o + t d``, so ``t = (p − o) · d`` and ``t² = |p|² − 2 o · p +
+    |o|²``: ``Σ w t = d · (Σ w p − W o)`` and ``Σ w t² = Σ w |p|² − 2 o · Σ w p + W |o|²`` with ``W = Σ w``, and the
+    spread is ``Σ w t² − (Σ w t)² / W``. ``|p|²`` interpolated between voxel centres exceeds the sample's by at most
+    a quarter of the squared voxel diagonal, and the outer half voxels clamp the position: both far below a floater's
+    spread. 0 for a ray whose weight sits at one depth; ``ab (t_2 − t_1)² / (a + b)`` for two thin surfaces of
+    weights ``a``, ``b``.
+    """
+    first = (directions * (position.T - opacity[:, None] * origins)).sum(1)
+    second = square - 2 * (origins * position.T).sum(1) + opacity * origins.square().sum(1)
+    return (second - first.square() / opacity.clamp(min=1e-6)).clamp(min=0)
+
+
 def seen_voxels(cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int],
                 min_views: int = 1, device: str | torch.device = "cpu") -> torch.Tensor:
     """(X, Y, Z) bool: voxels whose centre at least ``min_views`` cameras see (in front of the camera, inside its
@@ -346,6 +384,16 @@ def border_colour(images: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- the model
 
 
+class _Rendered(NamedTuple):
+    """Training rays rendered (:meth:`_GridModel.render_rays`): (N, 3) colour, (N,) opacity, and the (N,) losses
+    asked for (None otherwise)."""
+
+    rgb: torch.Tensor
+    opacity: torch.Tensor
+    sample_color: torch.Tensor | None
+    depth_spread: torch.Tensor | None
+
+
 class _GridModel:
     """The fitted parameters: raw density, colour logits, background logit, and the pruning mask."""
 
@@ -362,6 +410,8 @@ class _GridModel:
         self.background_logit = torch.logit(start).requires_grad_()
         self.keep = torch.ones(shape, dtype=torch.bool, device=device)
         self.occupancy: nk.GridOccupancy | None = None
+        self.centre, self.extent = (np.asarray(lo) + np.asarray(hi)) / 2, float(np.max(np.asarray(hi) - lo))
+        self._positions: torch.Tensor | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -399,13 +449,25 @@ class _GridModel:
                 self.keep &= ~empty_below(self.density(), self.unit, below)
             self.occupancy = nk.grid_occupancy(self.keep.float(), 0.0, OCCUPANCY_BLOCK)
 
-    def upsample(self, shape: tuple[int, int, int]) -> None:
+    def upsample(self, shape: tuple[int, int, int], box: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Trilinear up-sampling of the parameters to ``shape`` (voxel centres as the grid's convention,
-        ``align_corners=False``); a fine voxel is kept where any coarse voxel it interpolates is."""
+        ``align_corners=False``), onto the sub-box ``box`` (lo, hi) of the current one when given; a fine voxel is
+        kept where any coarse voxel it interpolates is. Densities stay as they are: ``unit`` does not change."""
+        lo, hi = box if box is not None else (self.lo, self.hi)
+        # each new voxel centre in the current box's normalised coordinates (-1, 1: its outer faces), per axis
+        axes = [torch.tensor(2 * (c.cpu().numpy() - a) / (b - a) - 1, dtype=torch.float32, device=self.raw.device)
+                for c, a, b in zip(voxel_centres(lo, hi, shape, "cpu"), self.lo, self.hi, strict=True)]
+        where = torch.stack(torch.meshgrid(*axes, indexing="ij")[::-1], -1)[None]  # grid_sample's (z, y, x) order
+
         def up(x: torch.Tensor) -> torch.Tensor:
             if not x.numel():  # no spherical harmonics
                 return x.detach().new_zeros((*x.shape[:-3], *shape))
-            return resampled(x.detach(), shape).contiguous()
+            if box is None:
+                return resampled(x.detach(), shape).contiguous()
+            lead = x.shape[:-3]
+            flat = x.detach().reshape(1, -1, *x.shape[-3:]).float()
+            out = F.grid_sample(flat, where, mode="bilinear", padding_mode="border", align_corners=False)
+            return out.reshape(*lead, *shape).to(x.dtype).contiguous()
 
         with torch.no_grad():  # the coarse copies summed in, then new ones at the new size
             raw, color = self.raw_pyramid(self.raw), self.color_pyramid(self.color_logit)
@@ -415,21 +477,59 @@ class _GridModel:
         self.keep = up(self.keep.float()) > 0
         self.raw_pyramid = Pyramid(self.raw, self.levels, 3)
         self.color_pyramid = Pyramid(self.color_logit, self.levels, 3)
+        self.lo, self.hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        self.centre, self.extent = (self.lo + self.hi) / 2, float(np.max(self.hi - self.lo))
 
-    def render_rays(self, origins, directions, near, backend, target: torch.Tensor | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(N, 3) RGB of the rays over the background, (N,) their opacity and, given the rays' ``target`` colours
-        (N, 3), (N,) their per-sample colour loss (:func:`composited_sample_color`); differentiable in every
-        parameter."""
+    def surface_box(self, origins: torch.Tensor, directions: torch.Tensor, backend, margin: int = 1
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi): the box of the points of largest rendering weight along the rays (N, 3) that end on a surface
+        (their largest sample weight at least :data:`SURFACE_WEIGHT`: a fog spread along the ray weighs each sample
+        little), padded by ``margin`` voxels within the current box; the current box when fewer than a hundred rays
+        end so."""
+        with torch.no_grad():
+            march = nk.grid_march(self.density(), self.lo, self.hi, origins, directions, 0.0, math.inf, self.step,
+                                  occupancy=self.occupancy, backend=backend)
+        ends = (march.max_weight >= SURFACE_WEIGHT) & torch.isfinite(march.max_weight_depth)
+        if int(ends.sum()) < 100:
+            return self.lo, self.hi
+        points = (origins[ends] + march.max_weight_depth[ends, None] * directions[ends]).double().cpu().numpy()
+        edge = (self.hi - self.lo) / np.array(self.shape)
+        return np.maximum(points.min(0) - margin * edge, self.lo), np.minimum(points.max(0) + margin * edge, self.hi)
+
+    def positions(self) -> torch.Tensor:
+        """(4, X, Y, Z): each voxel centre's position relative to the box's centre in units of its longest edge, and
+        its squared norm (the channels :func:`composited_depth_spread` composites); made once per level."""
+        if self._positions is None or tuple(self._positions.shape[1:]) != self.shape:
+            axes = voxel_centres(self.lo, self.hi, self.shape, self.raw.device)
+            p = torch.stack(torch.meshgrid(*[(x - c) / self.extent for x, c in zip(axes, self.centre, strict=True)],
+                                           indexing="ij"))
+            self._positions = torch.cat([p, p.square().sum(0, keepdim=True)]).contiguous()
+        return self._positions
+
+    def render_rays(self, origins, directions, near, backend, target: torch.Tensor | None = None,
+                    spread: bool = False) -> _Rendered:
+        """The rays' colour over the background and opacity; given their ``target`` colours (N, 3) also their
+        per-sample colour loss (:func:`composited_sample_color`), with ``spread`` their weight's spread along them
+        (:func:`composited_depth_spread`, in units of the box's longest edge); differentiable in every parameter."""
         color = self.color()
-        if target is not None:  # one more channel: the squared norm of each voxel's base colour
-            color = torch.cat([color, color[:3].square().sum(0, keepdim=True)])
-        image, opacity = nk.grid_composite(self.density(), color, self.lo, self.hi, origins, directions, near,
-                                           math.inf, self.step, occupancy=self.occupancy, backend=backend)
-        spread = None
-        if target is not None:  # the extra channel makes the loss and leaves the colour
-            spread, image = composited_sample_color(image[:3], image[-1], opacity, target), image[:-1]
-        return view_colour(image, directions).T + (1 - opacity)[:, None] * self.background(), opacity, spread
+        extra = []  # channels composited beside the colour, peeled off after it
+        if target is not None:  # the squared norm of each voxel's base colour
+            extra.append(color[:3].square().sum(0, keepdim=True))
+        if spread:
+            extra.append(self.positions())
+        image, opacity = nk.grid_composite(self.density(), torch.cat([color, *extra]) if extra else color, self.lo,
+                                           self.hi, origins, directions, near, math.inf, self.step,
+                                           occupancy=self.occupancy, backend=backend)
+        sample_color = depth_spread = None
+        if spread:
+            position, image = image[-4:], image[:-4]
+            o = (origins - torch.as_tensor(self.centre, dtype=origins.dtype, device=origins.device)) / self.extent
+            depth_spread = composited_depth_spread(position[:3], position[3], opacity, o, directions)
+        if target is not None:
+            sample_color = composited_sample_color(image[:3], image[-1], opacity, target)
+            image = image[:-1]
+        rgb = view_colour(image, directions).T + (1 - opacity)[:, None] * self.background()
+        return _Rendered(rgb, opacity, sample_color, depth_spread)
 
     @torch.no_grad()
     def grid(self, camera: Camera, prune: float = 0.0) -> Grid:
@@ -465,6 +565,13 @@ class _Rays:
         directions = (self.world_from_pixel[view] @ uv1[:, :, None])[:, :, 0]
         near = torch.rand(n, generator=self.generator, device=self.device) * jitter
         return self.centres[view], directions.contiguous(), near, self.images[index]
+
+    def every(self, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """About ``count`` rays evenly spread over every pixel of every photo: origins (n, 3), directions (n, 3)."""
+        index = torch.arange(0, self.images.shape[0], max(1, self.images.shape[0] // count), device=self.device)
+        view, pixel = index // (self.h * self.w), index % (self.h * self.w)
+        uv1 = torch.stack([pixel % self.w, pixel // self.w, torch.ones_like(pixel)], 1).float()
+        return self.centres[view], (self.world_from_pixel[view] @ uv1[:, :, None])[:, :, 0].contiguous()
 
 
 # ----------------------------------------------------------------------------- the fit
@@ -527,18 +634,20 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
         if progress >= 1:
             break
         while level < len(fractions) and progress >= fractions[level]:
-            level = _next_level(model, shapes, level, train_cams, config, device)
+            level = _next_level(model, shapes, level, train_cams, config, device, rays)
             opt = _optimizer(model, config, device)
         for group, lr in zip(opt.param_groups, _rates(config), strict=True):
             group["lr"] = lr * decay ** progress
         origins, directions, near, target = rays.draw(n_rays, model.step if config.jitter else 0.0)
-        rgb, opacity, spread = model.render_rays(origins, directions, near, config.backend,
-                                                 target if config.sample_color else None)
-        loss = F.mse_loss(rgb, target)
-        if spread is not None:
-            loss = loss + config.sample_color * spread.mean()
+        rendered = model.render_rays(origins, directions, near, config.backend,
+                                     target if config.sample_color else None, spread=config.depth_spread > 0)
+        loss = F.mse_loss(rendered.rgb, target)
+        if rendered.sample_color is not None:
+            loss = loss + config.sample_color * rendered.sample_color.mean()
+        if rendered.depth_spread is not None:
+            loss = loss + config.depth_spread * rendered.depth_spread.mean()
         if config.opacity_entropy:
-            loss = loss + config.opacity_entropy * binary_entropy(opacity)
+            loss = loss + config.opacity_entropy * binary_entropy(rendered.opacity)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         add_total_variation_grad(model.raw, config.tv_density)
@@ -559,7 +668,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
             t_eval += time.perf_counter() - t
     bar.close()
     while level < len(fractions):  # the budget ran out early: the result still has the final resolution
-        level = _next_level(model, shapes, level, train_cams, config, device)
+        level = _next_level(model, shapes, level, train_cams, config, device, rays)
     synchronize(device)
     timings["optimise"] = time.perf_counter() - t_opt
 
@@ -572,7 +681,8 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
     timings["score"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     info: dict[str, Any] = dict(
-        reference=scene.names[ref], holdout=[scene.names[i] for i in held], box=[lo.tolist(), hi.tolist()],
+        reference=scene.names[ref], holdout=[scene.names[i] for i in held], start_box=[lo.tolist(), hi.tolist()],
+        box=[model.lo.tolist(), model.hi.tolist()],
         shape=list(grid.shape), levels=[list(s) for s in shapes], steps=step, time_limit=config.time_limit,
         optimise_seconds=spent, rays_per_step=n_rays, train_views=len(train),
         train_scored=[scene.names[i] for i in scored], kept=float((grid.density > 0).float().mean()),
@@ -595,10 +705,17 @@ def _optimizer(model: _GridModel, config: GridFitConfig, device: torch.device) -
 
 
 def _next_level(model: _GridModel, shapes, level: int, cameras: list[Camera], config: GridFitConfig,
-                device: torch.device) -> int:
-    """Up-sample the model to the next level's shape and prune it there; the next level's index."""
+                device: torch.device, rays: _Rays) -> int:
+    """Up-sample the model to the next level's shape and prune it there; the next level's index. Leaving the
+    coarsest level, the box shrinks to the surfaces it renders (``config.tighten_box``) and ``shapes`` of the finer
+    levels are made again for that box (in place)."""
+    box = None
+    if level == 0 and config.tighten_box:
+        box = model.surface_box(*rays.every(SURFACE_BOX_RAYS), config.backend)
+        final = config.final_resolution()
+        shapes[1:] = [grid_shape(*box, max(2, final >> (len(shapes) - 1 - k))) for k in range(1, len(shapes))]
     level += 1
-    model.upsample(shapes[level])
+    model.upsample(shapes[level], box)
     model.prune(seen_voxels(cameras, model.lo, model.hi, shapes[level], config.min_views, device), config.prune_below)
     return level
 
@@ -617,5 +734,5 @@ def grid_options() -> list[str]:
 
 
 __all__ = ["GridFitConfig", "add_total_variation_grad", "binary_entropy", "border_colour", "camera_box",
-           "composited_sample_color", "empty_below", "fit_box", "fit_grid", "grid_options", "grid_shape", "parse_box",
-           "seen_voxels", "total_variation", "upsample_fractions"]
+           "composited_depth_spread", "composited_sample_color", "empty_below", "fit_box", "fit_grid", "grid_options",
+           "grid_shape", "parse_box", "seen_voxels", "total_variation", "upsample_fractions"]

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+import nvos.fit_grid as fit_grid_module
 import nvos_kernels as nk
 from nvos.camera import Camera, look_at
 from nvos.cli import main
@@ -25,6 +26,7 @@ from nvos.fit_grid import (
     binary_entropy,
     border_colour,
     camera_box,
+    composited_depth_spread,
     composited_sample_color,
     empty_below,
     fit_box,
@@ -253,6 +255,109 @@ def test_composited_sample_color_is_the_weighted_spread_of_the_samples_colours()
     want = opacity * (colour[:, 0, 0, 0] - target).square().mean(1)
     assert torch.allclose(composited_sample_color(image[:3], image[3], opacity, target), want, atol=1e-6)
     assert float(composited_sample_color(image[:3], image[3], opacity, colour[:, 0, 0, 0].expand(2, 3)).max()) < 1e-6
+
+
+def test_composited_depth_spread_is_the_weighted_variance_of_the_samples_depths():
+    """``Σ_k w_k (t_k − t̄)²`` from the composited positions, against the samples' own depths and weights (the
+    torch twin's march), in a box off the origin, for rays that cross it at an angle."""
+    from nvos_kernels._torch.grid import march_samples
+
+    lo, hi = (-0.5, 0.2, 1.0), (1.5, 1.0, 2.2)
+    density = torch.rand(32, 16, 24, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 4
+    axes = [lo[a] + (torch.arange(n, dtype=torch.float64) + 0.5) * (hi[a] - lo[a]) / n
+            for a, n in enumerate(density.shape)]
+    p = torch.stack(torch.meshgrid(*axes, indexing="ij"))
+    values = torch.cat([p, p.square().sum(0, keepdim=True)])
+    origins = torch.tensor([[-1.0, 0.5, 1.4], [0.4, -0.6, 1.3], [0.6, 0.6, 0.0]], dtype=torch.float64)
+    directions = torch.nn.functional.normalize(torch.tensor([[1.0, 0.1, 0.2], [0.1, 1.0, 0.3], [0.0, 0.05, 1.0]],
+                                                            dtype=torch.float64), dim=1)
+    step = 0.01
+    image, opacity = nk.grid_composite(density, values, lo, hi, origins, directions, 0.0, math.inf, step,
+                                       backend="torch")
+    got = composited_depth_spread(image[:3], image[3], opacity, origins, directions)
+    t, alpha = march_samples(density, lo, hi, origins, directions, torch.zeros(3, dtype=torch.float64),
+                             torch.full((3,), math.inf, dtype=torch.float64), step, None)[:2]
+    w = alpha * torch.cumprod(torch.cat([torch.ones(3, 1, dtype=torch.float64), 1 - alpha[:, :-1]], 1), 1)
+    mean = (w * t).sum(1) / w.sum(1)
+    want = (w * (t - mean[:, None]).square()).sum(1)
+    assert (opacity > 0.5).all() and (want > 1e-3).all()
+    # |p|² interpolated between voxel centres lies above the sample's by at most a quarter of the squared diagonal
+    diagonal = sum(((b - a) / n) ** 2 for a, b, n in zip(lo, hi, density.shape, strict=True))
+    assert (got - want).abs().max() <= float(opacity.max()) * diagonal / 4 and ((got - want).abs() < 0.05 * want).all()
+    one = torch.zeros_like(density)
+    one[16, 8, 12] = 1e3  # the weight in one voxel: no spread
+    image, opacity = nk.grid_composite(one, values, lo, hi, origins[:1], directions[:1], 0.0, math.inf, step,
+                                       backend="torch")
+    assert float(composited_depth_spread(image[:3], image[3], opacity, origins[:1], directions[:1])) < 1e-4
+
+
+def test_depth_spread_renders_better_with_less_fog():
+    """The weight's spread along the rays (``depth_spread`` 1) on the ``orbit`` preset's tiny photos (48×36, 23
+    training views; 48 voxels along the box, 600 steps of 1,024 rays): measured held out 19.75 -> 22.43 dB, fog share
+    0.370 -> 0.305 (fit seed 1: 20.48 -> 22.40, 0.378 -> 0.302); DTU scan 24 at 100×75, 800 steps: 21.9 -> 22.6 dB."""
+    from nvos.synthetic import make_scene
+
+    scene = make_scene("orbit", "tiny")
+    name = scene.names[scene.test]
+    settings = dict(resolution=48, steps=600, rays_per_step=1024, time_limit=0, eval_every=0, progress=False)
+    plain = fit_grid(scene, None, GridFitConfig(**settings))
+    spread = fit_grid(scene, None, GridFitConfig(**settings, depth_spread=1.0))
+    assert spread.heldout_psnr[name] > plain.heldout_psnr[name] + 1.0, (plain.heldout_psnr, spread.heldout_psnr)
+    assert spread.heldout_fog[name] < plain.heldout_fog[name] - 0.03, (plain.heldout_fog, spread.heldout_fog)
+
+
+def _model_in(lo: float, hi: float, n: int) -> fit_grid_module._GridModel:
+    return fit_grid_module._GridModel((n, n, n), np.full(3, lo), np.full(3, hi), (hi - lo) / n, 0.0, "softplus",
+                                      BACKGROUND, torch.device("cpu"))
+
+
+def test_upsampling_onto_a_sub_box_keeps_the_field_where_it_was():
+    """The coarsest level's parameters resampled onto a smaller box: a field linear in world position is the same
+    at the new voxel centres (trilinear sampling keeps it exactly), the box and sample spacing are the new ones."""
+    model = _model_in(-2.0, 2.0, 8)
+    centres = fit_grid_module.voxel_centres(model.lo, model.hi, model.shape, "cpu")
+    x, y, z = torch.meshgrid(*centres, indexing="ij")
+    with torch.no_grad():
+        model.raw.copy_(0.5 * x - 0.25 * y + z)
+        model.color_logit.copy_(torch.stack([x, y, z]))
+    box = (np.array([-1.0, -0.5, 0.0]), np.array([1.0, 1.5, 1.0]))
+    model.upsample((10, 10, 5), box)
+    assert model.shape == (10, 10, 5) and np.allclose(model.lo, box[0]) and np.allclose(model.hi, box[1])
+    x, y, z = torch.meshgrid(*fit_grid_module.voxel_centres(*box, (10, 10, 5), "cpu"), indexing="ij")
+    assert torch.allclose(model.raw, 0.5 * x - 0.25 * y + z, atol=1e-5)
+    assert torch.allclose(model.color_logit, torch.stack([x, y, z]), atol=1e-5)
+    assert model.keep.all() and model.step == pytest.approx(0.5 * 0.2)
+
+
+def test_surface_box_bounds_the_surfaces_the_rays_end_on():
+    """A solid cube [-0.5, 0.5]³ in a box [-2, 2]³ seen from six sides: the box of the points of largest weight is
+    the cube padded by a voxel; rays through fog alone (each sample weighing little) leave the box as it was."""
+    model = _model_in(-2.0, 2.0, 16)
+    centres = fit_grid_module.voxel_centres(model.lo, model.hi, model.shape, "cpu")
+    inside = torch.stack(torch.meshgrid(*centres, indexing="ij")).abs().amax(0) < 0.5
+    with torch.no_grad():
+        model.raw.copy_(torch.where(inside, 60.0, -30.0))
+    steps = torch.linspace(-0.4, 0.4, 9)
+    across = torch.stack(torch.meshgrid(steps, steps, indexing="ij"), -1).reshape(-1, 2)
+    origins, directions = [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            o = torch.zeros(len(across), 3)
+            o[:, [a for a in range(3) if a != axis]] = across
+            o[:, axis] = -3.0 * sign
+            d = torch.zeros(len(across), 3)
+            d[:, axis] = sign
+            origins.append(o)
+            directions.append(d)
+    origins, directions = torch.cat(origins), torch.cat(directions)
+    lo, hi = model.surface_box(origins, directions, "torch")
+    edge = 0.25
+    assert (lo >= -0.5 - 1.5 * edge).all() and (lo <= -0.5 + 0.5 * edge).all(), lo
+    assert (hi <= 0.5 + 1.5 * edge).all() and (hi >= 0.5 - 0.5 * edge).all(), hi
+    with torch.no_grad():
+        model.raw.fill_(-4.0)  # a faint fog everywhere: no sample weighs SURFACE_WEIGHT
+    lo, hi = model.surface_box(origins, directions, "torch")
+    assert np.array_equal(lo, model.lo) and np.array_equal(hi, model.hi)
 
 
 def test_composited_sample_color_renders_better_with_less_fog(ball, fitted):
