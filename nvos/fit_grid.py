@@ -46,7 +46,10 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    cameras see (their centres project outside those images; dilated by one voxel) and voxels
    whose one-voxel opacity ``1 − exp(−σ u)`` is below ``prune_below`` are set empty for good
    (``keep``); :func:`nvos_kernels.grid_occupancy` of ``keep`` skips the empty blocks in the
-   march. The saved grid is pruned once more at the end.
+   march. The saved grid is pruned once more at the end; a fit that leaves it empty (a budget
+   too short for anything to form: on ``orbit``'s tiny photos 300–400 steps end with every voxel
+   below ``prune_below``, the photos explained by the background colour) is an error, not an
+   empty volume.
 
 Budget: ``steps`` and ``time_limit`` as :class:`nvos.fit.FitConfig`'s (``-1``: by device,
 :func:`nvos.fit.resolve_budget`); the time spent scoring at evaluation points is not counted.
@@ -674,6 +677,10 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
 
     t = time.perf_counter()
     grid = model.grid(scene.cameras[ref], config.prune_below)
+    if not bool((grid.density > 0).any()):
+        raise ValueError(f"the fitted grid is empty after {step} steps: no voxel reached an opacity of "
+                         f"{config.prune_below} over one voxel; fit longer (--steps, --time-limit) or lower "
+                         "--prune-below")
     heldout, heldout_ssim, heldout_fog = score_views(grid, scene, held, backend=config.backend)
     scored = [train[int(k)] for k in np.unique(np.linspace(0, len(train) - 1, min(TRAIN_SCORE_VIEWS, len(train))
                                                            ).round().astype(int))]

@@ -306,6 +306,16 @@ def test_depth_spread_renders_better_with_less_fog():
     assert spread.heldout_fog[name] < plain.heldout_fog[name] - 0.03, (plain.heldout_fog, spread.heldout_fog)
 
 
+def test_a_fit_that_forms_nothing_is_an_error_not_an_empty_grid():
+    """``orbit``'s tiny photos in 300 steps at 48 voxels: the photos explained by the background colour, every voxel
+    below ``prune_below`` — the fit says so instead of returning a grid that renders nothing."""
+    from nvos.synthetic import make_scene
+
+    with pytest.raises(ValueError, match="the fitted grid is empty after 300 steps.*fit longer"):
+        fit_grid(make_scene("orbit", "tiny"), None, GridFitConfig(resolution=48, steps=300, time_limit=0,
+                                                                  eval_every=0, progress=False))
+
+
 def _model_in(lo: float, hi: float, n: int) -> fit_grid_module._GridModel:
     return fit_grid_module._GridModel((n, n, n), np.full(3, lo), np.full(3, hi), (hi - lo) / n, 0.0, "softplus",
                                       BACKGROUND, torch.device("cpu"))
