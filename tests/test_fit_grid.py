@@ -306,6 +306,31 @@ def test_depth_spread_renders_better_with_less_fog():
     assert spread.heldout_fog[name] < plain.heldout_fog[name] - 0.03, (plain.heldout_fog, spread.heldout_fog)
 
 
+@pytest.mark.parametrize("sh_degree", [0, 1])
+def test_the_extra_channels_leave_the_rays_colour_as_it_is(sh_degree):
+    """Rendering the training rays with the per-sample colour loss, the depth spread, both or neither: the same
+    colour and opacity (the extra channels are peeled off in the order they were added), each loss where asked."""
+    model = fit_grid_module._GridModel((8, 8, 8), np.full(3, -1.0), np.full(3, 1.0), 0.25, 0.0, "softplus",
+                                       BACKGROUND, torch.device("cpu"), sh_degree)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        model.raw.copy_(torch.randn(model.raw.shape, generator=g))
+        model.color_logit.copy_(torch.randn(model.color_logit.shape, generator=g))
+        model.sh.copy_(0.1 * torch.randn(model.sh.shape, generator=g))
+    origins = torch.tensor([[-2.0, 0.1, 0.2], [0.3, -2.0, -0.1], [0.0, 0.2, 2.0]])
+    directions = torch.nn.functional.normalize(torch.tensor([[1.0, 0.05, 0.1], [0.1, 1.0, 0.0], [0.0, -0.1, -1.0]]),
+                                               dim=1)
+    target = torch.rand(3, 3, generator=g)
+    plain = model.render_rays(origins, directions, 0.0, "torch")
+    assert plain.sample_color is None and plain.depth_spread is None
+    for target_, spread in ((target, False), (None, True), (target, True)):
+        got = model.render_rays(origins, directions, 0.0, "torch", target_, spread)
+        assert torch.allclose(got.rgb, plain.rgb, atol=1e-6) and torch.allclose(got.opacity, plain.opacity)
+        assert (got.sample_color is not None) == (target_ is not None) and (got.depth_spread is not None) == spread
+        if spread:
+            assert (got.depth_spread > 0).all()
+
+
 def test_a_fit_that_forms_nothing_is_an_error_not_an_empty_grid():
     """``orbit``'s tiny photos in 300 steps at 48 voxels: the photos explained by the background colour, every voxel
     below ``prune_below`` — the fit says so instead of returning a grid that renders nothing."""
