@@ -24,7 +24,9 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    no host round trip a step), composited with jittered sample offsets, over the background;
    loss = mean squared error + ``opacity_entropy ·`` the rays' opacity entropy
    (:func:`binary_entropy`, DVGO's ``weight_entropy_last``: a ray ends in the box or shows the
-   background, not a fog blended with it) + ``sample_color ·`` the rays' per-sample colour loss
+   background, not a fog blended with it; once ``entropy_from`` of the budget is spent: from the start
+   it can drive a short fit's nearly transparent start to transparent everywhere before anything
+   forms) + ``sample_color ·`` the rays' per-sample colour loss
    (:func:`composited_sample_color`, DVGO's ``weight_rgbper``: each sample's colour against the pixel's, by weight)
    + ``depth_spread ·`` the spread of the rays' weight along them (:func:`composited_depth_spread`: the
    weighted variance of the samples' depths, a squared form of mip-NeRF 360's distortion prior)
@@ -130,6 +132,9 @@ class GridFitConfig(FitBudget):
     tv_color: float = option(1e-6, "weight of the total-variation prior on the colour logits (as --tv-density)")
     opacity_entropy: float = option(0.01, "weight of the binary entropy of each ray's opacity (DVGO's "
                                           "weight_entropy_last): rays either end in the box or show the background")
+    entropy_from: float = option(0.0, "the share of the budget after which the opacity entropy applies (0: from "
+                                      "the start; it pushes the nearly transparent start towards transparent before "
+                                      "anything forms)")
     sample_color: float = option(0.0, "weight of the per-sample colour loss (DVGO's weight_rgbper) on every "
                                       "training ray: each sample's colour against the pixel's, by its rendering "
                                       "weight, so that a ray's colour comes from one surface, not a blend along it")
@@ -172,6 +177,8 @@ class GridFitConfig(FitBudget):
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if not 0 < self.init_opacity < 1:
             raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+        if not 0 <= self.entropy_from < 1:
+            raise ValueError(f"entropy_from must be in [0, 1), got {self.entropy_from}")
         if not 0 <= self.prune_below < 1:
             raise ValueError(f"prune_below must be in [0, 1), got {self.prune_below}")
         if self.sh_degree not in (0, 1, 2):
@@ -649,7 +656,7 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
             loss = loss + config.sample_color * rendered.sample_color.mean()
         if rendered.depth_spread is not None:
             loss = loss + config.depth_spread * rendered.depth_spread.mean()
-        if config.opacity_entropy:
+        if config.opacity_entropy and progress >= config.entropy_from:
             loss = loss + config.opacity_entropy * binary_entropy(rendered.opacity)
         opt.zero_grad(set_to_none=True)
         loss.backward()

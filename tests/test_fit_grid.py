@@ -333,12 +333,17 @@ def test_the_extra_channels_leave_the_rays_colour_as_it_is(sh_degree):
 
 def test_a_fit_that_forms_nothing_is_an_error_not_an_empty_grid():
     """``orbit``'s tiny photos in 300 steps at 48 voxels: the photos explained by the background colour, every voxel
-    below ``prune_below`` — the fit says so instead of returning a grid that renders nothing."""
+    below ``prune_below`` — the fit says so instead of returning a grid that renders nothing; with the opacity
+    entropy held back until the first up-sampling it forms."""
     from nvos.synthetic import make_scene
 
+    scene = make_scene("orbit", "tiny")
+    settings = dict(resolution=48, steps=300, time_limit=0, eval_every=0, progress=False)
     with pytest.raises(ValueError, match="the fitted grid is empty after 300 steps.*fit longer"):
-        fit_grid(make_scene("orbit", "tiny"), None, GridFitConfig(resolution=48, steps=300, time_limit=0,
-                                                                  eval_every=0, progress=False))
+        fit_grid(scene, None, GridFitConfig(**settings))
+    # the entropy prior from the first up-sampling on: the same fit forms (measured 30.2 dB held out)
+    late = fit_grid(scene, None, GridFitConfig(**settings, entropy_from=0.1))
+    assert late.heldout_psnr[scene.names[scene.test]] > 25.0, late.heldout_psnr
 
 
 def _model_in(lo: float, hi: float, n: int) -> fit_grid_module._GridModel:
@@ -407,6 +412,7 @@ def test_composited_sample_color_renders_better_with_less_fog(ball, fitted):
 
 @pytest.mark.parametrize("change, message", [
     (dict(pyramid=9), "pyramid must be in"),
+    (dict(entropy_from=1.0), "entropy_from must be in"),
     (dict(box="1,0,0,0,1,1"), "box needs x0 < x1"),
     (dict(box="0,0,0,1,1"), "box must be six numbers"),
     (dict(resolution=3), "resolution must be >= 4"),
