@@ -115,7 +115,12 @@ class FitBudget:
     progress: bool = option(True, "show a progress bar")
 
     def check_budget(self) -> None:
-        """Raise ``ValueError`` for a negative step count or time limit (-1: by device)."""
+        """Raise ``ValueError`` for a setting of an integer field that is not an integer (``seed=1.0`` failed deep
+        inside torch), a negative step count or time limit (-1: by device)."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in ("int", int) and (isinstance(value, bool) or not isinstance(value, int)):
+                raise ValueError(f"{f.name} must be an integer, got {value!r}")
         if self.steps < 0 or (self.time_limit < 0 and self.time_limit != AUTO):
             raise ValueError(f"steps and time_limit must be >= 0 (time_limit -1: by device), got {self.steps}, "
                              f"{self.time_limit}")

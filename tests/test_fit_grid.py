@@ -413,6 +413,7 @@ def test_composited_sample_color_renders_better_with_less_fog(ball, fitted):
 @pytest.mark.parametrize("change, message", [
     (dict(pyramid=9), "pyramid must be in"),
     (dict(entropy_from=1.0), "entropy_from must be in"),
+    (dict(seed=1.0), "seed must be an integer"),
     (dict(box="1,0,0,0,1,1"), "box needs x0 < x1"),
     (dict(box="0,0,0,1,1"), "box must be six numbers"),
     (dict(resolution=3), "resolution must be >= 4"),
