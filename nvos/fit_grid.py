@@ -420,12 +420,20 @@ class _GridModel:
         self.background_logit = torch.logit(start).requires_grad_()
         self.keep = torch.ones(shape, dtype=torch.bool, device=device)
         self.occupancy: nk.GridOccupancy | None = None
-        self.centre, self.extent = (np.asarray(lo) + np.asarray(hi)) / 2, float(np.max(np.asarray(hi) - lo))
-        self._positions: torch.Tensor | None = None
+        self._positions: torch.Tensor | None = None  # made by positions(), dropped when the grid changes
 
     @property
     def shape(self) -> tuple[int, int, int]:
         return tuple(self.raw.shape)  # type: ignore[return-value]
+
+    @property
+    def centre(self) -> np.ndarray:
+        return (np.asarray(self.lo) + np.asarray(self.hi)) / 2
+
+    @property
+    def extent(self) -> float:
+        """The box's longest edge."""
+        return float(np.max(np.asarray(self.hi) - np.asarray(self.lo)))
 
     @property
     def step(self) -> float:
@@ -464,10 +472,10 @@ class _GridModel:
         ``align_corners=False``), onto the sub-box ``box`` (lo, hi) of the current one when given; a fine voxel is
         kept where any coarse voxel it interpolates is. Densities stay as they are: ``unit`` does not change."""
         lo, hi = box if box is not None else (self.lo, self.hi)
-        # each new voxel centre in the current box's normalised coordinates (-1, 1: its outer faces), per axis
-        axes = [torch.tensor(2 * (c.cpu().numpy() - a) / (b - a) - 1, dtype=torch.float32, device=self.raw.device)
-                for c, a, b in zip(voxel_centres(lo, hi, shape, "cpu"), self.lo, self.hi, strict=True)]
-        where = torch.stack(torch.meshgrid(*axes, indexing="ij")[::-1], -1)[None]  # grid_sample's (z, y, x) order
+        if box is not None:  # each new voxel centre in the current box's normalised coordinates (-1, 1: its faces)
+            axes = [torch.tensor(2 * (c.numpy() - a) / (b - a) - 1, dtype=torch.float32, device=self.raw.device)
+                    for c, a, b in zip(voxel_centres(lo, hi, shape, "cpu"), self.lo, self.hi, strict=True)]
+            where = torch.stack(torch.meshgrid(*axes, indexing="ij")[::-1], -1)[None]  # grid_sample's (z, y, x)
 
         def up(x: torch.Tensor) -> torch.Tensor:
             if not x.numel():  # no spherical harmonics
@@ -488,7 +496,7 @@ class _GridModel:
         self.raw_pyramid = Pyramid(self.raw, self.levels, 3)
         self.color_pyramid = Pyramid(self.color_logit, self.levels, 3)
         self.lo, self.hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-        self.centre, self.extent = (self.lo + self.hi) / 2, float(np.max(self.hi - self.lo))
+        self._positions = None
 
     def surface_box(self, origins: torch.Tensor, directions: torch.Tensor, backend, margin: int = 1
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -509,7 +517,7 @@ class _GridModel:
     def positions(self) -> torch.Tensor:
         """(4, X, Y, Z): each voxel centre's position relative to the box's centre in units of its longest edge, and
         its squared norm (the channels :func:`composited_depth_spread` composites); made once per level."""
-        if self._positions is None or tuple(self._positions.shape[1:]) != self.shape:
+        if self._positions is None:
             axes = voxel_centres(self.lo, self.hi, self.shape, self.raw.device)
             p = torch.stack(torch.meshgrid(*[(x - c) / self.extent for x, c in zip(axes, self.centre, strict=True)],
                                            indexing="ij"))

@@ -23,6 +23,8 @@ from typing import Any
 
 import torch
 
+from ._validate import channel_groups
+
 BACKENDS = ("taichi", "warp", "torch")
 DEFAULT_BACKEND = "taichi"
 
@@ -91,8 +93,6 @@ def in_channel_groups(fn: Callable[..., tuple[torch.Tensor, torch.Tensor]], firs
     ``values``' channels small enough for the kernels' int32 indices (``_validate.channel_groups``; one call when
     they fit), the images concatenated: a channel's composite does not depend on the others, so the result and
     its gradients are those of one call."""
-    from ._validate import channel_groups
-
     groups = channel_groups("values", values)
     if len(groups) == 1:
         return fn(first, values, *rest)
