@@ -322,6 +322,14 @@ def add_total_variation_grad(x: torch.Tensor, weight: float) -> None:
         x.grad.narrow(axis, 0, n - 1).sub_(diff)
 
 
+def _stacked(groups: list[torch.Tensor]) -> torch.Tensor:
+    """(C, X, Y, Z) groups of channels joined along C, stored channels last (:func:`nvos_kernels.channels_last`)
+    whatever their own layouts; differentiable."""
+    if len(groups) == 1:
+        return nk.channels_last(groups[0])
+    return torch.cat([g.permute(1, 2, 3, 0) for g in groups], dim=3).permute(3, 0, 1, 2)
+
+
 def voxel_centres(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int], device) -> list[torch.Tensor]:
     """Each axis's voxel centres ``lo + (i + 0.5) · edge`` (float32, 1D)."""
     return [torch.tensor(lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n, dtype=torch.float32, device=device)
@@ -429,11 +437,13 @@ class _GridModel:
                  device: torch.device, sh_degree: int = 0, pyramid: int = 0):
         self.lo, self.hi, self.unit, self.shift, self.activation = lo, hi, unit, shift, activation
         self.raw = torch.zeros(shape, device=device, requires_grad=True)
-        self.color_logit = torch.zeros((3, *shape), device=device, requires_grad=True)
+        # colour parameters stored channels last (nk.channels_last): the composite reads a sample's channels together
+        self.color_logit = nk.channels_last(torch.zeros((3, *shape), device=device)).requires_grad_()
         self.levels = pyramid
         self.raw_pyramid, self.color_pyramid = Pyramid(self.raw, pyramid, 3), Pyramid(self.color_logit, pyramid, 3)
         # the spherical harmonics' coefficients after the constant one (Grid's colour channels 3:), started at 0
-        self.sh = torch.zeros((3 * ((sh_degree + 1) ** 2 - 1), *shape), device=device, requires_grad=True)
+        self.sh = nk.channels_last(torch.zeros((3 * ((sh_degree + 1) ** 2 - 1), *shape), device=device)
+                                   ).requires_grad_()
         start = torch.tensor(np.clip(background, 0.01, 0.99), dtype=torch.float32, device=device)
         self.background_logit = torch.logit(start).requires_grad_()
         self.keep = torch.ones(shape, dtype=torch.bool, device=device)
@@ -462,11 +472,11 @@ class _GridModel:
         act = F.softplus if self.activation == "softplus" else torch.exp
         return act(self.raw_pyramid(self.raw) + self.shift) / self.unit * self.keep
 
-    def color(self, view_dependent: bool = True) -> torch.Tensor:
-        """The :class:`Grid`'s colour channels: the base RGB, then the spherical harmonics' coefficients (unless not
-        ``view_dependent``: the base RGB alone)."""
+    def color(self, view_dependent: bool = True) -> list[torch.Tensor]:
+        """The :class:`Grid`'s colour channels in groups (join them with :func:`_stacked`): the base RGB, then the
+        spherical harmonics' coefficients (unless not ``view_dependent``: the base RGB alone)."""
         rgb = torch.sigmoid(self.color_pyramid(self.color_logit))
-        return torch.cat([rgb, self.sh]) if len(self.sh) and view_dependent else rgb
+        return [rgb, self.sh] if len(self.sh) and view_dependent else [rgb]
 
     def parameters(self) -> tuple[list[torch.Tensor], ...]:
         """What Adam steps, by learning rate (:func:`_rates`): raw density, colour logits (each with its coarse
@@ -509,8 +519,8 @@ class _GridModel:
         with torch.no_grad():  # the coarse copies summed in, then new ones at the new size
             raw, color = self.raw_pyramid(self.raw), self.color_pyramid(self.color_logit)
         self.raw = up(raw).requires_grad_()
-        self.color_logit = up(color).requires_grad_()
-        self.sh = up(self.sh).requires_grad_()
+        self.color_logit = nk.channels_last(up(color)).requires_grad_()
+        self.sh = nk.channels_last(up(self.sh)).requires_grad_()
         self.keep = up(self.keep.float()) > 0
         self.raw_pyramid = Pyramid(self.raw, self.levels, 3)
         self.color_pyramid = Pyramid(self.color_logit, self.levels, 3)
@@ -540,7 +550,7 @@ class _GridModel:
             axes = voxel_centres(self.lo, self.hi, self.shape, self.raw.device)
             p = torch.stack(torch.meshgrid(*[(x - c) / self.extent for x, c in zip(axes, self.centre, strict=True)],
                                            indexing="ij"))
-            self._positions = torch.cat([p, p.square().sum(0, keepdim=True)]).contiguous()
+            self._positions = nk.channels_last(torch.cat([p, p.square().sum(0, keepdim=True)]))
         return self._positions
 
     def render_rays(self, origins, directions, near, backend, target: torch.Tensor | None = None,
@@ -550,15 +560,13 @@ class _GridModel:
         (:func:`composited_depth_spread`, in units of the box's longest edge); differentiable in every parameter.
         Without ``view_dependent`` the spherical harmonics are left out (the base colour alone, as while they are
         0)."""
-        color = self.color(view_dependent)
-        extra = []  # channels composited beside the colour, peeled off after it
+        groups = self.color(view_dependent)  # then channels composited beside the colour, peeled off after it
         if target is not None:  # the squared norm of each voxel's base colour
-            extra.append(color[:3].square().sum(0, keepdim=True))
+            groups.append(groups[0].square().sum(0, keepdim=True))
         if spread:
-            extra.append(self.positions())
-        image, opacity = nk.grid_composite(self.density(), torch.cat([color, *extra]) if extra else color, self.lo,
-                                           self.hi, origins, directions, near, math.inf, self.step,
-                                           occupancy=self.occupancy, backend=backend)
+            groups.append(self.positions())
+        image, opacity = nk.grid_composite(self.density(), _stacked(groups), self.lo, self.hi, origins, directions,
+                                           near, math.inf, self.step, occupancy=self.occupancy, backend=backend)
         sample_color = depth_spread = None
         if spread:
             position, image = image[-4:], image[:-4]
@@ -576,7 +584,7 @@ class _GridModel:
         density = self.density()
         if prune > 0:
             density = torch.where(empty_below(density, self.unit, prune), 0.0, density)
-        return Grid(density.contiguous(), self.color().contiguous(), self.lo, self.hi, camera, self.step,
+        return Grid(density.contiguous(), torch.cat(self.color()).contiguous(), self.lo, self.hi, camera, self.step,
                     self.background().double().cpu().numpy())
 
 

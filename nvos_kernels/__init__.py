@@ -14,7 +14,7 @@ from . import _openmp  # noqa: F401 - first: it sets torch's OpenMP idle policy 
 from ._backend import BackendError, available_backends
 from .composite import composite
 from .distance import distance_to_seeds, edges_within, geodesic_to_seeds, reached_from_seeds
-from .grid import GridMarch, GridOccupancy, grid_composite, grid_march, grid_occupancy, grid_samples
+from .grid import GridMarch, GridOccupancy, channels_last, grid_composite, grid_march, grid_occupancy, grid_samples
 from .homography import warp_mean_var, warp_planes
 from .march import first_surface, transmittance
 from .maxflow import MaxflowResult, maxflow_grid
@@ -25,6 +25,7 @@ __all__ = [
     "GridOccupancy",
     "MaxflowResult",
     "available_backends",
+    "channels_last",
     "composite",
     "distance_to_seeds",
     "edges_within",

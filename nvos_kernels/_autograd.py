@@ -10,7 +10,8 @@ the dispatch entry point, so every backend and op treats gradients, missing outp
   ``backward(alpha, values, H, out_hw, g_image, g_opacity) -> (g_alpha, g_values)``
   (:func:`differentiable_composite`).
 - ``grid_composite``: ``forward(density, values, lo, hi, origins, directions, near, far, step,
-  occupancy) -> (image, opacity)``, backward likewise -> ``(g_density, g_values)``.
+  occupancy) -> (image, opacity)``, ``backward(*args, g_image, g_opacity, image, opacity) ->
+  (g_density, g_values)``: with ``saves_outputs`` the backward also takes the forward's outputs.
 """
 
 from __future__ import annotations
@@ -24,11 +25,14 @@ Backward = Callable[..., tuple[torch.Tensor, torch.Tensor]]
 
 
 def differentiable(backend: str, op: str, names: Sequence[str], init: Callable[[torch.device], object],
-                   forward: Forward, backward: Backward) -> tuple[type[torch.autograd.Function], Callable]:
+                   forward: Forward, backward: Backward, saves_outputs: bool = False
+                   ) -> tuple[type[torch.autograd.Function], Callable]:
     """``(Function, op)`` for a backend's op; assign both at module level.
 
     ``names`` names every argument of ``forward`` (for the error when one that is not
-    differentiable requires grad); the first two are the differentiable ones.
+    differentiable requires grad); the first two are the differentiable ones. With
+    ``saves_outputs`` the forward's outputs are kept for the backward, which takes them after the
+    output gradients (autograd then refuses an in-place change to them before the backward).
     """
     wrt = tuple(names[:2])
 
@@ -36,21 +40,23 @@ def differentiable(backend: str, op: str, names: Sequence[str], init: Callable[[
         @staticmethod
         def forward(ctx, *args):
             ctx.is_tensor = [isinstance(a, torch.Tensor) for a in args]
-            ctx.save_for_backward(*(a for a in args if isinstance(a, torch.Tensor)))
             ctx.others = [None if t else a for a, t in zip(args, ctx.is_tensor, strict=True)]
             # Kernels get detached views: frameworks that inspect .grad (Taichi) must not see autograd leaves.
             outputs = forward(*_detached(args))
             ctx.output_shapes = [o.shape for o in outputs]
+            ctx.save_for_backward(*(a for a in args if isinstance(a, torch.Tensor)),
+                                  *(outputs if saves_outputs else ()))
             return outputs
 
         @staticmethod
         def backward(ctx, *grads):
             saved = iter(ctx.saved_tensors)
             args = [next(saved) if t else a for a, t in zip(ctx.others, ctx.is_tensor, strict=True)]
+            outputs = list(saved)  # the forward's outputs with saves_outputs, else none
             like = args[0]
             grads = [like.new_zeros(s) if g is None else g.contiguous()
                      for g, s in zip(grads, ctx.output_shapes, strict=True)]
-            g_first, g_second = backward(*_detached(args), *grads)
+            g_first, g_second = backward(*_detached(args), *grads, *_detached(outputs))
             return (g_first, g_second, *([None] * (len(args) - 2)))
 
     Function.__name__ = Function.__qualname__ = f"{backend.capitalize()}{_camel(op)}Function"

@@ -24,8 +24,10 @@ def tensor(
     ndim: int,
     layout: str,
     dtypes: Sequence[torch.dtype] = FLOAT_DTYPES,
+    channels_last_ok: bool = False,
 ) -> torch.Tensor:
-    """Check ``x`` is a tensor of rank ``ndim`` and one of ``dtypes``; return it contiguous.
+    """Check ``x`` is a tensor of rank ``ndim`` and one of ``dtypes``; return it contiguous (with
+    ``channels_last_ok``, a (C, ...) tensor stored channels last, :func:`is_channels_last`, is returned as it is).
 
     ``layout`` names the axes for the error message, e.g. ``"(D, H, W)"``.
     """
@@ -36,7 +38,16 @@ def tensor(
     if x.dtype not in dtypes:
         names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
         raise ValueError(f"{name} must have dtype in ({names}), got {str(x.dtype).replace('torch.', '')}")
+    if channels_last_ok and is_channels_last(x):
+        return x
     return x.contiguous()
+
+
+def is_channels_last(x: torch.Tensor) -> bool:
+    """Whether the (C, ...) tensor ``x`` lies in memory with each element's C channels side by side: a view
+    ``v.movedim(-1, 0)`` of a contiguous (..., C) ``v`` (C > 1). Kernels that read all of a voxel's channels at
+    once then find them in the same cache lines."""
+    return x.ndim > 1 and x.shape[0] > 1 and not x.is_contiguous() and x.movedim(0, -1).is_contiguous()
 
 
 def channel_groups(name: str, values: torch.Tensor) -> list[slice]:

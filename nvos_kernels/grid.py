@@ -258,6 +258,22 @@ def grid_march(
     return GridMarch(*fn(density, lo, hi, origins, directions, near, far, step, float(gamma), occupancy))
 
 
+def channels_last(values: torch.Tensor) -> torch.Tensor:
+    """The (C, X, Y, Z) ``values`` stored channels last: a view ``v.permute(3, 0, 1, 2)`` of a contiguous
+    (X, Y, Z, C) copy ``v`` (``values`` itself when already so), the layout in which :func:`grid_composite` reads a
+    sample's channels from the same cache lines. Elementwise torch ops and Adam keep the layout, as does the
+    gradient autograd accumulates for a leaf made so.
+
+    Example:
+        >>> v = channels_last(torch.zeros(3, 4, 5, 6)); v.shape, v.stride()
+        (torch.Size([3, 4, 5, 6]), (1, 90, 18, 3))
+    """
+    values = check.tensor("values", values, ndim=4, layout="(C, X, Y, Z)", channels_last_ok=True)
+    if check.is_channels_last(values) or values.shape[0] <= 1:
+        return values
+    return values.permute(1, 2, 3, 0).contiguous().permute(3, 0, 1, 2)
+
+
 def grid_composite(
     density: torch.Tensor,
     values: torch.Tensor,
@@ -281,7 +297,10 @@ def grid_composite(
 
     Args:
         density: (X, Y, Z) non-negative density σ (world units⁻¹).
-        values: (C, X, Y, Z) per-voxel values (colour, mask, features).
+        values: (C, X, Y, Z) per-voxel values (colour, mask, features). Stored channels last (a view
+            ``v.permute(3, 0, 1, 2)`` of a contiguous (X, Y, Z, C) ``v``) they are read as they lie, and the
+            Taichi kernels read a sample's channels from the same cache lines (~2–3× faster with many channels
+            on the CPU); their gradient then comes in the same layout. Any other layout is made contiguous.
         lo, hi, origins, directions, near, far, step, occupancy: as in :func:`grid_march`.
 
     Returns:
@@ -294,7 +313,7 @@ def grid_composite(
         >>> round(opacity.item(), 4), round(image.item(), 4)  # 1 - exp(-2 · 1)
         (0.8647, 0.8647)
     """
-    values = check.tensor("values", values, ndim=4, layout="(C, X, Y, Z)")
+    values = check.tensor("values", values, ndim=4, layout="(C, X, Y, Z)", channels_last_ok=True)
     density, lo, hi, origins, directions, near, far, step, occupancy = _rays(
         density, lo, hi, origins, directions, near, far, step, occupancy
     )
@@ -361,4 +380,5 @@ def grid_samples(
     return fn(density, lo, hi, origins, directions, near, far, step, float(min_weight), occupancy)
 
 
-__all__ = ["GridMarch", "GridOccupancy", "grid_composite", "grid_march", "grid_occupancy", "grid_samples"]
+__all__ = ["GridMarch", "GridOccupancy", "channels_last", "grid_composite", "grid_march", "grid_occupancy",
+           "grid_samples"]

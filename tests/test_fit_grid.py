@@ -545,3 +545,23 @@ def test_cli_fit_flags_of_the_other_kind_are_clear_errors(tmp_path, capsys):
     assert "--resolution apply only to --volume grid" in capsys.readouterr().err
     assert main(["fit", "synthetic:easy:tiny", "--volume", "grid", "--planes", "8", "--no-progress"]) == 2
     assert "--planes apply only to --volume mpi" in capsys.readouterr().err
+
+
+def test_the_colour_parameters_and_their_gradients_stay_channels_last():
+    """The fit keeps its colour logits and harmonics channels last (``nvos_kernels.channels_last``) through a
+    step, its composited values and gradients too, and after up-sampling: the layout in which the composite
+    reads a sample's channels together."""
+    import nvos_kernels as nk
+    from nvos_kernels._validate import is_channels_last
+
+    model = fit_grid_module._GridModel((8, 8, 8), np.full(3, -1.0), np.full(3, 1.0), 0.25, 0.0, "softplus",
+                                       BACKGROUND, torch.device("cpu"), 1)
+    origins = torch.tensor([[-2.0, 0.1, 0.2], [0.3, -2.0, -0.1]])
+    directions = torch.tensor([[1.0, 0.05, 0.1], [0.1, 1.0, 0.0]])
+    for _ in range(2):
+        assert is_channels_last(model.color_logit) and is_channels_last(model.sh)
+        assert is_channels_last(fit_grid_module._stacked([*model.color(), model.positions()]))
+        model.render_rays(origins, directions, 0.0, "taichi", spread=True).rgb.sum().backward()
+        assert is_channels_last(model.color_logit.grad) and is_channels_last(model.sh.grad)
+        model.upsample((10, 9, 8))
+    assert nk.channels_last(model.sh) is model.sh

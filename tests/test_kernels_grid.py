@@ -18,7 +18,7 @@ import pytest
 import torch
 from conftest import TOL, assert_close, requires, seeded
 
-from nvos_kernels import GridOccupancy, grid_composite, grid_march, grid_occupancy, grid_samples
+from nvos_kernels import GridOccupancy, channels_last, grid_composite, grid_march, grid_occupancy, grid_samples
 from nvos_kernels._torch.grid import march_samples
 from nvos_kernels._torch.march import exclusive_transmittance
 
@@ -372,12 +372,45 @@ def test_gradients_match_twin_autograd(backend, case, dtype):
             assert_close(a, b)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", ["random", "random-occupancy", "inside", "axis-aligned"])
+def test_channels_last_values_composite_and_differentiate_alike(backend, case, dtype):
+    """Values stored channels last give the contiguous values' image, opacity and gradients, the values'
+    gradient in their layout."""
+    density, values, origins, directions, near, far, occupancy = make_case(case, dtype)
+    values = torch.cat([values, values.flip(0) * 0.5, -values])  # several channels
+    last = channels_last(values)
+    assert last.stride()[0] == 1 and torch.equal(last, values) and channels_last(last) is last
+    g = seeded(7)
+    g_image = torch.randn((values.shape[0], origins.shape[0]), generator=g, dtype=torch.float64).to(dtype)
+    g_opacity = torch.randn(origins.shape[0], generator=g, dtype=torch.float64).to(dtype)
+    want = grid_composite(density, values, LO, HI, origins, directions, near, far, STEP, occupancy=occupancy,
+                          backend=backend)
+    got = grid_composite(density, last, LO, HI, origins, directions, near, far, STEP, occupancy=occupancy,
+                         backend=backend)
+    want_grads = grads(backend, density, values, origins, directions, near, far, occupancy, g_image, g_opacity)
+    got_grads = grads(backend, density, last, origins, directions, near, far, occupancy, g_image, g_opacity)
+    assert got_grads[1].stride() == last.stride()
+    for a, b in zip((*got, *got_grads), (*want, *want_grads), strict=True):
+        assert_close(a, b)
+
+
+def test_channels_last_leaves_one_channel_and_refuses_other_shapes():
+    one = torch.rand(1, 2, 3, 4)
+    assert channels_last(one) is one
+    with pytest.raises(ValueError, match=r"values must be \(C, X, Y, Z\)"):
+        channels_last(torch.rand(2, 3, 4))
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels-last"])
 @pytest.mark.parametrize("occupied", [False, True], ids=["dense", "with-occupancy"])
-def test_gradcheck(backend, occupied):
+def test_gradcheck(backend, occupied, layout):
     g = seeded(3)
     density = 2 * torch.rand(4, 3, 5, generator=g, dtype=torch.float64)
     density[:, :, :2] = 0  # an empty block along z
     values = torch.rand(2, 4, 3, 5, generator=g, dtype=torch.float64) * 2 - 1
+    if layout == "channels-last":
+        values = channels_last(values)
     origins, directions, near, far = make_rays(6, g, kind="inside")
     occupancy = grid_occupancy(density, 0.0, 2) if occupied else None
 

@@ -12,11 +12,13 @@ Backward of the composite (behind the module-level :class:`GridCompositeFunction
     ∂L/∂σ_k = step · (T_{k+1} gv_k − R_k),   R_k = Σ_{m>k} w_m gv_m,   ∂L/∂v_c(x_k) = w_k g_image[c],
 
 scattered to the sample's eight trilinear taps with atomic adds. One thread per ray walks its
-samples twice: once for the total ``Σ_k w_k gv_k``, then again subtracting the running prefix,
-``R_k = total − Σ_{m<=k} w_m gv_m`` (no per-sample scratch, no division by ``1 − α``; the two
-walks add the same terms in the same order, so ``R`` ends at 0). Both walks stop where the
-forward does: what lies behind contributes ``< T_STOP`` to any gradient (in density form an
-opaque sample's gradient carries its own ``T_{k+1}``).
+samples once, subtracting the running prefix from the total: ``R_k = total − Σ_{m<=k} w_m gv_m``
+with ``total = Σ_k w_k gv_k = g_opacity · opacity + Σ_c g_image[c] · image[c]`` taken from the
+forward's outputs (no per-sample scratch, no division by ``1 − α``, no second walk; ``R`` ends at 0
+up to rounding). The walk stops where the forward does: what lies behind contributes ``< T_STOP``
+to any gradient (in density form an opaque sample's gradient carries its own ``T_{k+1}``).
+Values stored channels last (:func:`nvos_kernels._validate.is_channels_last`) are read and their
+gradient written as (X, Y, Z, C) arrays: a sample's channels share cache lines.
 
 ``grid_samples`` (the composite's sparse entries) is one kernel compiled twice: pass 1 walks each
 ray and counts its taps of ``w_k · b > min_weight``, pass 2 walks it again and writes them from the
@@ -29,6 +31,7 @@ import taichi as ti
 import torch
 
 from .. import _autograd
+from .. import _validate as check
 from .._torch.grid import COMPOSITE_ARGS, MAX_SAMPLES, cell_scale, counted_entries
 from . import common
 from .common import T_STOP
@@ -91,25 +94,32 @@ def _kernels(dt):
         return index, weight, inside
 
     @ti.func
-    def trilerp(grid: ti.template(), c, index, weight):
-        """``grid[c]`` of a (C, X, Y, Z) array at the taps, in the twin's tap order."""
+    def trilerp(grid: ti.template(), c, index, weight, last: ti.template() = False):
+        """``grid[c]`` of a (C, X, Y, Z) array (``last``: of an (X, Y, Z, C) one) at the taps, in the twin's tap
+        order."""
         s = ti.cast(0, dt)
         for dx in ti.static(range(2)):
             for dy in ti.static(range(2)):
                 for dz in ti.static(range(2)):
                     w = weight[0, dx] * weight[1, dy] * weight[2, dz]
-                    s += w * grid[c, index[0, dx], index[1, dy], index[2, dz]]
+                    if ti.static(last):
+                        s += w * grid[index[0, dx], index[1, dy], index[2, dz], c]
+                    else:
+                        s += w * grid[c, index[0, dx], index[1, dy], index[2, dz]]
         return s
 
     @ti.func
-    def splat(grid: ti.template(), c, index, weight, g):
+    def splat(grid: ti.template(), c, index, weight, g, last: ti.template() = False):
         """Adjoint of :func:`trilerp`: atomically add each tap's weight times ``g`` to ``grid[c]``."""
         for dx in ti.static(range(2)):
             for dy in ti.static(range(2)):
                 for dz in ti.static(range(2)):
                     w = weight[0, dx] * weight[1, dy] * weight[2, dz]
                     if w != 0:
-                        grid[c, index[0, dx], index[1, dy], index[2, dz]] += w * g
+                        if ti.static(last):
+                            grid[index[0, dx], index[1, dy], index[2, dz], c] += w * g
+                        else:
+                            grid[c, index[0, dx], index[1, dy], index[2, dz]] += w * g
 
     @ti.func
     def occupied(occ: ti.template(), use_occ: ti.template(), block, index):
@@ -203,6 +213,7 @@ def _kernels(dt):
         occ: ti.types.ndarray(dtype=ti.u8, ndim=3),
         block: ti.i32,
         use_occ: ti.template(),
+        last: ti.template(),
         image: ti.types.ndarray(dtype=dt, ndim=2),
         opacity: ti.types.ndarray(dtype=dt, ndim=1),
     ):
@@ -222,7 +233,7 @@ def _kernels(dt):
                     w = t_left * alpha
                     for q in ti.static(range(CB)):
                         if b * CB + q < channels:
-                            acc[q] += w * trilerp(values, b * CB + q, index, weight)
+                            acc[q] += w * trilerp(values, b * CB + q, index, weight, last)
                     op += w
                     t_left *= 1 - alpha
                     if t_left < T_STOP:
@@ -232,37 +243,6 @@ def _kernels(dt):
                     image[b * CB + q, n] = acc[q]
             if b == 0:
                 opacity[n] = op
-
-    @ti.func
-    def walk(density: ti.template(), values: ti.template(), channels, lo, hi, scale, origins: ti.template(),
-             directions: ti.template(), near: ti.template(), far: ti.template(), step, occ: ti.template(), block,
-             use_occ: ti.template(), g_image: ti.template(), g_opacity: ti.template(), total,
-             g_density: ti.template(), g_values: ti.template(), scatter: ti.template(), n):
-        """One ray's samples front to back: ``Σ_k w_k gv_k``, and with ``scatter`` the gradients given ``total``."""
-        o, d = ray(origins, directions, n)
-        k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
-        t_left = ti.cast(1, dt)
-        prefix = ti.cast(0, dt)
-        for i in range(count):
-            t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ, block,
-                                                   use_occ, k0 + i)
-            if t >= far[n]:
-                break
-            if seen:
-                w = t_left * alpha
-                gv = g_opacity[n]
-                for c in range(channels):
-                    gv += g_image[c, n] * trilerp(values, c, index, weight)
-                prefix += w * gv
-                t_next = t_left * (1 - alpha)
-                if ti.static(scatter):
-                    splat(g_density, 0, index, weight, step * (t_next * gv - (total - prefix)))
-                    for c in range(channels):
-                        splat(g_values, c, index, weight, w * g_image[c, n])
-                t_left = t_next
-                if t_left < T_STOP:
-                    break
-        return prefix
 
     @ti.kernel
     def backward(
@@ -280,16 +260,40 @@ def _kernels(dt):
         occ: ti.types.ndarray(dtype=ti.u8, ndim=3),
         block: ti.i32,
         use_occ: ti.template(),
+        last: ti.template(),
+        image: ti.types.ndarray(dtype=dt, ndim=2),
+        opacity: ti.types.ndarray(dtype=dt, ndim=1),
         g_image: ti.types.ndarray(dtype=dt, ndim=2),
         g_opacity: ti.types.ndarray(dtype=dt, ndim=1),
         g_density: ti.types.ndarray(dtype=dt, ndim=4),
         g_values: ti.types.ndarray(dtype=dt, ndim=4),
     ):
         for n in range(origins.shape[0]):
-            total = walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block,
-                         use_occ, g_image, g_opacity, 0.0, g_density, g_values, False, n)
-            walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block,
-                 use_occ, g_image, g_opacity, total, g_density, g_values, True, n)
+            total = g_opacity[n] * opacity[n]  # Σ_k w_k gv_k, from the forward's outputs
+            for c in range(channels):
+                total += g_image[c, n] * image[c, n]
+            o, d = ray(origins, directions, n)
+            k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
+            t_left = ti.cast(1, dt)
+            prefix = ti.cast(0, dt)
+            for i in range(count):
+                t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ,
+                                                       block, use_occ, k0 + i)
+                if t >= far[n]:
+                    break
+                if seen:
+                    w = t_left * alpha
+                    gv = g_opacity[n]
+                    for c in range(channels):
+                        gv += g_image[c, n] * trilerp(values, c, index, weight, last)
+                    prefix += w * gv
+                    t_next = t_left * (1 - alpha)
+                    splat(g_density, 0, index, weight, step * (t_next * gv - (total - prefix)))
+                    for c in range(channels):
+                        splat(g_values, c, index, weight, w * g_image[c, n], last)
+                    t_left = t_next
+                    if t_left < T_STOP:
+                        break
 
     @ti.kernel
     def samples(
@@ -385,14 +389,22 @@ def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occ
     return tuple(out)
 
 
+def _layout(values: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    """The array a kernel indexes for ``values`` (or their gradient) and whether it is (X, Y, Z, C)."""
+    if check.is_channels_last(values):
+        return values.permute(1, 2, 3, 0), True
+    return values.contiguous(), False
+
+
 def _args(density, values, lo, hi, origins, directions, near, far, step, occupancy):
-    """The arguments the forward and backward kernels share."""
+    """The arguments the forward and backward kernels share (the last says whether the values are (X, Y, Z, C))."""
     dt = common.ti_dtype(density)
     c = values.shape[0]
-    values_k = values if c > 0 else density.new_zeros((1, 1, 1, 1))  # no channels: never read
+    values_k, last = _layout(values) if c > 0 else (density.new_zeros((1, 1, 1, 1)), False)  # no channels: unread
     occ, block, use_occ = _occupancy(occupancy, density)
     box = _box(dt, lo, hi, density.shape)
-    return dt, [density.unsqueeze(0), values_k, c, *box, origins, directions, near, far, step, occ, block, use_occ]
+    return dt, [density.unsqueeze(0), values_k, c, *box, origins, directions, near, far, step, occ, block, use_occ,
+                last]
 
 
 def _forward(density, values, lo, hi, origins, directions, near, far, step, occupancy):
@@ -405,19 +417,20 @@ def _forward(density, values, lo, hi, origins, directions, near, far, step, occu
     return image, opacity
 
 
-def _backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity):
+def _backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity, image,
+              opacity):
     dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
     c = values.shape[0]
     g_density = torch.zeros_like(density)  # atomic scatter-adds
-    g_values = torch.zeros_like(values)
-    g_image_k = g_image if c > 0 else density.new_zeros((1, 1))
-    g_values_k = g_values if c > 0 else density.new_zeros((1, 1, 1, 1))
-    _kernels(dt)[2](*args, g_image_k, g_opacity, g_density.unsqueeze(0), g_values_k)
+    g_values = torch.zeros_like(values)  # the values' layout (zeros_like keeps a permuted view's strides)
+    g_image_k, image_k = (g_image, image) if c > 0 else (density.new_zeros((1, 1)), density.new_zeros((1, 1)))
+    g_values_k = _layout(g_values)[0] if c > 0 else density.new_zeros((1, 1, 1, 1))
+    _kernels(dt)[2](*args, image_k, opacity, g_image_k, g_opacity, g_density.unsqueeze(0), g_values_k)
     return g_density, g_values
 
 
 GridCompositeFunction, grid_composite = _autograd.differentiable(
-    "Taichi", "grid_composite", COMPOSITE_ARGS, common.init, _forward, _backward
+    "Taichi", "grid_composite", COMPOSITE_ARGS, common.init, _forward, _backward, saves_outputs=True
 )
 
 

@@ -6,9 +6,10 @@ Same signatures and results as :mod:`nvos_kernels._torch.grid` (conventions:
 ``CB`` channels) clips the ray to the box and walks its samples front to back, stopping once
 ``T < T_STOP`` (``grid_march``: and below ``gamma``); samples in empty blocks of the occupancy
 grid read nothing. The composite's backward (behind :class:`GridCompositeFunction`) walks each
-ray twice: the total ``Σ_k w_k gv_k``, then ``∂L/∂σ_k = step · (T_{k+1} gv_k − (total − Σ_{m<=k}
-w_m gv_m))`` and ``∂L/∂v_c(x_k) = w_k g_image[c]``, scattered to the eight trilinear taps with
-atomic adds. ``grid_samples`` runs one kernel twice, as Taichi's: count each ray's entries, then
+ray once: ``∂L/∂σ_k = step · (T_{k+1} gv_k − (total − Σ_{m<=k} w_m gv_m))`` with the total
+``Σ_k w_k gv_k`` from the forward's outputs, and ``∂L/∂v_c(x_k) = w_k g_image[c]``, scattered to
+the eight trilinear taps with atomic adds. Values of any strides are indexed as they lie (a
+channels-last view too). ``grid_samples`` runs one kernel twice, as Taichi's: count each ray's entries, then
 write them from its offset in the exclusive prefix sum of the counts (a ray stops once
 ``T ≤ min_weight``: exact).
 """
@@ -241,39 +242,6 @@ def _forward(
         opacity[n] = op
 
 
-@wp.func
-def walk(density: wp.array4d(dtype=Any), values: wp.array4d(dtype=Any), channels: int, lo: Any, hi: Any, scale: Any,
-         origins: wp.array2d(dtype=Any), directions: wp.array2d(dtype=Any), near: wp.array(dtype=Any),
-         far: wp.array(dtype=Any), step: Any, occ: wp.array3d(dtype=wp.uint8), block: int, use_occ: int,
-         g_image: wp.array2d(dtype=Any), g_opacity: wp.array(dtype=Any), total: Any, g_density: wp.array4d(dtype=Any),
-         g_values: wp.array4d(dtype=Any), scatter: int, n: int):
-    """One ray's samples front to back: ``Σ_k w_k gv_k``, and with ``scatter`` the gradients given ``total``."""
-    one = density.dtype(1.0)
-    k0, count = sample_range(origins, directions, near, far, lo, hi, step, n)
-    t_left = one
-    prefix = density.dtype(0.0)
-    for i in range(count):
-        t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
-                                              block, use_occ, n, k0 + i)
-        if t >= far[n]:
-            break
-        if seen:
-            w = t_left * alpha
-            gv = g_opacity[n]
-            for c in range(channels):
-                gv += g_image[c, n] * trilerp(values, c, i0, i1, frac)
-            prefix += w * gv
-            t_next = t_left * (one - alpha)
-            if scatter != 0:
-                splat(g_density, 0, i0, i1, frac, step * (t_next * gv - (total - prefix)))
-                for c in range(channels):
-                    splat(g_values, c, i0, i1, frac, w * g_image[c, n])
-            t_left = t_next
-            if t_left < density.dtype(_T_STOP):
-                break
-    return prefix
-
-
 @wp.kernel
 def _backward(
     density: wp.array4d(dtype=Any),
@@ -290,16 +258,39 @@ def _backward(
     occ: wp.array3d(dtype=wp.uint8),
     block: int,
     use_occ: int,
+    image: wp.array2d(dtype=Any),
+    opacity: wp.array(dtype=Any),
     g_image: wp.array2d(dtype=Any),
     g_opacity: wp.array(dtype=Any),
     g_density: wp.array4d(dtype=Any),
     g_values: wp.array4d(dtype=Any),
 ):
     n = wp.tid()
-    total = walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block, use_occ,
-                 g_image, g_opacity, density.dtype(0.0), g_density, g_values, 0, n)
-    walk(density, values, channels, lo, hi, scale, origins, directions, near, far, step, occ, block, use_occ,
-         g_image, g_opacity, total, g_density, g_values, 1, n)
+    total = g_opacity[n] * opacity[n]  # Σ_k w_k gv_k, from the forward's outputs
+    for c in range(channels):
+        total += g_image[c, n] * image[c, n]
+    one = density.dtype(1.0)
+    k0, count = sample_range(origins, directions, near, far, lo, hi, step, n)
+    t_left = one
+    prefix = density.dtype(0.0)
+    for i in range(count):
+        t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
+                                              block, use_occ, n, k0 + i)
+        if t >= far[n]:
+            break
+        if seen:
+            w = t_left * alpha
+            gv = g_opacity[n]
+            for c in range(channels):
+                gv += g_image[c, n] * trilerp(values, c, i0, i1, frac)
+            prefix += w * gv
+            t_next = t_left * (one - alpha)
+            splat(g_density, 0, i0, i1, frac, step * (t_next * gv - (total - prefix)))
+            for c in range(channels):
+                splat(g_values, c, i0, i1, frac, w * g_image[c, n])
+            t_left = t_next
+            if t_left < density.dtype(_T_STOP):
+                break
 
 
 @wp.kernel
@@ -373,7 +364,8 @@ def _declare():
         grids = {"density": wp.array4d(dtype=dt), "values": wp.array4d(dtype=dt)}
         wp.overload(_march, {"density": grids["density"], **box, **rays, "gamma": dt, "out": wp.array2d(dtype=dt)})
         wp.overload(_forward, {**grids, **box, **rays, "image": wp.array2d(dtype=dt), "opacity": wp.array(dtype=dt)})
-        wp.overload(_backward, {**grids, **box, **rays, "g_image": wp.array2d(dtype=dt),
+        wp.overload(_backward, {**grids, **box, **rays, "image": wp.array2d(dtype=dt),
+                                "opacity": wp.array(dtype=dt), "g_image": wp.array2d(dtype=dt),
                                 "g_opacity": wp.array(dtype=dt), "g_density": wp.array4d(dtype=dt),
                                 "g_values": wp.array4d(dtype=dt)})
         wp.overload(_samples, {"density": grids["density"], **box, **rays, "min_weight": dt,
@@ -423,17 +415,18 @@ def _composite(density, values, lo, hi, origins, directions, near, far, step, oc
     return image, opacity
 
 
-def _composite_backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity):
+def _composite_backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity,
+                        image, opacity):
     g_density = torch.zeros_like(density)  # atomic scatter-adds
-    g_values = torch.zeros_like(values)
+    g_values = torch.zeros_like(values)  # the values' strides (Warp indexes any): a channels-last view stays one
     args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
-    common.launch(_backward, (origins.shape[0],), [*args, g_image, g_opacity, g_density.unsqueeze(0), g_values],
-                  density.device)
+    common.launch(_backward, (origins.shape[0],),
+                  [*args, image, opacity, g_image, g_opacity, g_density.unsqueeze(0), g_values], density.device)
     return g_density, g_values
 
 
 GridCompositeFunction, grid_composite = _autograd.differentiable(
-    "Warp", "grid_composite", COMPOSITE_ARGS, common.init, _composite, _composite_backward
+    "Warp", "grid_composite", COMPOSITE_ARGS, common.init, _composite, _composite_backward, saves_outputs=True
 )
 
 
