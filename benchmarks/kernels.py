@@ -258,10 +258,12 @@ def cases(size: str, device: str):
 
         return view
 
-    def grid(kind, c=3, grad=False, sparse=False, skip=False):
+    def grid(kind, c=3, grad=False, sparse=False, skip=False, last=False):
         def make():
             density = grid_density(sparse)
             values = None if kind == "march" else torch.rand((c, n, n, n), generator=g, device=device)
+            if last:  # stored channels last: a sample's channels in the same cache lines
+                values = K.channels_last(values)
             if kind == "samples":
                 values = torch.rand((1, n, n, n), generator=g, device=device)  # for the check only
             occupancy = K.grid_occupancy(density, 0.0, 8) if skip else None
@@ -324,6 +326,9 @@ def cases(size: str, device: str):
         ("grid_march", f"camera {ih}×{iw}, grid {n}³", grid("march")),
         ("grid_composite", f"camera {ih}×{iw}, C=3, grid {n}³", grid("composite")),
         ("grid_composite fwd+bwd", f"camera {gh}×{gw}, C=3, grid {n}³", grid("composite", grad=True)),
+        ("grid_composite fwd+bwd", f"camera {gh}×{gw}, C=12, grid {n}³", grid("composite", 12, grad=True)),
+        ("grid_composite fwd+bwd", f"camera {gh}×{gw}, C=12 channels last, grid {n}³",
+         grid("composite", 12, grad=True, last=True)),
         ("grid_samples", f"camera {ih}×{iw}, grid {n}³, min_weight 1e-5", grid("samples")),
         ("grid_composite", f"sparse ball, camera {ih}×{iw}, C=3, grid {n}³", grid("composite", sparse=True)),
         ("grid_composite", f"sparse ball, occupancy 8³, camera {ih}×{iw}, C=3, grid {n}³",
