@@ -68,7 +68,7 @@ _KEY_ONLY_UNLESS = {"distortion": 0.0, "sample_color": 0.0, "c2f": "image", "sh_
                     "entropy_from": 0.0, "sh_from": 0.0, "exposure": False,
                     "lr_exposure": 0.01}
 #: Fit settings that act only through another one, left out of the key while that one is 0 (off)
-_KEY_ONLY_WITH = {"fine_lr": "pyramid", "lr_exposure": "exposure"}
+_KEY_ONLY_WITH = {"fine_lr": "pyramid", "lr_exposure": "exposure", "spread_margin": "depth_spread"}
 
 
 @dataclass

@@ -33,8 +33,9 @@ Direct voxel optimisation in the manner of DVGO (Sun et al., CVPR 2022) and Plen
    it can drive a short fit's nearly transparent start to transparent everywhere before anything
    forms) + ``sample_color ·`` the rays' per-sample colour loss
    (:func:`composited_sample_color`, DVGO's ``weight_rgbper``: each sample's colour against the pixel's, by weight)
-   + ``depth_spread ·`` the spread of the rays' weight along them (:func:`composited_depth_spread`: the
-   weighted variance of the samples' depths, a squared form of mip-NeRF 360's distortion prior)
+   + ``depth_spread ·`` the spread of the rays' weight along them beyond ``spread_margin``
+   (:func:`composited_depth_spread`: the weighted variance of the samples' depths, a squared form of
+   mip-NeRF 360's distortion prior, from the composite's exact depth rows)
    + ``tv_density · TV(d) + tv_color · TV(k)`` on the
    whole grid every step (:func:`total_variation`: Huber on neighbour differences, scaled by the
    grid size so that a weight means the same prior at every resolution; its gradient added
@@ -156,8 +157,11 @@ class GridFitConfig(FitBudget):
                                       "it, padded by a coarse voxel), the finer levels spending their voxels there")
     depth_spread: float = option(1.0, "weight of the spread of each training ray's rendering weight along it (the "
                                       "weighted variance of its samples' depths, in units of the box's longest "
-                                      "edge): one surface a ray, not floaters in front of it (mip-NeRF 360's "
-                                      "distortion prior in its squared form)")
+                                      "edge, beyond --spread-margin): one surface a ray, not floaters in front of "
+                                      "it (mip-NeRF 360's distortion prior in its squared form)")
+    spread_margin: float = option(0.1, "the spread a ray's weight may have along it without cost (a standard "
+                                       "deviation, as a share of the box's longest edge): the prior acts on "
+                                       "floaters well in front of a surface, not on the surface's own depth")
     activation: str = option("softplus", "density activation of the raw density: 'softplus' (shifted, DVGO) or 'exp'")
     init_opacity: float = option(0.1, "opacity of a ray across the whole box at the start (DVGO's alpha_init)")
     prune_below: float = option(0.001, "voxels whose opacity over one voxel is below this are emptied for good at "
@@ -186,7 +190,7 @@ class GridFitConfig(FitBudget):
                              f"(upsample_at {self.upsample_at!r}) and keep 2 voxels")
         self.check_budget()
         for name in ("lr_density", "lr_color", "lr_background", "lr_exposure", "tv_density", "tv_color",
-                     "opacity_entropy", "sample_color", "depth_spread"):
+                     "opacity_entropy", "sample_color", "depth_spread", "spread_margin"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.activation not in ACTIVATIONS:
@@ -357,23 +361,16 @@ def composited_sample_color(rgb: torch.Tensor, square: torch.Tensor, opacity: to
     return (square - 2 * (rgb.T * target).sum(1) + target.square().sum(1) * opacity).clamp(min=0) / 3
 
 
-def composited_depth_spread(position: torch.Tensor, square: torch.Tensor, opacity: torch.Tensor,
-                            origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
-    """``Σ_k w_k (t_k − t̄)²`` per ray, ``t̄ = Σ w t / Σ w``: the spread of its rendering weight along it, from
-    composites of the voxels' positions ``p`` (3, N) and squared norms ``|p|²`` (N,) (any frame and unit: the
-    depths come out in that unit), the opacity ``Σ w_k`` (N,), and the rays in that frame, ``origins`` (N, 3) and
-    unit ``directions`` (N, 3).
-
-    A sample at depth ``t`` of a ray sits at ``p = o + t d``, so ``t = (p − o) · d`` and ``t² = |p|² − 2 o · p +
-    |o|²``: ``Σ w t = d · (Σ w p − W o)`` and ``Σ w t² = Σ w |p|² − 2 o · Σ w p + W |o|²`` with ``W = Σ w``, and the
-    spread is ``Σ w t² − (Σ w t)² / W``. ``|p|²`` interpolated between voxel centres exceeds the sample's by at most
-    a quarter of the squared voxel diagonal, and the outer half voxels clamp the position: both far below a floater's
-    spread. 0 for a ray whose weight sits at one depth; ``ab (t_2 − t_1)² / (a + b)`` for two thin surfaces of
-    weights ``a``, ``b``.
-    """
-    first = (directions * (position.T - opacity[:, None] * origins)).sum(1)
-    second = square - 2 * (origins * position.T).sum(1) + opacity * origins.square().sum(1)
-    return (second - first.square() / opacity.clamp(min=1e-6)).clamp(min=0)
+def composited_depth_spread(first: torch.Tensor, second: torch.Tensor, opacity: torch.Tensor,
+                            margin: float = 0.0) -> torch.Tensor:
+    """``max(0, Σ_k w_k (t_k − t̄)² − margin² Σ_k w_k)`` per ray, ``t̄ = Σ w t / Σ w``: the spread of its rendering
+    weight along it beyond ``margin`` (a standard deviation in the depths' unit), from its composited depth rows
+    ``Σ w t`` and ``Σ w t²`` (N,) (``nvos_kernels.grid_composite(..., depths=True)``: exact) and its opacity
+    ``Σ w`` (N,), with ``Σ w (t − t̄)² = Σ w t² − (Σ w t)² / Σ w``, in the square of the depths' unit. Without a
+    margin: 0 for a ray whose weight sits at one depth, ``ab (t_2 − t_1)² / (a + b)`` for two thin surfaces of
+    weights ``a``, ``b``; with it, 0 for any ray whose weight's standard deviation stays within it."""
+    spread = (second - first.square() / opacity.clamp(min=1e-6)).clamp(min=0)
+    return (spread - margin ** 2 * opacity).clamp(min=0) if margin else spread
 
 
 def seen_voxels(cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int, int],
@@ -448,7 +445,6 @@ class _GridModel:
         self.background_logit = torch.logit(start).requires_grad_()
         self.keep = torch.ones(shape, dtype=torch.bool, device=device)
         self.occupancy: nk.GridOccupancy | None = None
-        self._positions: torch.Tensor | None = None  # made by positions(), dropped when the grid changes
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -525,7 +521,6 @@ class _GridModel:
         self.raw_pyramid = Pyramid(self.raw, self.levels, 3)
         self.color_pyramid = Pyramid(self.color_logit, self.levels, 3)
         self.lo, self.hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-        self._positions = None
 
     def surface_box(self, origins: torch.Tensor, directions: torch.Tensor, backend, margin: int = 1
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -543,35 +538,24 @@ class _GridModel:
         edge = (self.hi - self.lo) / np.array(self.shape)
         return np.maximum(points.min(0) - margin * edge, self.lo), np.minimum(points.max(0) + margin * edge, self.hi)
 
-    def positions(self) -> torch.Tensor:
-        """(4, X, Y, Z): each voxel centre's position relative to the box's centre in units of its longest edge, and
-        its squared norm (the channels :func:`composited_depth_spread` composites); made once per level."""
-        if self._positions is None:
-            axes = voxel_centres(self.lo, self.hi, self.shape, self.raw.device)
-            p = torch.stack(torch.meshgrid(*[(x - c) / self.extent for x, c in zip(axes, self.centre, strict=True)],
-                                           indexing="ij"))
-            self._positions = nk.channels_last(torch.cat([p, p.square().sum(0, keepdim=True)]))
-        return self._positions
-
     def render_rays(self, origins, directions, near, backend, target: torch.Tensor | None = None,
-                    spread: bool = False, view_dependent: bool = True) -> _Rendered:
+                    spread: float | None = None, view_dependent: bool = True) -> _Rendered:
         """The rays' colour over the background and opacity; given their ``target`` colours (N, 3) also their
-        per-sample colour loss (:func:`composited_sample_color`), with ``spread`` their weight's spread along them
-        (:func:`composited_depth_spread`, in units of the box's longest edge); differentiable in every parameter.
+        per-sample colour loss (:func:`composited_sample_color`), given a ``spread`` margin their weight's spread
+        along them beyond it (:func:`composited_depth_spread`, in units of the box's longest edge); differentiable
+        in every parameter.
         Without ``view_dependent`` the spherical harmonics are left out (the base colour alone, as while they are
         0)."""
         groups = self.color(view_dependent)  # then channels composited beside the colour, peeled off after it
         if target is not None:  # the squared norm of each voxel's base colour
             groups.append(groups[0].square().sum(0, keepdim=True))
-        if spread:
-            groups.append(self.positions())
         image, opacity = nk.grid_composite(self.density(), _stacked(groups), self.lo, self.hi, origins, directions,
-                                           near, math.inf, self.step, occupancy=self.occupancy, backend=backend)
+                                           near, math.inf, self.step, occupancy=self.occupancy,
+                                           depths=spread is not None, backend=backend)
         sample_color = depth_spread = None
-        if spread:
-            position, image = image[-4:], image[:-4]
-            o = (origins - torch.as_tensor(self.centre, dtype=origins.dtype, device=origins.device)) / self.extent
-            depth_spread = composited_depth_spread(position[:3], position[3], opacity, o, directions)
+        if spread is not None:  # the depth rows, in units of the box's longest edge
+            depths, image = image[-2:] / torch.tensor([[self.extent], [self.extent ** 2]]).to(image), image[:-2]
+            depth_spread = composited_depth_spread(depths[0], depths[1], opacity, spread)
         if target is not None:
             sample_color = composited_sample_color(image[:3], image[-1], opacity, target)
             image = image[:-1]
@@ -693,7 +677,8 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
             group["lr"] = lr * decay ** progress
         origins, directions, near, target, view = rays.draw(n_rays, model.step if config.jitter else 0.0)
         rendered = model.render_rays(origins, directions, near, config.backend,
-                                     target if config.sample_color else None, spread=config.depth_spread > 0,
+                                     target if config.sample_color else None,
+                                     spread=config.spread_margin if config.depth_spread > 0 else None,
                                      view_dependent=view_dependent)
         loss = F.mse_loss(rendered.rgb if exposure is None else exposure(rendered.rgb, view), target)
         if rendered.sample_color is not None:

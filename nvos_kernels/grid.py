@@ -286,6 +286,7 @@ def grid_composite(
     step: float,
     *,
     occupancy: GridOccupancy | None = None,
+    depths: bool = False,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Composite per-voxel values front to back along rays through a density grid.
@@ -294,6 +295,12 @@ def grid_composite(
     (conventions: the module docstring). Differentiable with respect to ``density`` and
     ``values``; the gradient w.r.t. ``values`` is the splat (adjoint): ``∂L/∂values`` =
     ``Σ_{n,k} w_k (∂L/∂image[:, n]) ·`` the sample's trilinear weights on the voxels.
+
+    With ``depths`` the image has two more rows after the values', ``Σ_k w_k t_k`` and
+    ``Σ_k w_k t_k²`` (``t_k`` the sample's depth: its world distance along the ray): two channels
+    whose value is the sample's depth, exact, differentiable with respect to ``density``, with
+    nothing read or scattered for them (a ray's weighted depth and its spread, ``Σ w t² − (Σ w t)²
+    / Σ w``, at the cost of the opacity).
 
     Args:
         density: (X, Y, Z) non-negative density σ (world units⁻¹).
@@ -304,7 +311,7 @@ def grid_composite(
         lo, hi, origins, directions, near, far, step, occupancy: as in :func:`grid_march`.
 
     Returns:
-        image: (C, N); opacity: (N,).
+        image: (C, N), with ``depths`` (C + 2, N); opacity: (N,).
 
     Example:
         >>> d = torch.full((2, 2, 2), 2.0); v = torch.ones(1, 2, 2, 2)
@@ -322,8 +329,15 @@ def grid_composite(
         raise ValueError(f"values must be (C, {want}) to match density, got {tuple(values.shape)}")
     check.same_device(density=density, values=values)
     check.same_dtype(density=density, values=values)
+    if not isinstance(depths, bool):
+        raise ValueError(f"depths must be True or False, got {depths!r}")
     fn = dispatch("grid", "grid_composite", backend, empty=_no_samples(density, origins))
-    return in_channel_groups(fn, density, values, lo, hi, origins, directions, near, far, step, occupancy)
+    if depths and len(check.channel_groups("values", values)) > 1:  # the depth rows once, after every group's
+        image, opacity = in_channel_groups(fn, density, values, lo, hi, origins, directions, near, far, step,
+                                           occupancy, False)
+        rows, _ = fn(density, values[:0], lo, hi, origins, directions, near, far, step, occupancy, True)
+        return torch.cat([image, rows]), opacity
+    return in_channel_groups(fn, density, values, lo, hi, origins, directions, near, far, step, occupancy, depths)
 
 
 def grid_samples(

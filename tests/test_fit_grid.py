@@ -235,9 +235,10 @@ def test_spherical_harmonics_fit_a_view_dependent_colour(ball):
 
 
 def test_the_default_fit_renders_the_shiny_ball_better_than_the_recipe(ball):
-    """Today's defaults (degree-1 harmonics from half the budget on, the weight's spread 1) against :data:`RECIPE`
-    on the shiny ball, 300 steps: measured held out 21.5 -> 25.2 dB, fog 0.32 -> 0.27 (on the plain ball, which
-    has no view-dependent colour, 31.2 -> 30.9 dB and fog 0.25 -> 0.34: the defaults cost a little there)."""
+    """Today's defaults (degree-1 harmonics from half the budget on, the weight's spread 1 beyond a tenth of the
+    box) against :data:`RECIPE` on the shiny ball, 300 steps: measured held out 21.5 -> 24.4 dB, fog 0.32 -> 0.25 (on
+    the plain ball, which has no view-dependent colour, 31.2 -> 29.6 dB and fog 0.25 -> 0.31: the defaults cost
+    there)."""
     views = shiny_scene(*ball)
     name = views.names[views.test]
     settings = {k: v for k, v in FAST.items() if k not in RECIPE} | {"steps": 300}
@@ -331,43 +332,39 @@ def test_composited_sample_color_is_the_weighted_spread_of_the_samples_colours()
 
 
 def test_composited_depth_spread_is_the_weighted_variance_of_the_samples_depths():
-    """``Σ_k w_k (t_k − t̄)²`` from the composited positions, against the samples' own depths and weights (the
-    torch twin's march), in a box off the origin, for rays that cross it at an angle."""
+    """``Σ_k w_k (t_k − t̄)²`` from the composite's depth rows, against the samples' own depths and weights (the
+    torch twin's march), in a box off the origin, for rays that cross it at an angle (directions not unit)."""
     from nvos_kernels._torch.grid import march_samples
 
     lo, hi = (-0.5, 0.2, 1.0), (1.5, 1.0, 2.2)
     density = torch.rand(32, 16, 24, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 4
-    axes = [lo[a] + (torch.arange(n, dtype=torch.float64) + 0.5) * (hi[a] - lo[a]) / n
-            for a, n in enumerate(density.shape)]
-    p = torch.stack(torch.meshgrid(*axes, indexing="ij"))
-    values = torch.cat([p, p.square().sum(0, keepdim=True)])
     origins = torch.tensor([[-1.0, 0.5, 1.4], [0.4, -0.6, 1.3], [0.6, 0.6, 0.0]], dtype=torch.float64)
-    directions = torch.nn.functional.normalize(torch.tensor([[1.0, 0.1, 0.2], [0.1, 1.0, 0.3], [0.0, 0.05, 1.0]],
-                                                            dtype=torch.float64), dim=1)
+    directions = torch.tensor([[1.0, 0.1, 0.2], [0.1, 1.0, 0.3], [0.0, 0.05, 1.0]], dtype=torch.float64) * 1.7
     step = 0.01
-    image, opacity = nk.grid_composite(density, values, lo, hi, origins, directions, 0.0, math.inf, step,
-                                       backend="torch")
-    got = composited_depth_spread(image[:3], image[3], opacity, origins, directions)
-    t, alpha = march_samples(density, lo, hi, origins, directions, torch.zeros(3, dtype=torch.float64),
-                             torch.full((3,), math.inf, dtype=torch.float64), step, None)[:2]
-    w = alpha * torch.cumprod(torch.cat([torch.ones(3, 1, dtype=torch.float64), 1 - alpha[:, :-1]], 1), 1)
-    mean = (w * t).sum(1) / w.sum(1)
-    want = (w * (t - mean[:, None]).square()).sum(1)
-    assert (opacity > 0.5).all() and (want > 1e-3).all()
-    # |p|² interpolated between voxel centres lies above the sample's by at most a quarter of the squared diagonal
-    diagonal = sum(((b - a) / n) ** 2 for a, b, n in zip(lo, hi, density.shape, strict=True))
-    assert (got - want).abs().max() <= float(opacity.max()) * diagonal / 4 and ((got - want).abs() < 0.05 * want).all()
+    for backend in ("torch", "taichi"):
+        image, opacity = nk.grid_composite(density, density.new_zeros((0, *density.shape)), lo, hi, origins,
+                                           directions, 0.0, math.inf, step, depths=True, backend=backend)
+        got = composited_depth_spread(image[0], image[1], opacity)
+        unit = torch.nn.functional.normalize(directions, dim=1)
+        t, alpha = march_samples(density, lo, hi, origins, unit, torch.zeros(3, dtype=torch.float64),
+                                 torch.full((3,), math.inf, dtype=torch.float64), step, None)[:2]
+        w = alpha * torch.cumprod(torch.cat([torch.ones(3, 1, dtype=torch.float64), 1 - alpha[:, :-1]], 1), 1)
+        mean = (w * t).sum(1) / w.sum(1)
+        want = (w * (t - mean[:, None]).square()).sum(1)
+        assert (opacity > 0.5).all() and (want > 1e-3).all()
+        assert torch.allclose(got, want, rtol=1e-6, atol=1e-9), (backend, got, want)
     one = torch.zeros_like(density)
     one[16, 8, 12] = 1e3  # the weight in one voxel: no spread
-    image, opacity = nk.grid_composite(one, values, lo, hi, origins[:1], directions[:1], 0.0, math.inf, step,
-                                       backend="torch")
-    assert float(composited_depth_spread(image[:3], image[3], opacity, origins[:1], directions[:1])) < 1e-4
+    image, opacity = nk.grid_composite(one, one.new_zeros((0, *one.shape)), lo, hi, origins[:1], directions[:1],
+                                       0.0, math.inf, step, depths=True, backend="torch")
+    assert float(composited_depth_spread(image[0], image[1], opacity)) < 1e-4
 
 
 def test_depth_spread_renders_better_with_less_fog():
-    """The weight's spread along the rays (``depth_spread`` 1) on the ``orbit`` preset's tiny photos (48×36, 23
-    training views; 48 voxels along the box, 600 steps of 1,024 rays): measured held out 19.75 -> 22.43 dB, fog share
-    0.370 -> 0.305 (fit seed 1: 20.48 -> 22.40, 0.378 -> 0.302); DTU scan 24 at 100×75, 800 steps: 21.9 -> 22.6 dB."""
+    """The weight's spread along the rays beyond a tenth of the box (``depth_spread`` 1, ``spread_margin`` 0.1) on
+    the ``orbit`` preset's tiny photos (48×36, 23 training views; 48 voxels along the box, 600 steps of 1,024 rays):
+    measured held out 19.75 -> 22.50 dB, fog share 0.370 -> 0.309 (fit seed 1: 20.48 -> 22.47, 0.378 -> 0.298). Without
+    the margin the prior buys nothing here (19.72 dB at weight 0.1; at 1 the fit forms nothing)."""
     from nvos.synthetic import make_scene
 
     scene = make_scene("orbit", "tiny")
@@ -397,12 +394,16 @@ def test_the_extra_channels_leave_the_rays_colour_as_it_is(sh_degree):
     target = torch.rand(3, 3, generator=g)
     plain = model.render_rays(origins, directions, 0.0, "torch")
     assert plain.sample_color is None and plain.depth_spread is None
-    for target_, spread in ((target, False), (None, True), (target, True)):
+    for target_, spread in ((target, None), (None, 0.0), (target, 0.0)):
         got = model.render_rays(origins, directions, 0.0, "torch", target_, spread)
         assert torch.allclose(got.rgb, plain.rgb, atol=1e-6) and torch.allclose(got.opacity, plain.opacity)
-        assert (got.sample_color is not None) == (target_ is not None) and (got.depth_spread is not None) == spread
-        if spread:
+        assert (got.sample_color is not None) == (target_ is not None)
+        assert (got.depth_spread is not None) == (spread is not None)
+        if spread is not None:
             assert (got.depth_spread > 0).all()
+            margin = model.render_rays(origins, directions, 0.0, "torch", target_, 0.05).depth_spread
+            want = (got.depth_spread - 0.05 ** 2 * got.opacity).clamp(min=0)  # the margin's share of each ray
+            assert torch.allclose(margin, want, atol=1e-7) and (margin < got.depth_spread).all()
 
 
 def test_a_fit_that_forms_nothing_is_an_error_not_an_empty_grid():
@@ -560,8 +561,8 @@ def test_the_colour_parameters_and_their_gradients_stay_channels_last():
     directions = torch.tensor([[1.0, 0.05, 0.1], [0.1, 1.0, 0.0]])
     for _ in range(2):
         assert is_channels_last(model.color_logit) and is_channels_last(model.sh)
-        assert is_channels_last(fit_grid_module._stacked([*model.color(), model.positions()]))
-        model.render_rays(origins, directions, 0.0, "taichi", spread=True).rgb.sum().backward()
+        assert is_channels_last(fit_grid_module._stacked(model.color()))
+        model.render_rays(origins, directions, 0.0, "taichi", spread=0.1).rgb.sum().backward()
         assert is_channels_last(model.color_logit.grad) and is_channels_last(model.sh.grad)
         model.upsample((10, 9, 8))
     assert nk.channels_last(model.sh) is model.sh

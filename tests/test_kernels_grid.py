@@ -45,10 +45,12 @@ def trilinear_at(grid, lo, hi, x) -> float:
 
 
 def loop_rays(density, values, lo, hi, origins, directions, near, far, step, gamma):
-    """Per-ray Python loop over t_k = near + (k + 0.5) step < far (no box clipping, no early stop)."""
+    """Per-ray Python loop over t_k = near + (k + 0.5) step < far (no box clipping, no early stop); the image
+    has the depth rows Σ w t, Σ w t² after the values'."""
     n = origins.shape[0]
     out = {k: torch.zeros(n, dtype=torch.float64) for k in ("T", "opacity", "depth", "weight", "first")}
-    image = torch.zeros((values.shape[0], n), dtype=torch.float64)
+    c = values.shape[0]
+    image = torch.zeros((c + 2, n), dtype=torch.float64)
     for r in range(n):
         o, d = origins[r].tolist(), directions[r].tolist()
         length = math.sqrt(sum(c * c for c in d))
@@ -59,8 +61,10 @@ def loop_rays(density, values, lo, hi, origins, directions, near, far, step, gam
             x = [o[a] + t * d[a] for a in range(3)]
             alpha = 1 - math.exp(-trilinear_at(density, lo, hi, x) * step)
             w = t_left * alpha
-            for c in range(values.shape[0]):
-                image[c, r] += w * trilinear_at(values[c], lo, hi, x)
+            for ch in range(c):
+                image[ch, r] += w * trilinear_at(values[ch], lo, hi, x)
+            image[c, r] += w * t
+            image[c + 1, r] += w * t * t
             opacity += w
             if w > best:
                 best, depth = w, t
@@ -125,8 +129,14 @@ def test_march_and_composite_equal_python_loop(backend, occupied):
         assert_close(getattr(got, name), want[key])
     image, opacity = grid_composite(density, values, LO, HI, origins, directions, near, far, 0.1,
                                     occupancy=occupancy, backend=backend)
-    assert_close(image, want_image)
+    assert_close(image, want_image[:2])
     assert_close(opacity, want["opacity"])
+    for c in (2, 0):  # the depth rows, after the values' or alone
+        image, opacity = grid_composite(density, values[:c], LO, HI, origins, directions, near, far, 0.1,
+                                        occupancy=occupancy, depths=True, backend=backend)
+        assert image.shape == (c + 2, 12)
+        assert_close(image, torch.cat([want_image[:c], want_image[2:]]))
+        assert_close(opacity, want["opacity"])
     assert (got.first_depth < math.inf).any() and (got.first_depth == math.inf).any()
     assert (got.transmittance == 1).any()  # rays that miss, or with near >= far
 
@@ -402,6 +412,43 @@ def test_channels_last_leaves_one_channel_and_refuses_other_shapes():
         channels_last(torch.rand(2, 3, 4))
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", ["random", "random-occupancy", "inside", "C=0"])
+def test_depth_rows_gradients_match_twin_autograd(backend, case, dtype):
+    """The depth rows' gradients (w.r.t. the density: nothing is read for them) with the values' beside them."""
+    density, values, origins, directions, near, far, occupancy = make_case(case, dtype)
+    g = seeded(9)
+    g_image = torch.randn((values.shape[0] + 2, origins.shape[0]), generator=g, dtype=torch.float64).to(dtype)
+    g_opacity = torch.randn(origins.shape[0], generator=g, dtype=torch.float64).to(dtype)
+
+    def grads_with_depths(b):
+        d, v = density.clone().requires_grad_(), values.clone().requires_grad_()
+        image, opacity = grid_composite(d, v, LO, HI, origins, directions, near, far, STEP, occupancy=occupancy,
+                                        depths=True, backend=b)
+        ((image * g_image).sum() + (opacity * g_opacity).sum()).backward()
+        return image, d.grad, v.grad
+
+    for a, b in zip(grads_with_depths(backend), grads_with_depths("torch"), strict=True):
+        assert a.shape == b.shape
+        assert_close(a, b)
+
+
+@pytest.mark.parametrize("occupied", [False, True], ids=["dense", "with-occupancy"])
+def test_gradcheck_with_depth_rows(backend, occupied):
+    g = seeded(4)
+    density = 2 * torch.rand(4, 3, 5, generator=g, dtype=torch.float64)
+    density[:, :, :2] = 0
+    values = channels_last(torch.rand(2, 4, 3, 5, generator=g, dtype=torch.float64) * 2 - 1)
+    origins, directions, near, far = make_rays(6, g, kind="inside")
+    occupancy = grid_occupancy(density, 0.0, 2) if occupied else None
+
+    def f(d, v):
+        return grid_composite(d, v, LO, HI, origins, directions, near, far, 0.15, occupancy=occupancy, depths=True,
+                              backend=backend)
+
+    assert torch.autograd.gradcheck(f, (density.requires_grad_(), values.requires_grad_()), eps=1e-6, atol=1e-8)
+
+
 @pytest.mark.parametrize("layout", ["contiguous", "channels-last"])
 @pytest.mark.parametrize("occupied", [False, True], ids=["dense", "with-occupancy"])
 def test_gradcheck(backend, occupied, layout):
@@ -441,6 +488,11 @@ def test_values_beyond_the_kernels_int32_reach_composite_in_channel_groups(backe
     for a, b in zip((*got, *got_grads), (*want, *want_grads), strict=True):
         assert a.shape == b.shape
         assert_close(a, b)
+    with_depths = grid_composite(density, values, LO, HI, origins, directions, near, far, STEP,
+                                 occupancy=occupancy, depths=True, backend=backend)
+    assert_close(with_depths[0][:5], want[0])  # the groups' rows, then the depth rows once
+    assert_close(with_depths[0][5:], grid_composite(density, values[:0], LO, HI, origins, directions, near, far,
+                                                    STEP, occupancy=occupancy, depths=True, backend=backend)[0])
     monkeypatch.setattr(check, "MAX_KERNEL_ELEMENTS", density.numel() - 1)  # not even one channel fits
     with pytest.raises(ValueError, match="one channel holds .* int32"):
         grid_composite(density, values, LO, HI, origins, directions, near, far, STEP, backend=backend)
@@ -600,6 +652,8 @@ def test_bad_values_gamma_and_occupancy_arguments(backend):
         grid_composite(args[0], torch.rand(1, 4, 3, 3), *args[1:], backend=backend)
     with pytest.raises(ValueError, match=r"values must be \(C, X, Y, Z\)"):
         grid_composite(args[0], torch.rand(4, 3, 2), *args[1:], backend=backend)
+    with pytest.raises(ValueError, match=r"depths must be True or False, got 1"):
+        grid_composite(args[0], torch.rand(1, 4, 3, 2), *args[1:], depths=1, backend=backend)
     with pytest.raises(ValueError, match=r"gamma must be in \(0, 1\]"):
         grid_march(*args, gamma=0.0, backend=backend)
     with pytest.raises(ValueError, match=r"threshold must be a non-negative number"):

@@ -214,6 +214,7 @@ def _kernels(dt):
         block: ti.i32,
         use_occ: ti.template(),
         last: ti.template(),
+        depths: ti.template(),
         image: ti.types.ndarray(dtype=dt, ndim=2),
         opacity: ti.types.ndarray(dtype=dt, ndim=1),
     ):
@@ -224,6 +225,7 @@ def _kernels(dt):
             t_left = ti.cast(1, dt)
             op = ti.cast(0, dt)
             acc = ti.Vector.zero(dt, CB)
+            moments = ti.Vector.zero(dt, 2)  # Σ w t, Σ w t² (with depths, by block 0)
             for i in range(count):
                 t, index, weight, alpha, seen = sample(density, lo, hi, scale, o, d, near[n], far[n], step, occ,
                                                        block, use_occ, k0 + i)
@@ -234,6 +236,8 @@ def _kernels(dt):
                     for q in ti.static(range(CB)):
                         if b * CB + q < channels:
                             acc[q] += w * trilerp(values, b * CB + q, index, weight, last)
+                    if ti.static(depths):
+                        moments += w * ti.Vector([t, t * t])
                     op += w
                     t_left *= 1 - alpha
                     if t_left < T_STOP:
@@ -243,6 +247,9 @@ def _kernels(dt):
                     image[b * CB + q, n] = acc[q]
             if b == 0:
                 opacity[n] = op
+                if ti.static(depths):
+                    image[channels, n] = moments[0]
+                    image[channels + 1, n] = moments[1]
 
     @ti.kernel
     def backward(
@@ -261,6 +268,7 @@ def _kernels(dt):
         block: ti.i32,
         use_occ: ti.template(),
         last: ti.template(),
+        depths: ti.template(),
         image: ti.types.ndarray(dtype=dt, ndim=2),
         opacity: ti.types.ndarray(dtype=dt, ndim=1),
         g_image: ti.types.ndarray(dtype=dt, ndim=2),
@@ -270,7 +278,7 @@ def _kernels(dt):
     ):
         for n in range(origins.shape[0]):
             total = g_opacity[n] * opacity[n]  # Σ_k w_k gv_k, from the forward's outputs
-            for c in range(channels):
+            for c in range(channels + 2 * ti.static(depths)):
                 total += g_image[c, n] * image[c, n]
             o, d = ray(origins, directions, n)
             k0, count = sample_range(o, d, lo, hi, near[n], far[n], step)
@@ -286,6 +294,8 @@ def _kernels(dt):
                     gv = g_opacity[n]
                     for c in range(channels):
                         gv += g_image[c, n] * trilerp(values, c, index, weight, last)
+                    if ti.static(depths):  # the depth channels' values: the sample's t and t²
+                        gv += g_image[channels, n] * t + g_image[channels + 1, n] * t * t
                     prefix += w * gv
                     t_next = t_left * (1 - alpha)
                     splat(g_density, 0, index, weight, step * (t_next * gv - (total - prefix)))
@@ -396,34 +406,36 @@ def _layout(values: torch.Tensor) -> tuple[torch.Tensor, bool]:
     return values.contiguous(), False
 
 
-def _args(density, values, lo, hi, origins, directions, near, far, step, occupancy):
-    """The arguments the forward and backward kernels share (the last says whether the values are (X, Y, Z, C))."""
+def _args(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths):
+    """The arguments the forward and backward kernels share (the last two: whether the values are (X, Y, Z, C),
+    whether the depth channels are composited)."""
     dt = common.ti_dtype(density)
     c = values.shape[0]
     values_k, last = _layout(values) if c > 0 else (density.new_zeros((1, 1, 1, 1)), False)  # no channels: unread
     occ, block, use_occ = _occupancy(occupancy, density)
     box = _box(dt, lo, hi, density.shape)
     return dt, [density.unsqueeze(0), values_k, c, *box, origins, directions, near, far, step, occ, block, use_occ,
-                last]
+                last, bool(depths)]
 
 
-def _forward(density, values, lo, hi, origins, directions, near, far, step, occupancy):
-    dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
-    c, n = values.shape[0], origins.shape[0]
-    image = density.new_empty((c, n))  # the kernel writes every ray: no fill pass
+def _forward(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths):
+    dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths)
+    rows, n = values.shape[0] + 2 * bool(depths), origins.shape[0]
+    image = density.new_empty((rows, n))  # the kernel writes every ray: no fill pass
     opacity = density.new_empty(n)
-    image_k = image if c > 0 else density.new_zeros((1, 1))
+    image_k = image if rows > 0 else density.new_zeros((1, 1))
     _kernels(dt)[1](*args, image_k, opacity)
     return image, opacity
 
 
-def _backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity, image,
-              opacity):
-    dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
+def _backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths, g_image, g_opacity,
+              image, opacity):
+    dt, args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths)
     c = values.shape[0]
     g_density = torch.zeros_like(density)  # atomic scatter-adds
     g_values = torch.zeros_like(values)  # the values' layout (zeros_like keeps a permuted view's strides)
-    g_image_k, image_k = (g_image, image) if c > 0 else (density.new_zeros((1, 1)), density.new_zeros((1, 1)))
+    rows = image.shape[0]
+    g_image_k, image_k = (g_image, image) if rows > 0 else (density.new_zeros((1, 1)), density.new_zeros((1, 1)))
     g_values_k = _layout(g_values)[0] if c > 0 else density.new_zeros((1, 1, 1, 1))
     _kernels(dt)[2](*args, image_k, opacity, g_image_k, g_opacity, g_density.unsqueeze(0), g_values_k)
     return g_density, g_values

@@ -20,7 +20,8 @@ from .march import exclusive_transmittance
 SAMPLES_PER_CHUNK = {"cpu": 1 << 21, "cuda": 1 << 24}
 
 #: The arguments of every backend's ``grid_composite`` (and ``_autograd.differentiable``'s names for them).
-COMPOSITE_ARGS = ("density", "values", "lo", "hi", "origins", "directions", "near", "far", "step", "occupancy")
+COMPOSITE_ARGS = ("density", "values", "lo", "hi", "origins", "directions", "near", "far", "step", "occupancy",
+                  "depths")
 
 #: Sample indices are clamped below this before conversion to integers (the kernels use int32).
 MAX_SAMPLES = float(1 << 30)
@@ -164,20 +165,23 @@ def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occ
     return [torch.cat(parts) for parts in zip(*out, strict=True)] if out else [density.new_zeros(0)] * 5
 
 
-def grid_composite(density, values, lo, hi, origins, directions, near, far, step, occupancy):
+def grid_composite(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths):
     images, opacities = [], []
     c = values.shape[0]
-    samples = (1 + c) * longest(lo, hi, origins, directions, near, far, step)
+    rows = c + 2 * bool(depths)
+    samples = (1 + rows) * longest(lo, hi, origins, directions, near, far, step)
     for s in chunks(origins.shape[0], samples, origins.device):
         t, alpha, index, weight, valid = march_samples(
             density, lo, hi, origins[s], directions[s], near[s], far[s], step, occupancy
         )
         w = exclusive_transmittance(alpha.T).T * alpha  # (R, K)
         v = trilinear(values, index, weight) if density.numel() else values.new_zeros((c, *w.shape))
+        if depths:  # two channels whose value is the sample's depth t and t²
+            v = torch.cat([v, t[None], t.square()[None]])
         images.append((w * v).sum(dim=2))
         opacities.append(w.sum(dim=1))
     if not images:
-        return values.new_zeros((c, 0)), density.new_zeros(0)
+        return values.new_zeros((rows, 0)), density.new_zeros(0)
     return torch.cat(images, dim=1), torch.cat(opacities)
 
 

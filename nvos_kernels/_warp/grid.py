@@ -210,6 +210,7 @@ def _forward(
     occ: wp.array3d(dtype=wp.uint8),
     block: int,
     use_occ: int,
+    depths: int,
     image: wp.array2d(dtype=Any),
     opacity: wp.array(dtype=Any),
 ):
@@ -218,6 +219,8 @@ def _forward(
     k0, count = sample_range(origins, directions, near, far, lo, hi, step, n)
     t_left = one
     op = density.dtype(0.0)
+    m1 = density.dtype(0.0)  # Σ w t, Σ w t² (with depths, by block 0)
+    m2 = density.dtype(0.0)
     acc = wp.vector(length=CB, dtype=density.dtype)
     for i in range(count):
         t, i0, i1, frac, alpha, seen = sample(density, lo, hi, scale, origins, directions, near, far, step, occ,
@@ -230,6 +233,9 @@ def _forward(
                 c = b * CB + q
                 if c < channels:
                     acc[q] += w * trilerp(values, c, i0, i1, frac)
+            if depths != 0:
+                m1 += w * t
+                m2 += w * t * t
             op += w
             t_left *= one - alpha
             if t_left < density.dtype(_T_STOP):
@@ -240,6 +246,9 @@ def _forward(
             image[c, n] = acc[q]
     if b == 0:
         opacity[n] = op
+        if depths != 0:
+            image[channels, n] = m1
+            image[channels + 1, n] = m2
 
 
 @wp.kernel
@@ -258,6 +267,7 @@ def _backward(
     occ: wp.array3d(dtype=wp.uint8),
     block: int,
     use_occ: int,
+    depths: int,
     image: wp.array2d(dtype=Any),
     opacity: wp.array(dtype=Any),
     g_image: wp.array2d(dtype=Any),
@@ -267,7 +277,7 @@ def _backward(
 ):
     n = wp.tid()
     total = g_opacity[n] * opacity[n]  # Σ_k w_k gv_k, from the forward's outputs
-    for c in range(channels):
+    for c in range(channels + 2 * depths):
         total += g_image[c, n] * image[c, n]
     one = density.dtype(1.0)
     k0, count = sample_range(origins, directions, near, far, lo, hi, step, n)
@@ -283,6 +293,8 @@ def _backward(
             gv = g_opacity[n]
             for c in range(channels):
                 gv += g_image[c, n] * trilerp(values, c, i0, i1, frac)
+            if depths != 0:  # the depth channels' values: the sample's t and t²
+                gv += g_image[channels, n] * t + g_image[channels + 1, n] * t * t
             prefix += w * gv
             t_next = t_left * (one - alpha)
             splat(g_density, 0, i0, i1, frac, step * (t_next * gv - (total - prefix)))
@@ -398,28 +410,28 @@ def grid_march(density, lo, hi, origins, directions, near, far, step, gamma, occ
     return tuple(out)
 
 
-def _args(density, values, lo, hi, origins, directions, near, far, step, occupancy):
+def _args(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths):
     """The arguments the forward and backward kernels share."""
     f = common.WP_FLOAT[density.dtype]
     return [density.unsqueeze(0), values, values.shape[0], *_box(density, lo, hi), origins, directions, near, far,
-            f(step), *_occupancy(occupancy, density)]
+            f(step), *_occupancy(occupancy, density), int(bool(depths))]
 
 
-def _composite(density, values, lo, hi, origins, directions, near, far, step, occupancy):
+def _composite(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths):
     c, n = values.shape[0], origins.shape[0]
-    image = density.new_empty((c, n))  # the kernel writes every ray: no fill pass
+    image = density.new_empty((c + 2 * bool(depths), n))  # the kernel writes every ray: no fill pass
     opacity = density.new_empty(n)
     blocks = max((c + CB - 1) // CB, 1)
-    args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
+    args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths)
     common.launch(_forward, (blocks, n), [*args, image, opacity], density.device)
     return image, opacity
 
 
-def _composite_backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, g_image, g_opacity,
-                        image, opacity):
+def _composite_backward(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths, g_image,
+                        g_opacity, image, opacity):
     g_density = torch.zeros_like(density)  # atomic scatter-adds
     g_values = torch.zeros_like(values)  # the values' strides (Warp indexes any): a channels-last view stays one
-    args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy)
+    args = _args(density, values, lo, hi, origins, directions, near, far, step, occupancy, depths)
     common.launch(_backward, (origins.shape[0],),
                   [*args, image, opacity, g_image, g_opacity, g_density.unsqueeze(0), g_values], density.device)
     return g_density, g_values
