@@ -554,8 +554,8 @@ class _GridModel:
                                            depths=spread is not None, backend=backend)
         sample_color = depth_spread = None
         if spread is not None:  # the depth rows, in units of the box's longest edge
-            depths, image = image[-2:] / torch.tensor([[self.extent], [self.extent ** 2]]).to(image), image[:-2]
-            depth_spread = composited_depth_spread(depths[0], depths[1], opacity, spread)
+            first, second, image = image[-2] / self.extent, image[-1] / self.extent ** 2, image[:-2]
+            depth_spread = composited_depth_spread(first, second, opacity, spread)
         if target is not None:
             sample_color = composited_sample_color(image[:3], image[-1], opacity, target)
             image = image[:-1]
@@ -744,8 +744,8 @@ def _rates(config: GridFitConfig) -> tuple[float, ...]:
     """The learning rate of each of :meth:`_GridModel.parameters`: the spherical harmonics' coefficients (colour
     units) take a quarter of the colour logits' (the sigmoid's steepest slope: the same step in colour; before
     ``sh_from`` they are not composited, so they have no gradient and Adam leaves them at 0)."""
-    return (config.lr_density, config.lr_color, config.lr_background) + ((config.lr_color / 4,) if config.sh_degree
-                                                                         else ())
+    sh = (config.lr_color / 4,) if config.sh_degree else ()
+    return (config.lr_density, config.lr_color, config.lr_background) + sh
 
 
 def _optimizer(model: _GridModel, exposure: Exposure | None, config: GridFitConfig, device: torch.device

@@ -306,8 +306,9 @@ def grid_composite(
         density: (X, Y, Z) non-negative density σ (world units⁻¹).
         values: (C, X, Y, Z) per-voxel values (colour, mask, features). Stored channels last (a view
             ``v.permute(3, 0, 1, 2)`` of a contiguous (X, Y, Z, C) ``v``) they are read as they lie, and the
-            Taichi kernels read a sample's channels from the same cache lines (~2–3× faster with many channels
-            on the CPU); their gradient then comes in the same layout. Any other layout is made contiguous.
+            Taichi kernels read a sample's channels from the same cache lines (forward + backward with 12
+            channels: 1.27× faster on a 2-core CPU, 1.22× on an H200, ``benchmarks/RESULTS.md``); their
+            gradient then comes in the same layout. Any other layout is made contiguous.
         lo, hi, origins, directions, near, far, step, occupancy: as in :func:`grid_march`.
 
     Returns:
