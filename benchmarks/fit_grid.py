@@ -35,13 +35,14 @@ from _common import environment, print_table, write_json  # noqa: E402
 from nvos.config import add_options, from_args  # noqa: E402
 from nvos.fit import fitted_photo  # noqa: E402
 from nvos.fit_grid import GridFitConfig, fit_grid  # noqa: E402
-from nvos.io import open_scene  # noqa: E402
+from nvos.io import SYNTHETIC_PREFIX, open_scene  # noqa: E402
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="../shared/data/dtu/scan24")
-    p.add_argument("--scale", type=float, default=0.25, help="image scale the capture is read at")
+    p.add_argument("--scale", type=float, default=None,
+                   help="image scale a capture on disk is read at (default 0.25; synthetic scenes: pick a size)")
     p.add_argument("--ref", default=None, help="the grid's reference view (default: the scene's)")
     p.add_argument("--json", default=None)
     p.add_argument("--pictures", default=None, help="folder for the held-out views' photo | rendering | opacity PNGs")
@@ -50,7 +51,8 @@ def main() -> int:
     args = p.parse_args()
     config = from_args(GridFitConfig, args)
     t = time.perf_counter()
-    scene = open_scene(args.scene, args.scale)
+    scale = args.scale if args.scale is not None else 1.0 if args.scene.startswith(SYNTHETIC_PREFIX) else 0.25
+    scene = open_scene(args.scene, scale)
     t_read = time.perf_counter() - t
     result = fit_grid(scene, args.ref, config)
     info = result.info

@@ -305,6 +305,19 @@ def cases(size: str, device: str):
 
         return make
 
+    def total_variation(c):
+        def make():
+            x = K.channels_last(torch.randn((c, n, n, n), generator=g, device=device))
+
+            def call(b):  # a fresh gradient each call (the fill is part of the time and of the bytes)
+                grad = torch.zeros_like(x)
+                K.total_variation_grad(x, grad, 1e-5, backend=b)
+                return grad
+
+            return call, 3 * x.numel() * F32, True  # x read once (its neighbours from cache), grad filled and updated
+
+        return make
+
     mpi = f"{d}×{mh}×{mw}"
     cam = f"{d}×{ih}×{iw}"
     gh, gw = ih // cfg["grid_grad_scale"], iw // cfg["grid_grad_scale"]
@@ -330,6 +343,7 @@ def cases(size: str, device: str):
         ("grid_composite fwd+bwd", f"camera {gh}×{gw}, C=12 channels last, grid {n}³",
          grid("composite", 12, grad=True, last=True)),
         ("grid_samples", f"camera {ih}×{iw}, grid {n}³, min_weight 1e-5", grid("samples")),
+        ("total_variation_grad", f"C=12 channels last, grid {n}³", total_variation(12)),
         ("grid_composite", f"sparse ball, camera {ih}×{iw}, C=3, grid {n}³", grid("composite", sparse=True)),
         ("grid_composite", f"sparse ball, occupancy 8³, camera {ih}×{iw}, C=3, grid {n}³",
          grid("composite", sparse=True, skip=True)),

@@ -310,20 +310,12 @@ def total_variation(x: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def add_total_variation_grad(x: torch.Tensor, weight: float) -> None:
+def add_total_variation_grad(x: torch.Tensor, weight: float, backend: str | None = None) -> None:
     """Add the gradient of ``weight · total_variation(x)`` to ``x.grad`` (created if missing), without an
-    autograd graph: per axis one difference, clamped to [−1, 1] (the Huber loss's derivative), scattered to
-    both neighbours (DVGO's ``total_variation_add_grad``, in torch)."""
+    autograd graph (DVGO's ``total_variation_add_grad``: :func:`nvos_kernels.total_variation_grad`, one pass)."""
     if x.grad is None:
         x.grad = torch.zeros_like(x)
-    for axis in range(-3, 0):
-        n = x.shape[axis]
-        if n < 2 or not weight:
-            continue
-        diff = x.narrow(axis, 1, n - 1) - x.narrow(axis, 0, n - 1)
-        diff.clamp_(-1.0, 1.0).mul_(weight * n * n / diff.numel())
-        x.grad.narrow(axis, 1, n - 1).add_(diff)
-        x.grad.narrow(axis, 0, n - 1).sub_(diff)
+    nk.total_variation_grad(x.detach(), x.grad, weight, backend=backend)
 
 
 def _stacked(groups: list[torch.Tensor]) -> torch.Tensor:
@@ -689,10 +681,10 @@ def fit_grid(scene: Scene, reference: int | str | None = None, config: GridFitCo
             loss = loss + config.opacity_entropy * binary_entropy(rendered.opacity)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        add_total_variation_grad(model.raw, config.tv_density)
-        add_total_variation_grad(model.color_logit, config.tv_color)
+        add_total_variation_grad(model.raw, config.tv_density, config.backend)
+        add_total_variation_grad(model.color_logit, config.tv_color, config.backend)
         if len(model.sh) and view_dependent:
-            add_total_variation_grad(model.sh, config.tv_color)
+            add_total_variation_grad(model.sh, config.tv_color, config.backend)
         opt.step()
         step += 1
         bar.update(1)

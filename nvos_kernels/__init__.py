@@ -14,7 +14,16 @@ from . import _openmp  # noqa: F401 - first: it sets torch's OpenMP idle policy 
 from ._backend import BackendError, available_backends
 from .composite import composite
 from .distance import distance_to_seeds, edges_within, geodesic_to_seeds, reached_from_seeds
-from .grid import GridMarch, GridOccupancy, channels_last, grid_composite, grid_march, grid_occupancy, grid_samples
+from .grid import (
+    GridMarch,
+    GridOccupancy,
+    channels_last,
+    grid_composite,
+    grid_march,
+    grid_occupancy,
+    grid_samples,
+    total_variation_grad,
+)
 from .homography import warp_mean_var, warp_planes
 from .march import first_surface, transmittance
 from .maxflow import MaxflowResult, maxflow_grid
@@ -37,6 +46,7 @@ __all__ = [
     "grid_samples",
     "maxflow_grid",
     "reached_from_seeds",
+    "total_variation_grad",
     "transmittance",
     "warp_mean_var",
     "warp_planes",

@@ -341,6 +341,69 @@ def grid_composite(
     return in_channel_groups(fn, density, values, lo, hi, origins, directions, near, far, step, occupancy, depths)
 
 
+def total_variation_grad(x: torch.Tensor, grad: torch.Tensor, weight: float, *, backend: str | None = None) -> None:
+    """Add the gradient of ``weight · TV(x)`` to ``grad`` in place, without an autograd graph.
+
+    ``TV(x) = Σ_a n_a² · mean huber(x_{i+1} − x_i)`` over the three spatial axes ``a`` (``n_a``
+    voxels along it; the mean over every difference along that axis, every channel's; Huber with
+    δ = 1): DVGO's ``total_variation_add_grad`` prior, the same at every grid resolution. Each
+    element's gradient, a term only where that neighbour exists (``m_a`` the number of differences
+    along ``a``):
+
+        ``weight · Σ_a (n_a² / m_a) · (clamp(x_i − x_{i−1}, −1, 1) − clamp(x_{i+1} − x_i, −1, 1))``
+
+    The fast backends write each element once from its six neighbours (no atomics, no
+    temporaries); the torch twin takes a few whole-grid ops per axis.
+
+    Args:
+        x: (X, Y, Z) or (C, X, Y, Z) float32/float64, contiguous or stored channels last
+            (:func:`channels_last`).
+        grad: the same shape, dtype, device and memory layout (a leaf's ``.grad``: autograd keeps the
+            leaf's layout).
+        weight: non-negative.
+
+    Example:
+        >>> x = torch.tensor([[[0.0, 0.5, 3.0]]]); g = torch.zeros_like(x)
+        >>> total_variation_grad(x, g, 1.0, backend="torch"); g.flatten().tolist()  # 3² / 2 · (−0.5, 0.5 − 1, 1)
+        [-2.25, -2.25, 4.5]
+    """
+    if not isinstance(x, torch.Tensor) or x.ndim not in (3, 4):
+        got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+        raise ValueError(f"x must be a tensor (X, Y, Z) or (C, X, Y, Z), got {got}")
+    x = check.tensor("x", x, ndim=x.ndim, layout="(C, X, Y, Z)", channels_last_ok=True)
+    if not isinstance(grad, torch.Tensor) or grad.shape != x.shape or grad.stride() != x.stride():
+        raise ValueError(f"grad must be a tensor of x's shape {tuple(x.shape)} and layout (strides {x.stride()}), "
+                         f"got {tuple(grad.shape) if isinstance(grad, torch.Tensor) else type(grad).__name__}"
+                         + (f" with strides {grad.stride()}" if isinstance(grad, torch.Tensor) else ""))
+    check.same_device(x=x, grad=grad)
+    check.same_dtype(x=x, grad=grad)
+    if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 0):
+        raise ValueError(f"weight must be a non-negative number, got {weight!r}")
+    spatial = range(x.ndim - 3, x.ndim)
+    scales = [0.0] * x.ndim  # per axis of x: n² / m, 0 for the channel axis and axes of one voxel
+    for a in spatial:
+        n = x.shape[a]
+        if n > 1 and weight:
+            scales[a] = weight * n * n / (x.numel() // n * (n - 1))
+    if not any(scales):
+        return
+    order = sorted(range(x.ndim), key=lambda a: -x.stride(a))  # axes outermost first in memory
+    x4, g4 = x.permute(order), grad.permute(order)
+    scales = [scales[a] for a in order]
+    if x4.ndim == 3:
+        x4, g4, scales = x4.unsqueeze(-1), g4.unsqueeze(-1), [*scales, 0.0]
+    fn = dispatch("grid", "total_variation_grad", backend)
+    rows = check.MAX_KERNEL_ELEMENTS // x4[0].numel() - 2  # slabs of the outermost axis in the kernels' int32 reach
+    if rows < 1:
+        raise ValueError(f"x {tuple(x.shape)}: three slices of its outermost axis in memory hold "
+                         f"{3 * x4[0].numel():,} elements, more than the kernels' int32 indices reach "
+                         f"({check.MAX_KERNEL_ELEMENTS:,})")
+    for first in range(0, x4.shape[0], rows):
+        last = min(first + rows, x4.shape[0])
+        lo, hi = max(first - 1, 0), min(last + 1, x4.shape[0])  # a halo row each side: the neighbours read
+        fn(x4[lo:hi], g4[lo:hi], scales, first - lo, last - lo)
+
+
 def grid_samples(
     density: torch.Tensor,
     lo,
@@ -396,4 +459,4 @@ def grid_samples(
 
 
 __all__ = ["GridMarch", "GridOccupancy", "channels_last", "grid_composite", "grid_march", "grid_occupancy",
-           "grid_samples"]
+           "grid_samples", "total_variation_grad"]

@@ -860,3 +860,72 @@ def test_counted_entries_leave_no_garbage_when_the_writing_pass_keeps_fewer():
     ray, voxel, weight, depth = counted_entries(density, 2, run)
     assert ray.tolist() == [0, 0, 1, 0, 0] and voxel.tolist() == [5, 0, 5, 0, 0]
     assert weight.tolist() == [0.5, 0.0, 0.5, 0.0, 0.0] and depth.tolist() == [1.0, 0.0, 1.0, 0.0, 0.0]
+
+
+# ----------------------------------------------------------------------------- total_variation_grad
+
+
+def tv_reference(x: torch.Tensor, weight: float) -> torch.Tensor:
+    """``weight · TV(x)``'s gradient by autograd through the fit's own prior (Huber, ``n²``-scaled means)."""
+    from nvos.fit_grid import total_variation
+
+    leaf = x.detach().clone().requires_grad_()
+    (weight * total_variation(leaf)).backward()
+    return leaf.grad
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("shape, last", [((7, 1, 9), False), ((3, 6, 5, 7), False), ((3, 6, 5, 7), True),
+                                         ((1, 4, 5, 6), False), ((2, 2, 1, 3), True)])
+def test_total_variation_grad_is_the_priors_gradient_added(backend, dtype, shape, last):
+    """Added to what the gradient held, in the values' own layout, with large differences clamped (Huber)."""
+    from nvos_kernels import total_variation_grad
+
+    x = torch.randn(shape, generator=seeded(3), dtype=dtype) * 2
+    grad = torch.randn(shape, generator=seeded(4), dtype=dtype)
+    if last:
+        x, grad = channels_last(x), channels_last(grad)
+    want = grad + tv_reference(x, 0.3)
+    total_variation_grad(x, grad, 0.3, backend=backend)
+    assert grad.stride() == x.stride()
+    assert_close(grad, want)
+
+
+def test_total_variation_grad_in_slabs_beyond_the_int32_reach(backend, monkeypatch):
+    """Grids of more elements than the kernels index go in slabs of the outermost axis, each read with the rows
+    beside it: the same gradient (the limit lowered to a few rows' worth)."""
+    import nvos_kernels._validate as check
+    from nvos_kernels import total_variation_grad
+
+    for x in (torch.randn(9, 4, 5, generator=seeded(5)), channels_last(torch.randn(3, 9, 4, 5, generator=seeded(6)))):
+        want = torch.zeros_like(x)
+        total_variation_grad(x, want, 0.5, backend=backend)
+        row = x[0].numel() if x.ndim == 3 else x.shape[0] * x.shape[2] * x.shape[3]
+        monkeypatch.setattr(check, "MAX_KERNEL_ELEMENTS", 4 * row)  # slabs of 2 rows and their halos
+        got = torch.zeros_like(x)
+        total_variation_grad(x, got, 0.5, backend=backend)
+        monkeypatch.undo()
+        assert_close(got, want)
+    monkeypatch.setattr(check, "MAX_KERNEL_ELEMENTS", 2 * 20)
+    with pytest.raises(ValueError, match="int32"):
+        total_variation_grad(x[0].contiguous(), torch.zeros_like(x[0].contiguous()), 0.5, backend=backend)
+
+
+def test_total_variation_grad_bad_inputs_and_nothing_to_do():
+    from nvos_kernels import total_variation_grad
+
+    x = torch.randn(3, 4, 5, 6)
+    with pytest.raises(ValueError, match=r"x must be a tensor \(X, Y, Z\) or \(C, X, Y, Z\)"):
+        total_variation_grad(x[0, 0], torch.zeros(5, 6), 1.0)
+    with pytest.raises(ValueError, match="grad must be a tensor of x's shape .* and layout"):
+        total_variation_grad(x, torch.zeros(3, 4, 5, 7), 1.0)
+    with pytest.raises(ValueError, match="grad must be a tensor of x's shape .* and layout"):
+        total_variation_grad(channels_last(x), torch.zeros_like(x), 1.0)  # contiguous, x channels last
+    with pytest.raises(ValueError, match="same dtype|dtype"):
+        total_variation_grad(x, torch.zeros_like(x, dtype=torch.float64), 1.0)
+    with pytest.raises(ValueError, match="weight must be a non-negative number"):
+        total_variation_grad(x, torch.zeros_like(x), -1.0)
+    grad = torch.ones(1, 1, 1)
+    total_variation_grad(torch.randn(1, 1, 1), grad, 1.0)  # no neighbours: nothing added
+    total_variation_grad(x[0], torch.zeros_like(x[0]), 0.0)
+    assert grad.item() == 1.0

@@ -25,6 +25,9 @@ ray and counts its taps of ``w_k · b > min_weight``, pass 2 walks it again and 
 ray's offset (the exclusive prefix sum of the counts, ``torch.cumsum``), so entries come ray-major,
 front to back, without atomics or scratch. A ray stops once ``T ≤ min_weight`` (no later entry can
 exceed it: exact, unlike ``T_STOP``).
+
+``total_variation_grad``: one thread per element of the (A, B, C, D) array adds its own clamped
+differences to its six neighbours (no atomics).
 """
 
 import taichi as ti
@@ -454,3 +457,41 @@ def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weig
             min_weight, occ, block, use_occ]
     kernel = _kernels(dt)[3]
     return counted_entries(density, origins.shape[0], lambda write, *out: kernel(*args, write, *out))
+
+
+@common.cached_per_dtype
+def _tv_kernel(dt):
+    vec4 = ti.types.vector(4, dt)
+
+    @ti.func
+    def element(x: ti.template(), grad: ti.template(), scales, i):
+        """Add element ``i``'s clamped differences to its neighbours along every axis of non-zero scale."""
+        g = ti.cast(0, dt)
+        v = x[i]
+        for axis in ti.static(range(4)):
+            if scales[axis] != 0:
+                e = ti.Vector.unit(4, axis, ti.i32)
+                if i[axis] > 0:
+                    g += scales[axis] * ti.math.clamp(v - x[i - e], -1.0, 1.0)
+                if i[axis] < x.shape[axis] - 1:
+                    g -= scales[axis] * ti.math.clamp(x[i + e] - v, -1.0, 1.0)
+        grad[i] += g
+
+    @ti.kernel
+    def tv(x: ti.types.ndarray(dtype=dt, ndim=4), grad: ti.types.ndarray(dtype=dt, ndim=4), scales: vec4,
+           first: ti.i32, last: ti.i32, serial_inner: ti.template()):
+        if ti.static(serial_inner):  # CPU: a thread walks the innermost axis (no index decoding, vectorised)
+            for a, b, c in ti.ndrange((first, last), x.shape[1], x.shape[2]):
+                for d in range(x.shape[3]):
+                    element(x, grad, scales, ti.Vector([a, b, c, d]))
+        else:  # GPU: a thread an element, neighbours in a warp reading neighbouring addresses
+            for a, b, c, d in ti.ndrange((first, last), x.shape[1], x.shape[2], x.shape[3]):
+                element(x, grad, scales, ti.Vector([a, b, c, d]))
+
+    return tv
+
+
+def total_variation_grad(x, grad, scales, first, last):
+    common.init(x.device)
+    dt = common.ti_dtype(x)
+    _tv_kernel(dt)(x, grad, ti.types.vector(4, dt)(*scales), first, last, common.taichi_arch() == "cpu")

@@ -185,6 +185,22 @@ def grid_composite(density, values, lo, hi, origins, directions, near, far, step
     return torch.cat(images, dim=1), torch.cat(opacities)
 
 
+def total_variation_grad(x, grad, scales, first, last):
+    """``grad[first:last] += Σ_a scales[a] · (clamp(x_i − x_{i−1}) − clamp(x_{i+1} − x_i))`` over the axes of the
+    contiguous (A, B, C, D) ``x`` with a non-zero scale (rows ``first:last`` of the first axis; the rows beside
+    them are neighbours only): per axis one clamped difference, scattered to both its elements."""
+    out = grad[first:last]
+    for axis, scale in enumerate(scales):
+        n = x.shape[axis]
+        if n < 2 or not scale:
+            continue
+        diff = (x.narrow(axis, 1, n - 1) - x.narrow(axis, 0, n - 1)).clamp_(-1.0, 1.0).mul_(scale)
+        step = torch.zeros_like(x)
+        step.narrow(axis, 1, n - 1).add_(diff)
+        step.narrow(axis, 0, n - 1).sub_(diff)
+        out.add_(step[first:last])
+
+
 def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weight, occupancy):
     """Every (sample, tap) entry of weight ``T_k α_k · b > min_weight``: ray-major, front to back, the taps
     in :func:`taps`' order (that of ``torch.nonzero`` over rays × samples × taps)."""
@@ -225,4 +241,5 @@ def counted_entries(density: torch.Tensor, rays: int, run) -> tuple[torch.Tensor
     return ray, voxel, weight, depth
 
 
-__all__ = ["grid_composite", "grid_march", "grid_samples", "ray_box", "sample_range", "taps", "trilinear"]
+__all__ = ["grid_composite", "grid_march", "grid_samples", "ray_box", "sample_range", "taps", "total_variation_grad",
+           "trilinear"]

@@ -11,7 +11,8 @@ ray once: ``∂L/∂σ_k = step · (T_{k+1} gv_k − (total − Σ_{m<=k} w_m gv
 the eight trilinear taps with atomic adds. Values of any strides are indexed as they lie (a
 channels-last view too). ``grid_samples`` runs one kernel twice, as Taichi's: count each ray's entries, then
 write them from its offset in the exclusive prefix sum of the counts (a ray stops once
-``T ≤ min_weight``: exact).
+``T ≤ min_weight``: exact). ``total_variation_grad``: one thread per element of the (A, B, C, D) array adds
+its own clamped differences to its six neighbours (no atomics).
 """
 
 from __future__ import annotations
@@ -366,6 +367,34 @@ def _samples(
         counts[n] = wp.int32(m)
 
 
+@wp.func
+def tv_term(x: wp.array4d(dtype=Any), a: int, b: int, c: int, d: int, axis: int, scale: Any):
+    """One axis's share of element (a, b, c, d)'s TV gradient: ``scale · (clamp(v − left) − clamp(right − v))``."""
+    one = x.dtype(1.0)
+    v = x[a, b, c, d]
+    i = wp.vec4i(a, b, c, d)
+    g = x.dtype(0.0)
+    if i[axis] > 0:
+        i[axis] = i[axis] - 1
+        g += scale * wp.clamp(v - x[i[0], i[1], i[2], i[3]], -one, one)
+        i[axis] = i[axis] + 1
+    if i[axis] < x.shape[axis] - 1:
+        i[axis] = i[axis] + 1
+        g -= scale * wp.clamp(x[i[0], i[1], i[2], i[3]] - v, -one, one)
+    return g
+
+
+@wp.kernel
+def _tv(x: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), scales: Any, first: int):
+    a, b, c, d = wp.tid()
+    a += first
+    g = x.dtype(0.0)
+    for axis in range(4):
+        if scales[axis] != x.dtype(0.0):
+            g += tv_term(x, a, b, c, d, axis, scales[axis])
+    grad[a, b, c, d] = grad[a, b, c, d] + g
+
+
 def _declare():
     """float32 and float64 overloads: the box vectors and scalars take the arrays' float type."""
     for dt in (wp.float32, wp.float64):
@@ -382,6 +411,8 @@ def _declare():
                                 "g_values": wp.array4d(dtype=dt)})
         wp.overload(_samples, {"density": grids["density"], **box, **rays, "min_weight": dt,
                                "weight_out": wp.array(dtype=dt), "depth_out": wp.array(dtype=dt)})
+        wp.overload(_tv, {"x": wp.array4d(dtype=dt), "grad": wp.array4d(dtype=dt),
+                          "scales": wp.types.vector(4, dt)})
 
 
 _declare()
@@ -450,3 +481,9 @@ def grid_samples(density, lo, hi, origins, directions, near, far, step, min_weig
             *_occupancy(occupancy, density)]
     return counted_entries(density, n, lambda write, *out: common.launch(_samples, (n,), [*args, int(write), *out],
                                                                           density.device))
+
+
+def total_variation_grad(x, grad, scales, first, last):
+    common.init(x.device)
+    v4 = wp.types.vector(4, common.WP_FLOAT[x.dtype])
+    common.launch(_tv, (last - first, *x.shape[1:]), [x, grad, v4(*scales), first], x.device)
