@@ -286,6 +286,12 @@ def budget_line(config: Any) -> str:
             f"(change with --steps / --time-limit, 0: no limit)")
 
 
+def adam(params: list[dict], device: torch.device) -> torch.optim.Adam:
+    """Adam (ε 1e-8) over the parameter groups, fused (one pass over each tensor instead of a dozen) on the devices
+    torch fuses it on: on one CPU thread a step over the grid fit's 44M values took 0.39 s unfused, 0.024 s fused."""
+    return torch.optim.Adam(params, eps=1e-8, fused=device.type in ("cpu", "cuda"))
+
+
 # ----------------------------------------------------------------------------- geometry
 
 
@@ -659,7 +665,7 @@ def fit(scene: Scene, reference: int | str | None = None, config: FitConfig | No
                 params.append({"params": copies, "lr": lr})
         if terms:
             params.append({"params": [model.coef], "lr": config.lr_basis})
-        opt = torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")
+        opt = adam(params, device)
         rates = [group["lr"] for group in opt.param_groups]
         h, w = lv.images.shape[-2:]
         t_level = time.perf_counter()

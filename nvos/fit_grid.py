@@ -88,6 +88,7 @@ from .fit import (
     FitBudget,
     FitResult,
     Pyramid,
+    adam,
     fit_views,
     fitted_photo,
     resampled,
@@ -747,7 +748,7 @@ def _optimizer(model: _GridModel, exposure: Exposure | None, config: GridFitConf
     params = [{"params": p, "lr": lr} for p, lr in zip(model.parameters(), _rates(config), strict=True)]
     if exposure is not None:
         params.append({"params": [exposure.log_gain], "lr": config.lr_exposure})
-    return torch.optim.Adam(params, eps=1e-8, fused=device.type == "cuda")
+    return adam(params, device)
 
 
 def _next_level(model: _GridModel, shapes, level: int, cameras: list[Camera], config: GridFitConfig,
