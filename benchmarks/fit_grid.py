@@ -52,7 +52,7 @@ def main() -> int:
     config = from_args(GridFitConfig, args)
     t = time.perf_counter()
     scale = args.scale if args.scale is not None else 1.0 if args.scene.startswith(SYNTHETIC_PREFIX) else 0.25
-    scene = open_scene(args.scene, scale)
+    scene = open_scene(args.scene, scale, device=config.device)  # a synthetic scene made where it is fitted
     t_read = time.perf_counter() - t
     result = fit_grid(scene, args.ref, config)
     info = result.info
