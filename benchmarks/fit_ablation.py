@@ -106,7 +106,7 @@ def main() -> int:
             if not Path(spec).is_dir():
                 print(f"skipped {name}: {spec} is absent")
                 continue
-        scene = open_scene(spec, scale)
+        scene = open_scene(spec, scale, device=args.device)
         planes = args.planes or (FitConfig.planes if synthetic or args.paper else 32)
         base = FitConfig(planes=planes, steps=args.steps, time_limit=args.time_limit, holdout=args.holdout or holdout,
                          progress=False)

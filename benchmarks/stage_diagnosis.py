@@ -131,7 +131,7 @@ def diagnose(spec: str, scale: float, fit, fitted: bool, kind: str, styles: list
              stages: tuple[str, ...] = tuple(STAGES)) -> tuple[list[dict], list[dict]]:
     """Per style and variant, a row of the test-view IoU after each of ``stages`` (of :data:`STAGES`); with
     ``views``, per style the rows of :func:`refinement_views`."""
-    scene = open_scene(spec, scale)
+    scene = open_scene(spec, scale, device=device)
     ref, test = scene.reference, scene.test
     volume, info = obtain_volume(scene, spec, ref, fit=fitted, kind=kind, fit_config=fit, scale=scale,
                                  cache_dir=cache, device=device)
