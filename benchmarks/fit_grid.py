@@ -10,7 +10,9 @@ NeRF, COLMAP) or ``synthetic:PRESET[:SIZE]``. Every option of ``nvos fit --volum
 
 Prints one table row and writes JSON (commit, device, versions, settings, results); with
 ``--pictures DIR`` also each held-out view's photo, rendering and opacity side by side as PNG; with
-``--out FILE`` the fitted grid.
+``--out FILE`` the fitted grid. ``--profile N`` instead times N steps at the final resolution with every channel
+composited from the start (``upsample_at ''``, ``sh_from 0``; after a short warm-up fit that compiles the kernels)
+under torch's profiler and prints each op's share of a step (the device's time on CUDA).
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ def main() -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--pictures", default=None, help="folder for the held-out views' photo | rendering | opacity PNGs")
     p.add_argument("--out", default=None, help="also write the fitted grid (.npz) here")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="profile N steps at the final resolution instead of fitting")
     add_options(p, GridFitConfig)
     args = p.parse_args()
     config = from_args(GridFitConfig, args)
@@ -54,6 +58,8 @@ def main() -> int:
     scale = args.scale if args.scale is not None else 1.0 if args.scene.startswith(SYNTHETIC_PREFIX) else 0.25
     scene = open_scene(args.scene, scale, device=config.device)  # a synthetic scene made where it is fitted
     t_read = time.perf_counter() - t
+    if args.profile:
+        return profile_steps(scene, args.ref, config, args.profile)
     result = fit_grid(scene, args.ref, config)
     info = result.info
     mean = (lambda d: float(np.mean(list(d.values()))) if d else None)  # noqa: E731
@@ -93,6 +99,27 @@ def main() -> int:
             opacity = result.volume.render(scene.cameras[i], backend=config.backend)[1].cpu().numpy()
             row = np.concatenate([scene.images[i], img, np.repeat(opacity[..., None], 3, 2)], 1)
             write_png(Path(args.pictures) / f"{name}_photo_grid_opacity.png", row)
+    return 0
+
+
+def profile_steps(scene, ref, config: GridFitConfig, steps: int) -> int:
+    """Print torch's profile of ``steps`` grid-fit steps at the final resolution, every channel composited."""
+    import dataclasses
+
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    base = dict(steps=steps, time_limit=0, upsample_at="", sh_from=0.0, eval_every=0, progress=False)
+    fit_grid(scene, ref, dataclasses.replace(config, **{**base, "steps": 3}))  # compiles the kernels
+    cuda = config.device.startswith("cuda")
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
+        result = fit_grid(scene, ref, dataclasses.replace(config, **base))
+        if cuda:
+            torch.cuda.synchronize()
+    print(f"{steps} steps, grid {result.info['shape']}: {result.timings['optimise'] / steps * 1e3:.1f} ms a step")
+    key = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    print(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=60))
     return 0
 
 
