@@ -11,6 +11,10 @@ so the two compare one to one:
   what perfect voxel labels would score on that volume.
 
     python benchmarks/fitted_diagnosis.py --preset easy --time-limit 120 --cache cache
+    python benchmarks/fitted_diagnosis.py --preset orbit --grid FITTED.npz   # a grid fitted to orbit (eval's cache)
+
+For ``orbit`` (its exact volume a grid) the fitted grid's voxels need not line up with the exact one's: the oracle
+gives each fitted voxel the label of the exact voxel its centre lies in, and scores it in the reference and test view.
 """
 
 # ruff: noqa: E402 - imports follow the sys.path fix below
@@ -24,6 +28,7 @@ sys.path = [p for p in sys.path if os.path.abspath(p or ".") != _HERE] + [_HERE]
 
 import argparse
 
+import numpy as np
 import torch
 from _common import environment, write_json
 
@@ -34,6 +39,7 @@ from nvos.scribbles import SCRIBBLE_STYLES, generate_scribbles
 from nvos.select import LIFT_RULES, lift
 from nvos.selection import Selection
 from nvos.synthetic import make_scene
+from nvos.volumes import Grid, load_volume
 
 
 def main() -> int:
@@ -42,8 +48,11 @@ def main() -> int:
     p.add_argument("--time-limit", type=float, default=120.0, help="seconds of fitting (CPU)")
     p.add_argument("--cache", default="cache", help="folder of fitted MPIs (reused)")
     p.add_argument("--json", default=None)
+    p.add_argument("--grid", default=None, help="orbit: a fitted grid (.npz) to score the oracle on")
     args = p.parse_args()
     scene = make_scene(args.preset)
+    if args.grid:
+        return grid_oracle(scene, load_volume(args.grid), args.json)
     exact, ref, test = scene.gt_volume, scene.reference, scene.test
     fitted, info = obtain_volume(scene, f"synthetic:{args.preset}", ref, fit=True,
                               fit_config=FitConfig(time_limit=args.time_limit), cache_dir=args.cache)
@@ -75,6 +84,35 @@ def main() -> int:
               f"oracle IoU {out['oracle_iou'][name]:.3f}")
     write_json(args.json or os.path.join(args.cache, f"fitted_diagnosis_{args.preset}.json"),
                {**out, **environment("cpu")})
+    return 0
+
+
+def grid_oracle(scene, fitted: Grid, json_path: str | None) -> int:
+    """The exact grid's target label carried to each fitted voxel (the exact voxel its centre lies in), rendered
+    into the reference and test views; the fog shares of both grids in the test view."""
+    exact = scene.gt_volume
+    centres = np.stack(np.meshgrid(*(fitted.lo[a] + (np.arange(n) + 0.5) * (fitted.hi[a] - fitted.lo[a]) / n
+                                     for a, n in enumerate(fitted.shape)), indexing="ij"), -1)
+    n = np.array(exact.shape)
+    cell = np.floor((centres - exact.lo) / (exact.hi - exact.lo) * n).astype(np.int64)
+    inside = np.all((cell >= 0) & (cell < n), -1)
+    cell = np.clip(cell, 0, n - 1)
+    truth = scene.gt_voxel_ids == scene.target
+    carried = torch.from_numpy(truth[cell[..., 0], cell[..., 1], cell[..., 2]] & inside)
+    out = {"preset": scene.preset, "fitted_shape": list(fitted.shape), "exact_shape": list(exact.shape),
+           "fitted_voxel": float(((fitted.hi - fitted.lo) / np.array(fitted.shape)).min()),
+           "exact_voxel": float(((exact.hi - exact.lo) / n).min()), "oracle_iou": {}, "fog": {}}
+    for name, volume, labels in (("exact", exact, torch.from_numpy(truth)), ("fitted", fitted, carried)):
+        out["fog"][name] = volume.fog_share(scene.cameras[scene.test])
+        for view in (scene.reference, scene.test):
+            mask = Selection(volume, labels.float(), labels, {}).render_mask(scene.cameras[view])
+            out["oracle_iou"][f"{name}/{scene.names[view]}"] = mask_metrics(mask, scene.object_mask(view))["iou"]
+    print(f"voxel edge: fitted {out['fitted_voxel']:.4f}, exact {out['exact_voxel']:.4f}")
+    for key, v in out["oracle_iou"].items():
+        print(f"oracle IoU {key:<16} {v:.3f}")
+    print(f"fog share in the test view: exact {out['fog']['exact']:.3f}, fitted {out['fog']['fitted']:.3f}")
+    if json_path:
+        write_json(json_path, {**out, **environment("cpu")})
     return 0
 
 
