@@ -376,17 +376,17 @@ def seen_voxels(cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, shape: tu
     xs, ys, zs = voxel_centres(lo, hi, shape, device)
     count = torch.zeros(shape, dtype=torch.int32, device=device)
     rows = max(1, (1 << 22) // (shape[1] * shape[2]))  # slabs of ~4M voxels
+    projections = [torch.tensor(cam.K @ np.concatenate([cam.R, cam.t[:, None]], 1), dtype=torch.float32,
+                                device=device) for cam in cameras]
     for x0 in range(0, shape[0], rows):
-        x = xs[x0 : x0 + rows]
-        pts = torch.stack(torch.meshgrid(x, ys, zs, indexing="ij"), -1).reshape(-1, 3)
-        slab = count[x0 : x0 + rows].view(-1)
-        for cam in cameras:
-            P = torch.tensor(cam.K @ np.concatenate([cam.R, cam.t[:, None]], 1), dtype=torch.float32, device=device)
-            uvw = pts @ P[:, :3].T + P[:, 3]
-            z = uvw[:, 2]
-            u, v = uvw[:, 0] / z, uvw[:, 1] / z
-            h, w = cam.size
-            slab += ((z > 0) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)).int()
+        x = xs[x0 : x0 + rows, None, None]
+        for cam, P in zip(cameras, projections, strict=True):
+            # K [R | t] (x, y, z, 1) separates by axis: sums of three 1D terms, no (N, 3) points
+            u, v, z = (P[r, 0] * x + (P[r, 1] * ys[None, :, None] + (P[r, 2] * zs + P[r, 3])[None, None, :])
+                       for r in range(3))
+            h, w = cam.size  # in front, and (u / z, v / z) inside the image: u compared with z times the bound
+            count[x0 : x0 + rows] += ((z > 0) & (u >= -0.5 * z) & (u <= (w - 0.5) * z) & (v >= -0.5 * z)
+                                      & (v <= (h - 0.5) * z)).int()
     seen = (count >= min_views).float()
     return F.max_pool3d(seen[None, None], 3, stride=1, padding=1)[0, 0] > 0
 
