@@ -288,7 +288,7 @@ def budget_line(config: Any) -> str:
 
 def adam(params: list[dict], device: torch.device) -> torch.optim.Adam:
     """Adam (ε 1e-8) over the parameter groups, fused (one pass over each tensor instead of a dozen) on the devices
-    torch fuses it on: on one CPU thread a step over the grid fit's 44M values took 0.39 s unfused, 0.024 s fused."""
+    torch fuses it on: in the grid fit's step on DTU at 200×150 (44M values, one CPU thread) 0.24 s → 0.16 s."""
     return torch.optim.Adam(params, eps=1e-8, fused=device.type in ("cpu", "cuda"))
 
 
