@@ -185,3 +185,31 @@ def test_real_eval_runs_only_the_methods_named(tmp_path, monkeypatch, capsys):
     rows = json.loads((tmp_path / "real_eval.json").read_text())["rows"]
     assert sorted(r["method"] for r in rows) == ["grabcut", "graph_cut_2d"]
     assert all(r["iou"] > 0.5 for r in rows)  # the exact preset, the generator's strokes
+
+
+def test_fit_grid_reads_a_synthetic_scene_at_its_size_and_profiles_steps(tmp_path, monkeypatch, capsys):
+    """``fit_grid.py --scene synthetic:…`` needs no ``--scale`` (captures on disk default to 0.25, which a
+    synthetic scene refuses); ``--profile N`` times N steps at the final level instead of fitting."""
+    fit_grid = _load("fit_grid")
+    common = ["fit_grid.py", "--scene", "synthetic:orbit:tiny", "--holdout", "3", "--resolution", "8",
+              "--upsample-at", "", "--time-limit", "0", "--no-progress"]
+    monkeypatch.setattr("sys.argv", [*common, "--steps", "5", "--json", str(tmp_path / "fit.json")])
+    assert fit_grid.main() == 0
+    row = json.loads((tmp_path / "fit.json").read_text())["result"]
+    assert row["size"] == "48x36" and row["steps"] == 5
+    monkeypatch.setattr("sys.argv", [*common, "--profile", "3"])
+    assert fit_grid.main() == 0
+    assert "3 steps, grid [8, 5, 8]:" in capsys.readouterr().out
+
+
+def test_fitted_diagnosis_carries_orbit_labels_onto_a_grid_by_position(tmp_path, monkeypatch, capsys):
+    """The exact grid given as the "fitted" one gets its own labels back: the oracle scores 1 in both views."""
+    from nvos.synthetic import make_scene
+
+    diagnosis = _load("fitted_diagnosis")
+    path = make_scene("orbit").gt_volume.save(tmp_path / "exact.npz")
+    monkeypatch.setattr("sys.argv", ["fitted_diagnosis.py", "--preset", "orbit", "--grid", str(path),
+                                     "--json", str(tmp_path / "oracle.json")])
+    assert diagnosis.main() == 0
+    oracle = json.loads((tmp_path / "oracle.json").read_text())["oracle_iou"]
+    assert oracle == {"exact/view000": 1.0, "exact/view003": 1.0, "fitted/view000": 1.0, "fitted/view003": 1.0}
