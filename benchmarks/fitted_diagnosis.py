@@ -91,17 +91,16 @@ def grid_oracle(scene, fitted: Grid, json_path: str | None) -> int:
     """The exact grid's target label carried to each fitted voxel (the exact voxel its centre lies in), rendered
     into the reference and test views; the fog shares of both grids in the test view."""
     exact = scene.gt_volume
-    centres = np.stack(np.meshgrid(*(fitted.lo[a] + (np.arange(n) + 0.5) * (fitted.hi[a] - fitted.lo[a]) / n
-                                     for a, n in enumerate(fitted.shape)), indexing="ij"), -1)
+    centres = fitted.world_points(np.indices(fitted.shape).reshape(3, -1).T)
     n = np.array(exact.shape)
-    cell = np.floor((centres - exact.lo) / (exact.hi - exact.lo) * n).astype(np.int64)
+    cell = np.floor((centres - exact.lo) / exact.edge).astype(np.int64)
     inside = np.all((cell >= 0) & (cell < n), -1)
     cell = np.clip(cell, 0, n - 1)
     truth = scene.gt_voxel_ids == scene.target
-    carried = torch.from_numpy(truth[cell[..., 0], cell[..., 1], cell[..., 2]] & inside)
+    carried = torch.from_numpy((truth[cell[:, 0], cell[:, 1], cell[:, 2]] & inside).reshape(fitted.shape))
     out = {"preset": scene.preset, "fitted_shape": list(fitted.shape), "exact_shape": list(exact.shape),
-           "fitted_voxel": float(((fitted.hi - fitted.lo) / np.array(fitted.shape)).min()),
-           "exact_voxel": float(((exact.hi - exact.lo) / n).min()), "oracle_iou": {}, "fog": {}}
+           "fitted_voxel": float(fitted.edge.min()), "exact_voxel": float(exact.edge.min()), "oracle_iou": {},
+           "fog": {}}
     for name, volume, labels in (("exact", exact, torch.from_numpy(truth)), ("fitted", fitted, carried)):
         out["fog"][name] = volume.fog_share(scene.cameras[scene.test])
         for view in (scene.reference, scene.test):
